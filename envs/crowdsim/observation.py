@@ -1,0 +1,127 @@
+"""CrowdNav's robot-centric observation, as typed gymnasium spaces and a batched builder.
+
+Frame: CrowdNav's ``rotate`` (``crowd_nav/policy/cadrl.py``): origin at the robot, x axis towards the goal.
+
+* ``robot`` (6,): ``[dg, v_pref, theta, radius, vx, vy]`` -- distance to goal, preferred speed, heading
+  (0 for a holonomic robot, as CrowdNav), radius, velocity in the goal frame.
+* ``humans`` (max_humans, 7): ``[px, py, vx, vy, radius, dist, radius_sum]`` per human -- position and
+  velocity in the goal frame, radius, centre distance to the robot, robot radius + human radius.
+* ``mask`` (max_humans,): 1 for a real human, 0 for a padded row (padded rows are all zero).
+* ``obstacles`` (max_segments, 4) and ``obstacle_mask`` (max_segments,), only in scenarios with static
+  obstacles: each obstacle edge as ``[x1, y1, x2, y2]`` in the goal frame.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from gymnasium import spaces
+
+ROBOT_DIM = 6
+HUMAN_DIM = 7
+SEGMENT_DIM = 4
+
+
+def observation_space(max_humans: int, max_segments: int = 0) -> spaces.Dict:
+    """The crowd observation space; obstacle keys are present only when ``max_segments > 0``."""
+    entries: dict[str, spaces.Space] = {
+        "robot": spaces.Box(-np.inf, np.inf, (ROBOT_DIM,), np.float32),
+        "humans": spaces.Box(-np.inf, np.inf, (max_humans, HUMAN_DIM), np.float32),
+        "mask": spaces.Box(0.0, 1.0, (max_humans,), np.float32),
+    }
+    if max_segments > 0:
+        entries["obstacles"] = spaces.Box(-np.inf, np.inf, (max_segments, SEGMENT_DIM), np.float32)
+        entries["obstacle_mask"] = spaces.Box(0.0, 1.0, (max_segments,), np.float32)
+    return spaces.Dict(entries)
+
+
+def goal_frame(robot_pos: np.ndarray, robot_goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """cos and sin of the goal direction, (B,) each (CrowdNav's ``rot``)."""
+    delta = robot_goal - robot_pos
+    rot = np.arctan2(delta[:, 1], delta[:, 0])
+    return np.cos(rot), np.sin(rot)
+
+
+def to_goal_frame(vectors: np.ndarray, cos: np.ndarray, sin: np.ndarray) -> np.ndarray:
+    """Rotate world vectors (B, ..., 2) into the goal frame (CrowdNav's formulas, broadcasting over ...)."""
+    extra = (slice(None),) + (None,) * (vectors.ndim - 2)
+    c, s = cos[extra], sin[extra]
+    x, y = vectors[..., 0], vectors[..., 1]
+    return np.stack([x * c + y * s, y * c - x * s], axis=-1)
+
+
+def to_world_frame(vectors: np.ndarray, cos: np.ndarray, sin: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`to_goal_frame` for (B, 2) vectors."""
+    x, y = vectors[:, 0], vectors[:, 1]
+    return np.stack([x * cos - y * sin, x * sin + y * cos], axis=-1)
+
+
+def build_observation(
+    positions: np.ndarray,
+    velocities: np.ndarray,
+    radii: np.ndarray,
+    robot_goal: np.ndarray,
+    robot_v_pref: np.ndarray,
+    max_humans: int,
+    segments: np.ndarray | None = None,
+    max_segments: int = 0,
+) -> dict[str, np.ndarray]:
+    """Batched observation from world state.
+
+    :param positions: (B, 1 + n, 2) robot first, then humans.
+    :param velocities: (B, 1 + n, 2).
+    :param radii: (B, 1 + n).
+    :param robot_goal: (B, 2).
+    :param robot_v_pref: (B,).
+    :param max_humans: padded number of human rows (>= n).
+    :param segments: (E, 2, 2) world-frame obstacle edges, shared by the batch.
+    :param max_segments: padded number of obstacle rows (>= E); 0 = no obstacle keys.
+    :return: dict of float32 arrays with a leading batch axis.
+    """
+    batch, n_agents = positions.shape[:2]
+    n_humans = n_agents - 1
+    robot_pos, robot_vel = positions[:, 0], velocities[:, 0]
+    cos, sin = goal_frame(robot_pos, robot_goal)
+    dg = np.hypot(*(robot_goal - robot_pos).T)
+    robot_v = to_goal_frame(robot_vel, cos, sin)
+    robot = np.stack(
+        [dg, robot_v_pref, np.zeros(batch), radii[:, 0], robot_v[:, 0], robot_v[:, 1]], axis=1
+    ).astype(np.float32)
+
+    humans = np.zeros((batch, max_humans, HUMAN_DIM), dtype=np.float32)
+    mask = np.zeros((batch, max_humans), dtype=np.float32)
+    if n_humans:
+        offsets = positions[:, 1:] - robot_pos[:, None]
+        rel_pos = to_goal_frame(offsets, cos, sin)
+        rel_vel = to_goal_frame(velocities[:, 1:], cos, sin)
+        dist = np.hypot(offsets[..., 0], offsets[..., 1])
+        human_r = radii[:, 1:]
+        humans[:, :n_humans] = np.concatenate(
+            [rel_pos, rel_vel, human_r[..., None], dist[..., None], (human_r + radii[:, :1])[..., None]], axis=-1
+        )
+        mask[:, :n_humans] = 1.0
+    obs = {"robot": robot, "humans": humans, "mask": mask}
+    if max_segments > 0:
+        obs["obstacles"], obs["obstacle_mask"] = _segments_in_goal_frame(
+            segments, robot_pos, cos, sin, max_segments
+        )
+    return obs
+
+
+def _segments_in_goal_frame(segments, robot_pos, cos, sin, max_segments):
+    batch = len(robot_pos)
+    out = np.zeros((batch, max_segments, SEGMENT_DIM), dtype=np.float32)
+    mask = np.zeros((batch, max_segments), dtype=np.float32)
+    if segments is not None and len(segments):
+        ends = segments[None] - robot_pos[:, None, None]  # (B, E, 2, 2)
+        local = to_goal_frame(ends.reshape(batch, -1, 2), cos, sin)
+        count = len(segments)
+        out[:, :count] = local.reshape(batch, count, SEGMENT_DIM)
+        mask[:, :count] = 1.0
+    return out, mask
+
+
+def stack_observations(observations) -> dict[str, np.ndarray]:
+    """Stack a list of single observations (or pass a batched dict through) into a batched dict."""
+    if isinstance(observations, dict):
+        return observations
+    return {key: np.stack([o[key] for o in observations]) for key in observations[0]}

@@ -1,0 +1,981 @@
+"""Batched ORCA (optimal reciprocal collision avoidance), equivalent to one RVO2 ``doStep``.
+
+:func:`solve` computes, for every agent of every environment of a batch at once, the new velocity that
+RVO2's ``RVOSimulator::doStep`` would give it (``computeNeighbors`` + ``computeNewVelocity``, all agents
+reading the same snapshot), in float64 and with vectorised numpy: the work is a flat set of agent rows and
+Python only loops over line indices and LP iterations, never over agents or environments.
+
+Algorithm (van den Berg et al., "Reciprocal n-body collision avoidance", 2011; snape/RVO2 ``Agent.cc``)
+------------------------------------------------------------------------------------------------------
+For each agent A (position p, velocity v, radius r, preferred velocity v_pref, max speed s):
+
+1. *Neighbours.* Static obstacle edges with A strictly on their right (outer) side and within distance
+   ``time_horizon_obst * s + r``, sorted by distance; then other agents B closer than ``neighbor_dist``
+   (squared distance strictly smaller), sorted by distance (ties in agent order), at most
+   ``max_neighbors``.
+2. *ORCA lines.* A line is ``(point, direction)`` with a unit direction; the **permitted half-plane is on
+   the left of the direction**, i.e. velocity u satisfies the line iff ``det(direction, point - u) <= 0``
+   (that determinant is the signed penetration). Obstacle lines come first, built edge by edge (an edge
+   whose velocity obstacle is already covered by earlier obstacle lines is skipped; collisions with a
+   vertex/segment give a line through velocity 0; otherwise the velocity is projected on the cut-off
+   circles/segment or the legs, with oblique views, non-convex vertices and "foreign" legs handled as in
+   RVO2) and taken with **full** responsibility. Agent lines follow in neighbour order: the relative
+   velocity is projected on the truncated cone (cut-off circle at time ``time_horizon``, or the left/right
+   leg; an exactly head-on pair, det == 0, takes the right leg, so both swerve to their own right) or, when
+   already overlapping, on the cut-off circle of time ``dt`` (separate within one step); each agent takes
+   **half** of the correction (``point = v + u / 2``).
+3. *LP.* ``_linear_program2`` finds the velocity closest to ``v_pref`` inside the speed disk that satisfies
+   all lines, adding lines incrementally in order (no randomisation). When it fails at line k,
+   ``_linear_program3`` minimises the maximum penetration of the agent lines from k on, keeping obstacle
+   lines hard, exactly like RVO2 (``RVO_EPSILON = 1e-5``).
+
+Vectorisation. Lines of all rows are padded to ``(M, L)`` arrays with a validity mask (obstacle slots
+first, then agent slots). Within one LP2, every LP1 sub-problem "line i against the lines before it" only
+depends on the lines and on the optimisation target, not on the current result, so all of them are solved
+at once (``_linear_program1``) and LP2 becomes a short sequential scan over the line index that picks which
+candidate is taken (or where it fails). LP3 runs on the compressed subset of failed rows, again line by
+line. Pairwise reductions are min/max/any only, so results do not depend on the padding and a batch gives
+bit-identical results to per-environment calls.
+
+Obstacles. :class:`Obstacles` replicates RVO2's obstacle structure, including the edge splits made by
+``KdTree::buildObstacleTreeRecursive`` (same choice of split edges, same split vertices, same order), and
+the tie order of equally distant edges (an in-order traversal of that tree from the agent's side). The
+edges an agent considers are then exactly RVO2's: those it is strictly right of (``leftOf < 0``) with point
+to segment distance squared below the range squared (up to RVO2's own 1e-5 classification tolerance).
+
+Equivalence with RVO2 and CrowdNav. Agent i's new velocity only depends on its own preferred velocity and
+max speed and on everyone's positions, velocities and radii, so CrowdNav's per-agent one-step simulators
+(self + observed others with preferred velocity 0) equal one centralised step, which is what :func:`solve`
+computes. ``visible`` lets agents ignore an invisible robot (which still avoids them), and ``update``
+restricts the work to the agents whose velocity is wanted. CrowdNav's +0.01 m radius padding of its ORCA
+policy is the caller's business: radii are used as given. RVO2 computes in float32; this module in
+float64, so results agree with RVO2 to about 1e-5 when RVO2 is given float32-representable inputs.
+
+Deliberate additions (RVO2 would produce NaN): a zero-length relative vector in the collision branch
+(exactly coincident agents with equal velocities, or ``v_rel == p_rel / dt``) falls back to pushing the
+agents apart (along ``-p_rel``, or along +-x by agent index when ``p_rel == 0``); degenerate square roots
+are clamped at 0 and divisions are guarded.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+__all__ = ["RVO_EPSILON", "Obstacles", "solve"]
+
+RVO_EPSILON = 1e-5
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+
+# --------------------------------------------------------------------------------------------------------
+# Obstacles
+# --------------------------------------------------------------------------------------------------------
+
+
+def _left_of(ax: float, ay: float, bx: float, by: float, cx: float, cy: float) -> float:
+    """RVO2 ``leftOf(a, b, c) = det(a - c, b - a)``: > 0 when c is left of the line a -> b."""
+    return (ax - cx) * (by - ay) - (ay - cy) * (bx - ax)
+
+
+class Obstacles:
+    """Static polygonal obstacles in RVO2's representation, shared by all environments of a batch.
+
+    Parameters
+    ----------
+    polygons:
+        Iterable of ``(K, 2)`` vertex arrays. Vertices in **counter-clockwise** order give a solid polygon
+        (agents outside it avoid it); clockwise order gives a bounding "negative" polygon (agents inside
+        stay inside). ``K == 2`` is a segment, an obstacle on both of its sides (RVO2 stores it as two
+        opposite edges).
+
+    The constructor builds RVO2's vertex ring (next / previous vertex, unit edge directions, convexity) and
+    then RVO2's obstacle kd-tree, which splits edges that straddle a chosen edge's supporting line by
+    inserting a convex split vertex. The split vertices matter for the result: a split piece is a separate
+    obstacle neighbour with its own legs and cut-off, so they are replicated (same recursion, same choices,
+    same order of vertex ids as ``RVOSimulator::processObstacles``).
+
+    ``edges`` and ``len()`` describe the input geometry (one edge per segment, K edges per polygon, no
+    split pieces): use them for rendering and observations.
+    """
+
+    def __init__(self, polygons: Iterable[ArrayLike]) -> None:
+        polys: list[FloatArray] = []
+        for k, poly in enumerate(polygons):
+            try:
+                arr = np.array(poly, dtype=np.float64)
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"obstacle polygon {k} is not a numeric (K, 2) array: {exc}") from None
+            if arr.ndim != 2 or arr.shape[1] != 2:
+                raise ValueError(f"obstacle polygon {k} must have shape (K, 2), got {arr.shape}")
+            if arr.shape[0] < 2:
+                raise ValueError(f"obstacle polygon {k} needs at least 2 vertices, got {arr.shape[0]}")
+            if not np.isfinite(arr).all():
+                raise ValueError(f"obstacle polygon {k} has non-finite vertices")
+            nxt = np.roll(arr, -1, axis=0)
+            if (np.hypot(*(nxt - arr).T) == 0.0).any():
+                raise ValueError(f"obstacle polygon {k} has repeated consecutive vertices (zero-length edge)")
+            arr.setflags(write=False)
+            polys.append(arr)
+        self._polygons: tuple[FloatArray, ...] = tuple(polys)
+
+        # RVO2 vertex ring (RVOSimulator::addObstacle); Python lists because the tree build appends.
+        pts: list[tuple[float, float]] = []
+        nxt_l: list[int] = []
+        prv_l: list[int] = []
+        dirs: list[tuple[float, float]] = []
+        convex: list[bool] = []
+        for arr in polys:
+            base, k = len(pts), arr.shape[0]
+            for i in range(k):
+                a, b, c = arr[i - 1], arr[i], arr[(i + 1) % k]
+                pts.append((float(b[0]), float(b[1])))
+                nxt_l.append(base + (i + 1) % k)
+                prv_l.append(base + (i - 1) % k)
+                d = c - b
+                n = float(np.hypot(d[0], d[1]))
+                dirs.append((float(d[0]) / n, float(d[1]) / n))
+                convex.append(k == 2 or _left_of(a[0], a[1], b[0], b[1], c[0], c[1]) >= 0.0)
+        self._pts, self._next, self._prev, self._dirs, self._convex = pts, nxt_l, prv_l, dirs, convex
+        self._left: list[int] = [-1] * len(pts)
+        self._right: list[int] = [-1] * len(pts)
+        self._root = self._build_tree(list(range(len(pts))))
+
+        v = len(pts)
+        self.vertices: FloatArray = np.array(pts, dtype=np.float64).reshape(v, 2)
+        self.next_vertex = np.array(nxt_l, dtype=np.intp)
+        self.prev_vertex = np.array(prv_l, dtype=np.intp)
+        self.unit_dirs: FloatArray = np.array(dirs, dtype=np.float64).reshape(v, 2)
+        self.is_convex = np.array(convex, dtype=bool)
+        self._finish_tree()
+        for a in (self.vertices, self.next_vertex, self.prev_vertex, self.unit_dirs, self.is_convex):
+            a.setflags(write=False)
+
+        edges = []
+        for arr in polys:
+            if arr.shape[0] == 2:
+                edges.append(arr[None])
+            else:
+                edges.append(np.stack([arr, np.roll(arr, -1, axis=0)], axis=1))
+        self._edges = np.concatenate(edges, axis=0) if edges else np.zeros((0, 2, 2))
+        self._edges.setflags(write=False)
+
+    # -- constructors -------------------------------------------------------------------------------------
+    @classmethod
+    def from_segments(cls, segments: ArrayLike) -> Obstacles:
+        """Obstacles made of line segments (walls), ``segments`` shaped ``(S, 2, 2)``."""
+        seg = np.asarray(segments, dtype=np.float64)
+        if seg.size == 0:
+            return cls([])
+        if seg.ndim != 3 or seg.shape[1:] != (2, 2):
+            raise ValueError(f"segments must have shape (S, 2, 2), got {seg.shape}")
+        return cls(list(seg))
+
+    @classmethod
+    def empty(cls) -> Obstacles:
+        """No obstacles."""
+        return cls([])
+
+    # -- description --------------------------------------------------------------------------------------
+    @property
+    def polygons(self) -> tuple[FloatArray, ...]:
+        """The input polygons (read-only arrays)."""
+        return self._polygons
+
+    @property
+    def edges(self) -> FloatArray:
+        """``(E, 2, 2)`` input edges (start, end): K per polygon, one per segment; no split pieces."""
+        return self._edges
+
+    @property
+    def num_vertices(self) -> int:
+        """Number of RVO2 obstacle vertices, split vertices included (= pyrvo's vertex count)."""
+        return len(self._pts)
+
+    def __len__(self) -> int:
+        return int(self._edges.shape[0])
+
+    def __repr__(self) -> str:
+        return f"Obstacles(polygons={len(self._polygons)}, edges={len(self)}, rvo_vertices={self.num_vertices})"
+
+    # -- RVO2 obstacle kd-tree ------------------------------------------------------------------------------
+    def _build_tree(self, ids: list[int]) -> int:
+        """KdTree::buildObstacleTreeRecursive; returns the root vertex id of the subtree (-1 if empty)."""
+        if not ids:
+            return -1
+        pts, nxt = self._pts, self._next
+        n = len(ids)
+        a = np.array([pts[i] for i in ids], dtype=np.float64)
+        b = np.array([pts[nxt[i]] for i in ids], dtype=np.float64)
+        # leftOf(I1, I2, J) for all (i, j): rows = splitting edge i, columns = endpoint of edge j
+        ex, ey = (b - a).T
+        j1 = (a[:, None, 0] - a[None, :, 0]) * ey[:, None] - (a[:, None, 1] - a[None, :, 1]) * ex[:, None]
+        j2 = (a[:, None, 0] - b[None, :, 0]) * ey[:, None] - (a[:, None, 1] - b[None, :, 1]) * ex[:, None]
+        left = (j1 >= -RVO_EPSILON) & (j2 >= -RVO_EPSILON)
+        right = ~left & (j1 <= RVO_EPSILON) & (j2 <= RVO_EPSILON)
+        np.fill_diagonal(left, False)
+        np.fill_diagonal(right, False)
+        off = ~np.eye(n, dtype=bool)
+        n_left = (left | (~left & ~right & off)).sum(1)
+        n_right = (right | (~left & ~right & off)).sum(1)
+        # RVO2 keeps the first i minimising (max(left, right), min(left, right)); lexsort is stable.
+        best = int(np.lexsort((np.minimum(n_left, n_right), np.maximum(n_left, n_right)))[0])
+
+        i1 = ids[best]
+        i1x, i1y = pts[i1]
+        i2x, i2y = pts[nxt[i1]]
+        left_ids: list[int] = []
+        right_ids: list[int] = []
+        for j in ids:
+            if j == i1:
+                continue
+            j2i = nxt[j]
+            (j1x, j1y), (j2x, j2y) = pts[j], pts[j2i]
+            l1 = _left_of(i1x, i1y, i2x, i2y, j1x, j1y)
+            l2 = _left_of(i1x, i1y, i2x, i2y, j2x, j2y)
+            if l1 >= -RVO_EPSILON and l2 >= -RVO_EPSILON:
+                left_ids.append(j)
+            elif l1 <= RVO_EPSILON and l2 <= RVO_EPSILON:
+                right_ids.append(j)
+            else:
+                # Split edge j at the supporting line of edge i (a new convex vertex in the ring).
+                dix, diy = i2x - i1x, i2y - i1y
+                t = (dix * (j1y - i1y) - diy * (j1x - i1x)) / (dix * (j1y - j2y) - diy * (j1x - j2x))
+                new = len(pts)
+                pts.append((j1x + t * (j2x - j1x), j1y + t * (j2y - j1y)))
+                nxt.append(j2i)
+                self._prev.append(j)
+                self._dirs.append(self._dirs[j])
+                self._convex.append(True)
+                self._left.append(-1)
+                self._right.append(-1)
+                nxt[j] = new
+                self._prev[j2i] = new
+                if l1 > 0.0:
+                    left_ids.append(j)
+                    right_ids.append(new)
+                else:
+                    right_ids.append(j)
+                    left_ids.append(new)
+        self._left[i1] = self._build_tree(left_ids)
+        self._right[i1] = self._build_tree(right_ids)
+        return i1
+
+    def _finish_tree(self) -> None:
+        """Subtree sizes and ancestor matrices, so that the agent-dependent in-order rank of every edge
+        (RVO2's insertion order, which decides ties between equally distant edges) is two matmuls."""
+        v = len(self._pts)
+        size_l = np.zeros(v)
+        size_r = np.zeros(v)
+        in_left = np.zeros((v, v))
+        in_right = np.zeros((v, v))
+
+        def visit(node: int) -> list[int]:
+            if node < 0:
+                return []
+            sub_l = visit(self._left[node])
+            sub_r = visit(self._right[node])
+            size_l[node], size_r[node] = len(sub_l), len(sub_r)
+            in_left[node, sub_l] = 1.0
+            in_right[node, sub_r] = 1.0
+            return [node, *sub_l, *sub_r]
+
+        visit(self._root)
+        self._size_l, self._size_r, self._in_left, self._in_right = size_l, size_r, in_left, in_right
+
+    def _edge_rank(self, side_left: BoolArray) -> FloatArray:
+        """In-order rank of each edge in RVO2's query traversal (near child, node, far child), for agents
+        whose side of each edge's supporting line is ``side_left`` (``leftOf >= 0``), shape (R, V)."""
+        near = np.where(side_left, self._size_l, self._size_r)
+        far_offset_l = np.where(side_left, self._size_l + 1.0, 0.0)  # node goes left: right subtree after
+        far_offset_r = np.where(side_left, 0.0, self._size_r + 1.0)
+        return far_offset_l @ self._in_right + far_offset_r @ self._in_left + near
+
+
+# --------------------------------------------------------------------------------------------------------
+# Small vector helpers (component arrays: no (..., 2) temporaries in the hot path)
+# --------------------------------------------------------------------------------------------------------
+
+
+def _safe_div(num: FloatArray, den: FloatArray) -> FloatArray:
+    """num / den with 0 where den == 0 (only used where RVO2 guarantees den != 0 in the selected branch)."""
+    ok = den != 0.0
+    return np.where(ok, num, 0.0) / np.where(ok, den, 1.0)
+
+
+def _unit(x: FloatArray, y: FloatArray) -> tuple[FloatArray, FloatArray]:
+    n = np.sqrt(x * x + y * y)
+    ok = n > 0.0
+    inv = np.where(ok, 1.0, 0.0) / np.where(ok, n, 1.0)
+    return np.where(ok, x * inv, 1.0), y * inv
+
+
+# --------------------------------------------------------------------------------------------------------
+# Linear programs (RVO2 linearProgram1/2/3, vectorised over rows)
+# --------------------------------------------------------------------------------------------------------
+
+
+def _linear_program1(
+    dx: FloatArray,
+    dy: FloatArray,
+    px: FloatArray,
+    py: FloatArray,
+    valid: BoolArray,
+    radius: FloatArray,
+    optx: FloatArray,
+    opty: FloatArray,
+    direction_opt: bool,
+) -> tuple[BoolArray, FloatArray, FloatArray]:
+    """RVO2 ``linearProgram1`` for every line i of every row at once, against the valid lines j < i.
+
+    Lines are ``(R, L)`` component arrays, ``radius``/``opt`` are ``(R,)``. Returns ``(feasible, x, y)``
+    ``(R, L)``: whether line i's segment inside the speed disk survives the earlier lines, and LP1's result
+    on it (closest point to ``opt`` or, in direction mode, the extreme along ``opt``). LP1 does not read
+    the current LP2 result, which is why it can be evaluated for all i up front.
+    """
+    dot = px * dx + py * dy
+    disc = dot * dot + (radius * radius)[:, None] - (px * px + py * py)
+    sq = np.sqrt(np.maximum(disc, 0.0))
+    t_left = -dot - sq
+    t_right = -dot + sq
+    feasible = disc >= 0.0
+    n = dx.shape[1]
+    if n > 1:
+        # Pairs (i, j), j < i, flattened so that the pairs of one line i are contiguous (reduceat groups).
+        ii, jj = _pairs(n)
+        dix, diy, djx, djy = dx[:, ii], dy[:, ii], dx[:, jj], dy[:, jj]
+        denom = dix * djy - diy * djx  # det(d_i, d_j)
+        numer = djx * (py[:, ii] - py[:, jj]) - djy * (px[:, ii] - px[:, jj])  # det(d_j, p_i - p_j)
+        vj = valid[:, jj]
+        parallel = np.abs(denom) <= RVO_EPSILON
+        t = numer / np.where(parallel, 1.0, denom)
+        bound_r = np.where(vj & (denom > RVO_EPSILON), t, np.inf)
+        bound_l = np.where(vj & (denom < -RVO_EPSILON), t, -np.inf)
+        blocked = (vj & parallel & (numer < 0.0)).view(np.uint8)
+        starts = _pair_starts(n)
+        t_right[:, 1:] = np.minimum(t_right[:, 1:], np.minimum.reduceat(bound_r, starts, axis=1))
+        t_left[:, 1:] = np.maximum(t_left[:, 1:], np.maximum.reduceat(bound_l, starts, axis=1))
+        feasible[:, 1:] &= np.maximum.reduceat(blocked, starts, axis=1) == 0
+    feasible &= t_left <= t_right
+    if direction_opt:
+        t = np.where(optx[:, None] * dx + opty[:, None] * dy > 0.0, t_right, t_left)
+    else:
+        t = dx * (optx[:, None] - px) + dy * (opty[:, None] - py)
+        t = np.where(t < t_left, t_left, np.where(t > t_right, t_right, t))
+    return feasible, px + t * dx, py + t * dy
+
+
+_PAIR_CACHE: dict[int, tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.intp]]] = {}
+
+
+def _pair_tables(n: int) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.intp]]:
+    tab = _PAIR_CACHE.get(n)
+    if tab is None:
+        ii = np.concatenate([np.full(i, i, dtype=np.intp) for i in range(1, n)])
+        jj = np.concatenate([np.arange(i, dtype=np.intp) for i in range(1, n)])
+        starts = np.array([i * (i - 1) // 2 for i in range(1, n)], dtype=np.intp)
+        tab = _PAIR_CACHE[n] = (ii, jj, starts)
+    return tab
+
+
+def _pairs(n: int) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    ii, jj, _ = _pair_tables(n)
+    return ii, jj
+
+
+def _pair_starts(n: int) -> NDArray[np.intp]:
+    return _pair_tables(n)[2]
+
+
+def _linear_program2(
+    dx: FloatArray,
+    dy: FloatArray,
+    px: FloatArray,
+    py: FloatArray,
+    valid: BoolArray,
+    radius: FloatArray,
+    optx: FloatArray,
+    opty: FloatArray,
+    direction_opt: bool,
+) -> tuple[FloatArray, FloatArray, NDArray[np.intp]]:
+    """RVO2 ``linearProgram2``: incremental 2-D LP over the lines in order.
+
+    Returns ``(x, y, fail)``: the result and, per row, the index of the first line whose LP1 failed (the
+    result is then the last feasible one), or ``L`` (number of line slots) on success.
+    """
+    r_count, n = dx.shape
+    if direction_opt:
+        rx, ry = optx * radius, opty * radius
+    else:
+        sq = optx * optx + opty * opty
+        out = sq > radius * radius
+        scale = np.where(out, radius, 1.0) / np.where(out, np.sqrt(sq), 1.0)
+        rx, ry = np.where(out, optx * scale, optx), np.where(out, opty * scale, opty)
+    fail = np.full(r_count, n, dtype=np.intp)
+    if n == 0:
+        return rx, ry, fail
+    feasible, cx, cy = _linear_program1(dx, dy, px, py, valid, radius, optx, opty, direction_opt)
+    # Columns as contiguous rows for the sequential scan.
+    dxt, dyt, pxt, pyt, vt = dx.T.copy(), dy.T.copy(), px.T.copy(), py.T.copy(), valid.T.copy()
+    ft, cxt, cyt = feasible.T.copy(), cx.T.copy(), cy.T.copy()
+    alive = np.ones(r_count, dtype=bool)
+    for i in range(n):
+        viol = (dxt[i] * (pyt[i] - ry) - dyt[i] * (pxt[i] - rx) > 0.0) & vt[i] & alive
+        take = viol & ft[i]
+        rx = np.where(take, cxt[i], rx)
+        ry = np.where(take, cyt[i], ry)
+        bad = viol & ~ft[i]
+        if bad.any():
+            fail[bad] = i
+            alive &= ~bad
+    return rx, ry, fail
+
+
+def _linear_program3(
+    dx: FloatArray,
+    dy: FloatArray,
+    px: FloatArray,
+    py: FloatArray,
+    valid: BoolArray,
+    n_obst: int,
+    begin: NDArray[np.intp],
+    radius: FloatArray,
+    rx: FloatArray,
+    ry: FloatArray,
+) -> tuple[FloatArray, FloatArray]:
+    """RVO2 ``linearProgram3`` on the rows that failed LP2 at line ``begin``: minimise the largest
+    penetration of the agent lines from ``begin`` on, keeping the obstacle lines (slots ``< n_obst``)
+    hard. Line i is handled when it is violated by more than the current distance: LP2 in direction mode
+    on [obstacle lines, bisectors of lines n_obst..i-1 with line i], optimising along line i's inward
+    normal; a failure of that LP2 (floating-point only) keeps the previous result."""
+    n = dx.shape[1]
+    dist = np.zeros(rx.shape[0])
+    rx, ry = rx.copy(), ry.copy()
+    for i in range(int(begin.min()), n):
+        act = (i >= begin) & valid[:, i] & (dx[:, i] * (py[:, i] - ry) - dy[:, i] * (px[:, i] - rx) > dist)
+        rows = np.flatnonzero(act)
+        if rows.size == 0:
+            continue
+        dix, diy, pix, piy = dx[rows, i, None], dy[rows, i, None], px[rows, i, None], py[rows, i, None]
+        ldx, ldy = dx[rows, :n_obst], dy[rows, :n_obst]
+        lpx, lpy, lv = px[rows, :n_obst], py[rows, :n_obst], valid[rows, :n_obst]
+        if i > n_obst:
+            djx, djy = dx[rows, n_obst:i], dy[rows, n_obst:i]
+            pjx, pjy = px[rows, n_obst:i], py[rows, n_obst:i]
+            det = dix * djy - diy * djx
+            parallel = np.abs(det) <= RVO_EPSILON
+            same = parallel & (dix * djx + diy * djy > 0.0)
+            s = (djx * (piy - pjy) - djy * (pix - pjx)) / np.where(parallel, 1.0, det)
+            bpx = np.where(parallel, 0.5 * (pix + pjx), pix + s * dix)
+            bpy = np.where(parallel, 0.5 * (piy + pjy), piy + s * diy)
+            bdx, bdy = _unit(djx - dix, djy - diy)
+            ldx, ldy = np.concatenate([ldx, bdx], 1), np.concatenate([ldy, bdy], 1)
+            lpx, lpy = np.concatenate([lpx, bpx], 1), np.concatenate([lpy, bpy], 1)
+            lv = np.concatenate([lv, valid[rows, n_obst:i] & ~same], 1)
+        nx, ny = -dy[rows, i], dx[rows, i]
+        qx, qy, qfail = _linear_program2(ldx, ldy, lpx, lpy, lv, radius[rows], nx, ny, True)
+        ok = qfail == ldx.shape[1]
+        rx[rows] = np.where(ok, qx, rx[rows])
+        ry[rows] = np.where(ok, qy, ry[rows])
+        dist[rows] = dix[:, 0] * (piy[:, 0] - ry[rows]) - diy[:, 0] * (pix[:, 0] - rx[rows])
+    return rx, ry
+
+
+# --------------------------------------------------------------------------------------------------------
+# ORCA lines
+# --------------------------------------------------------------------------------------------------------
+
+
+def _agent_lines(
+    px: FloatArray,
+    py: FloatArray,
+    vx: FloatArray,
+    vy: FloatArray,
+    r: FloatArray,
+    opx: FloatArray,
+    opy: FloatArray,
+    ovx: FloatArray,
+    ovy: FloatArray,
+    orad: FloatArray,
+    other_after: BoolArray,
+    inv_tau: float,
+    inv_dt: float,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Agent-agent ORCA lines (half responsibility); self arrays (R,), neighbour arrays (R, K)."""
+    rpx, rpy = opx - px[:, None], opy - py[:, None]  # p_B - p_A
+    rvx, rvy = vx[:, None] - ovx, vy[:, None] - ovy  # v_A - v_B
+    dist_sq = rpx * rpx + rpy * rpy
+    comb = r[:, None] + orad
+    comb_sq = comb * comb
+    free = dist_sq > comb_sq
+
+    # No collision: w from the cut-off centre p/tau to the relative velocity.
+    wx, wy = rvx - inv_tau * rpx, rvy - inv_tau * rpy
+    w_sq = wx * wx + wy * wy
+    dot1 = wx * rpx + wy * rpy
+    on_circle = free & (dot1 < 0.0) & (dot1 * dot1 > comb_sq * w_sq)
+    # Collision: cut-off circle of time dt.
+    wx = np.where(free, wx, rvx - inv_dt * rpx)
+    wy = np.where(free, wy, rvy - inv_dt * rpy)
+    w_len = np.sqrt(wx * wx + wy * wy)
+    # RVO2 divides by |w| = 0 for coincident agents with equal velocity (or v_rel == p_rel/dt): push apart.
+    zero = w_len == 0.0
+    if zero.any():
+        fx, fy = _unit(-rpx, -rpy)
+        fx = np.where(rpx * rpx + rpy * rpy > 0.0, fx, np.where(other_after, -1.0, 1.0))
+        wx, wy = np.where(zero, fx, wx), np.where(zero, fy, wy)
+        w_len = np.where(zero, 1.0, w_len)
+        scale_len = np.where(zero, 0.0, w_len)
+    else:
+        scale_len = w_len
+    uwx, uwy = _safe_div(wx, w_len), _safe_div(wy, w_len)
+    inv_t = np.where(free, inv_tau, inv_dt)
+    u_circ = comb * inv_t - scale_len
+    circ = on_circle | ~free
+
+    # Legs.
+    leg = np.sqrt(np.maximum(dist_sq - comb_sq, 0.0))
+    ds = np.where(free, dist_sq, 1.0)
+    left_leg = rpx * wy - rpy * wx > 0.0  # det(p, w) > 0; head-on (== 0) takes the right leg
+    lx = np.where(left_leg, rpx * leg - rpy * comb, -(rpx * leg + rpy * comb)) / ds
+    ly = np.where(left_leg, rpx * comb + rpy * leg, -(-rpx * comb + rpy * leg)) / ds
+    dot2 = rvx * lx + rvy * ly
+
+    dirx = np.where(circ, uwy, lx)
+    diry = np.where(circ, -uwx, ly)
+    ux = np.where(circ, u_circ * uwx, dot2 * lx - rvx)
+    uy = np.where(circ, u_circ * uwy, dot2 * ly - rvy)
+    return dirx, diry, vx[:, None] + 0.5 * ux, vy[:, None] + 0.5 * uy
+
+
+def _obstacle_lines(
+    obs: Obstacles,
+    px: FloatArray,
+    py: FloatArray,
+    vx: FloatArray,
+    vy: FloatArray,
+    r: FloatArray,
+    vmax: FloatArray,
+    tau_obst: float,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, BoolArray]:
+    """Obstacle ORCA lines (full responsibility) for rows (R,), as (R, O) arrays plus a validity mask."""
+    n_rows = px.shape[0]
+    verts, nxt = obs.vertices, obs.next_vertex
+    ax, ay = verts[:, 0], verts[:, 1]
+    bx, by = verts[nxt, 0], verts[nxt, 1]
+    ex, ey = bx - ax, by - ay
+    # Neighbour edges: agent strictly right of the edge and within range (KdTree::computeObstacleNeighbors).
+    left_of = (ax - px[:, None]) * ey - (ay - py[:, None]) * ex
+    cax, cay = px[:, None] - ax, py[:, None] - ay
+    rr = (cax * ex + cay * ey) / (ex * ex + ey * ey)
+    qx = np.where(rr < 0.0, ax, np.where(rr > 1.0, bx, ax + rr * ex))
+    qy = np.where(rr < 0.0, ay, np.where(rr > 1.0, by, ay + rr * ey))
+    seg_sq = (px[:, None] - qx) ** 2 + (py[:, None] - qy) ** 2
+    range_sq = (tau_obst * vmax + r) ** 2
+    cand = (left_of < 0.0) & (seg_sq < range_sq[:, None])
+    counts = cand.sum(1)
+    n_slots = int(counts.max()) if n_rows else 0
+    if n_slots == 0:
+        z = np.zeros((n_rows, 0))
+        return z, z, z, z, np.zeros((n_rows, 0), dtype=bool)
+    # Sort by distance; ties in RVO2's tree traversal order.
+    rank = obs._edge_rank(left_of >= 0.0)
+    order = np.lexsort((rank, np.where(cand, seg_sq, np.inf)), axis=-1)[:, :n_slots]
+    slot_ok = np.take_along_axis(cand, order, 1)
+
+    inv_t = 1.0 / tau_obst
+    ud, cv_, pv = obs.unit_dirs, obs.is_convex, obs.prev_vertex
+    v1 = order
+    v2 = nxt[v1]
+    pxc, pyc, vxc, vyc = px[:, None], py[:, None], vx[:, None], vy[:, None]
+    rc = r[:, None]
+    rsq = rc * rc
+    r1x, r1y = verts[v1, 0] - pxc, verts[v1, 1] - pyc
+    r2x, r2y = verts[v2, 0] - pxc, verts[v2, 1] - pyc
+    cvx1, cvx2 = cv_[v1], cv_[v2]
+    d1x, d1y = ud[v1, 0], ud[v1, 1]
+
+    d_sq1 = r1x * r1x + r1y * r1y
+    d_sq2 = r2x * r2x + r2y * r2y
+    ovx, ovy = r2x - r1x, r2y - r1y
+    s = -(r1x * ovx + r1y * ovy) / (ovx * ovx + ovy * ovy)
+    lnx, lny = -r1x - s * ovx, -r1y - s * ovy
+    d_sq_line = lnx * lnx + lny * lny
+
+    # Collisions: line through velocity 0.
+    c_left = (s < 0.0) & (d_sq1 <= rsq)
+    c_right = ~c_left & (s > 1.0) & (d_sq2 <= rsq)
+    c_seg = ~c_left & ~c_right & (s >= 0.0) & (s <= 1.0) & (d_sq_line <= rsq)
+    collide = c_left | c_right | c_seg
+    made = np.where(
+        collide,
+        (c_left & cvx1) | (c_right & cvx2 & (r2x * ud[v2, 1] - r2y * ud[v2, 0] >= 0.0)) | c_seg,
+        True,
+    )
+    cx_, cy_ = _unit(np.where(c_left, -r1y, -r2y), np.where(c_left, r1x, r2x))
+    col_dx = np.where(c_seg, -d1x, cx_)
+    col_dy = np.where(c_seg, -d1y, cy_)
+
+    # No collision: legs, possibly both from one vertex (oblique view).
+    ob_left = ~collide & (s < 0.0) & (d_sq_line <= rsq)
+    ob_right = ~collide & (s > 1.0) & (d_sq_line <= rsq)
+    made &= ~(ob_left & ~cvx1) & ~(ob_right & ~cvx2)
+    same = ob_left | ob_right
+    o1 = np.where(ob_right, v2, v1)
+    o2 = np.where(ob_left, v1, v2)
+    cvo1, cvo2 = cv_[o1], cv_[o2]
+    q1x, q1y = np.where(ob_right, r2x, r1x), np.where(ob_right, r2y, r1y)
+    q2x, q2y = np.where(ob_left, r1x, r2x), np.where(ob_left, r1y, r2y)
+    q1s, q2s = q1x * q1x + q1y * q1y, q2x * q2x + q2y * q2y
+    leg1 = np.sqrt(np.maximum(q1s - rsq, 0.0))
+    leg2 = np.sqrt(np.maximum(q2s - rsq, 0.0))
+    q1s, q2s = np.where(q1s > 0.0, q1s, 1.0), np.where(q2s > 0.0, q2s, 1.0)
+    llx = np.where(cvo1, (q1x * leg1 - q1y * rc) / q1s, -d1x)
+    lly = np.where(cvo1, (q1x * rc + q1y * leg1) / q1s, -d1y)
+    rlx = np.where(cvo2, (q2x * leg2 + q2y * rc) / q2s, d1x)
+    rly = np.where(cvo2, (-q2x * rc + q2y * leg2) / q2s, d1y)
+    # Legs never point into a neighbouring edge at a convex vertex: use that edge ("foreign" leg).
+    pdx, pdy = ud[pv[o1], 0], ud[pv[o1], 1]
+    foreign_l = cvo1 & (llx * -pdy - lly * -pdx >= 0.0)
+    llx, lly = np.where(foreign_l, -pdx, llx), np.where(foreign_l, -pdy, lly)
+    o2dx, o2dy = ud[o2, 0], ud[o2, 1]
+    foreign_r = cvo2 & (rlx * o2dy - rly * o2dx <= 0.0)
+    rlx, rly = np.where(foreign_r, o2dx, rlx), np.where(foreign_r, o2dy, rly)
+
+    lcx, lcy = inv_t * q1x, inv_t * q1y  # cut-off centres (vertex - position) / tau_obst
+    rcx, rcy = inv_t * q2x, inv_t * q2y
+    cvx, cvy = rcx - lcx, rcy - lcy
+    wlx, wly = vxc - lcx, vyc - lcy
+    wrx, wry = vxc - rcx, vyc - rcy
+    t = np.where(same, 0.5, _safe_div(wlx * cvx + wly * cvy, cvx * cvx + cvy * cvy))
+    t_l = wlx * llx + wly * lly
+    t_r = wrx * rlx + wry * rly
+    on_lc = ((t < 0.0) & (t_l < 0.0)) | (same & (t_l < 0.0) & (t_r < 0.0))
+    on_rc = ~on_lc & (t > 1.0) & (t_r < 0.0)
+    inf = np.inf
+    dc = np.where((t < 0.0) | (t > 1.0) | same, inf, (wlx - t * cvx) ** 2 + (wly - t * cvy) ** 2)
+    dl = np.where(t_l < 0.0, inf, (wlx - t_l * llx) ** 2 + (wly - t_l * lly) ** 2)
+    dr = np.where(t_r < 0.0, inf, (wrx - t_r * rlx) ** 2 + (wry - t_r * rly) ** 2)
+    on_cut = ~on_lc & ~on_rc & (dc <= dl) & (dc <= dr)
+    on_ll = ~on_lc & ~on_rc & ~on_cut & (dl <= dr)
+    on_rl = ~on_lc & ~on_rc & ~on_cut & ~on_ll
+    made &= collide | ~((on_ll & foreign_l) | (on_rl & foreign_r))
+
+    ucx, ucy = _unit(np.where(on_lc, wlx, wrx), np.where(on_lc, wly, wry))
+    o1dx, o1dy = ud[o1, 0], ud[o1, 1]
+    circ = on_lc | on_rc
+    ndx = np.where(circ, ucy, np.where(on_cut, -o1dx, np.where(on_ll, llx, -rlx)))
+    ndy = np.where(circ, -ucx, np.where(on_cut, -o1dy, np.where(on_ll, lly, -rly)))
+    base_x = np.where(on_rc | on_rl, rcx, lcx)
+    base_y = np.where(on_rc | on_rl, rcy, lcy)
+    off = rc * inv_t
+    # Circle: point = centre + r/tau * unitW; others: point = cut-off + r/tau * left normal of direction.
+    nptx = base_x + off * np.where(circ, ucx, -ndy)
+    npty = base_y + off * np.where(circ, ucy, ndx)
+
+    ldx = np.where(collide, col_dx, ndx)
+    ldy = np.where(collide, col_dy, ndy)
+    lpx = np.where(collide, 0.0, nptx)
+    lpy = np.where(collide, 0.0, npty)
+    made &= slot_ok
+
+    # "Already covered" by earlier obstacle lines (checked on the edge's original endpoints).
+    valid = np.zeros_like(made)
+    valid[:, 0] = made[:, 0]
+    if n_slots > 1:
+        a1x, a1y, a2x, a2y = inv_t * r1x, inv_t * r1y, inv_t * r2x, inv_t * r2y
+        rt = (rc * inv_t)[:, :, None]
+        # cov[k, j]: both endpoints of edge k (cut-off scaled) at least r/tau beyond line j.
+        c1 = (a1x[:, :, None] - lpx[:, None, :]) * ldy[:, None, :] - (a1y[:, :, None] - lpy[:, None, :]) * ldx[
+            :, None, :
+        ]
+        c2 = (a2x[:, :, None] - lpx[:, None, :]) * ldy[:, None, :] - (a2y[:, :, None] - lpy[:, None, :]) * ldx[
+            :, None, :
+        ]
+        cov = (c1 - rt >= -RVO_EPSILON) & (c2 - rt >= -RVO_EPSILON)
+        for k in range(1, n_slots):
+            valid[:, k] = made[:, k] & ~(valid[:, :k] & cov[:, k, :k]).any(1)
+    ldx = np.where(valid, ldx, 1.0)
+    ldy = np.where(valid, ldy, 0.0)
+    lpx = np.where(valid, lpx, 0.0)
+    lpy = np.where(valid, lpy, 0.0)
+    return ldx, ldy, lpx, lpy, valid
+
+
+# --------------------------------------------------------------------------------------------------------
+# Public entry point
+# --------------------------------------------------------------------------------------------------------
+
+
+def _positive_scalar(name: str, value: Any, allow_zero: bool = False, allow_inf: bool = False) -> float:
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a real number, got {value!r}") from None
+    if np.isnan(x) or (np.isinf(x) and not allow_inf) or x < 0.0 or (x == 0.0 and not allow_zero):
+        raise ValueError(f"{name} must be {'>= 0' if allow_zero else '> 0'} and finite, got {value!r}")
+    return x
+
+
+def _per_agent(name: str, value: ArrayLike | None, shape: tuple[int, int], default: Any, dtype: Any) -> Any:
+    if value is None:
+        return np.full(shape, default, dtype=dtype)
+    arr = np.asarray(value, dtype=dtype)
+    if arr.shape == shape:
+        return arr
+    try:
+        return np.broadcast_to(arr, shape)
+    except ValueError:
+        raise ValueError(f"{name} must broadcast to (B, N) = {shape}, got shape {arr.shape}") from None
+
+
+def _prepare(
+    positions: ArrayLike,
+    velocities: ArrayLike,
+    radii: ArrayLike,
+    pref_velocities: ArrayLike,
+    max_speeds: ArrayLike,
+    dt: float,
+    time_horizon: float,
+    neighbor_dist: float,
+    max_neighbors: int,
+    mask: ArrayLike | None,
+    obstacles: Obstacles | None,
+    time_horizon_obst: float | None,
+    visible: ArrayLike | None,
+    update: ArrayLike | None,
+) -> dict[str, Any]:
+    pos = np.asarray(positions, dtype=np.float64)
+    if pos.ndim not in (2, 3) or pos.shape[-1] != 2:
+        raise ValueError(f"positions must have shape (B, N, 2) or (N, 2), got {pos.shape}")
+    unbatched = pos.ndim == 2
+    vel = np.asarray(velocities, dtype=np.float64)
+    pref = np.asarray(pref_velocities, dtype=np.float64)
+    for name, arr in (("velocities", vel), ("pref_velocities", pref)):
+        if arr.shape != pos.shape:
+            raise ValueError(f"{name} must have the shape of positions {pos.shape}, got {arr.shape}")
+    if unbatched:
+        pos, vel, pref = pos[None], vel[None], pref[None]
+
+        def lift(x: Any) -> Any:
+            return None if x is None else (np.asarray(x)[None] if np.ndim(x) >= 1 else x)
+
+        radii, max_speeds, mask, visible, update = map(lift, (radii, max_speeds, mask, visible, update))
+    shape = pos.shape[:2]
+    rad = _per_agent("radii", radii, shape, 0.0, np.float64)
+    vmax = _per_agent("max_speeds", max_speeds, shape, 0.0, np.float64)
+    present = _per_agent("mask", mask, shape, True, bool)
+    seen = _per_agent("visible", visible, shape, True, bool)
+    upd = present if update is None else _per_agent("update", update, shape, True, bool) & present
+
+    dt_ = _positive_scalar("dt", dt)
+    tau = _positive_scalar("time_horizon", time_horizon)
+    tau_o = tau if time_horizon_obst is None else _positive_scalar("time_horizon_obst", time_horizon_obst)
+    nd = _positive_scalar("neighbor_dist", neighbor_dist, allow_zero=True, allow_inf=True)
+    if isinstance(max_neighbors, bool) or int(max_neighbors) != max_neighbors or max_neighbors < 0:
+        raise ValueError(f"max_neighbors must be a non-negative integer, got {max_neighbors!r}")
+    if obstacles is not None and not isinstance(obstacles, Obstacles):
+        raise TypeError(f"obstacles must be None or an Obstacles instance, got {type(obstacles).__name__}")
+
+    all_present = bool(present.all())
+    for name, arr in (("positions", pos), ("velocities", vel), ("pref_velocities", pref)):
+        if not np.isfinite(arr).all() and not (all_present or np.isfinite(arr[present]).all()):
+            raise ValueError(f"{name} must be finite for present agents")
+        elif not all_present or not np.isfinite(arr).all():
+            arr = np.where(present[..., None], arr, 0.0)  # absent rows may hold anything
+            if name == "positions":
+                pos = arr
+            elif name == "velocities":
+                vel = arr
+            else:
+                pref = arr
+    for name, arr in (("radii", rad), ("max_speeds", vmax)):
+        ok = np.isfinite(arr) & (arr >= 0.0)
+        if not ok.all() and not (all_present or ok[present].all()):
+            raise ValueError(f"{name} must be finite and non-negative for present agents")
+    if not all_present and not np.isfinite(pos).all():
+        raise ValueError("positions must be finite for present agents")
+    return dict(
+        pos=pos,
+        vel=vel,
+        pref=pref,
+        rad=rad,
+        vmax=vmax,
+        present=present,
+        visible=seen,
+        update=upd,
+        dt=dt_,
+        tau=tau,
+        tau_obst=tau_o,
+        neighbor_dist=nd,
+        max_neighbors=int(max_neighbors),
+        obstacles=obstacles if obstacles is not None and obstacles.num_vertices > 0 else None,
+        unbatched=unbatched,
+    )
+
+
+def _build_lines(p: dict[str, Any]) -> dict[str, Any]:
+    """All ORCA lines of the rows to update, padded: (R, O) obstacle slots then (R, K) agent slots."""
+    pos, vel, rad, vmax = p["pos"], p["vel"], p["rad"], p["vmax"]
+    n_env, n = pos.shape[:2]
+    rows = np.flatnonzero(p["update"].ravel())
+    env, me = np.divmod(rows, n)
+    fpos, fvel = pos.reshape(-1, 2), vel.reshape(-1, 2)
+    px, py = fpos[rows, 0], fpos[rows, 1]
+    vx, vy = fvel[rows, 0], fvel[rows, 1]
+    r = rad.ravel()[rows]
+    vm = vmax.ravel()[rows]
+
+    parts = []
+    n_obst = 0
+    if p["obstacles"] is not None and rows.size:
+        o = _obstacle_lines(p["obstacles"], px, py, vx, vy, r, vm, p["tau_obst"])
+        n_obst = o[0].shape[1]
+        parts.append(o)
+
+    k_max = min(p["max_neighbors"], n - 1)
+    if k_max > 0 and rows.size:
+        epos = pos[env]  # (R, N, 2)
+        ddx, ddy = epos[..., 0] - px[:, None], epos[..., 1] - py[:, None]
+        d_sq = ddx * ddx + ddy * ddy
+        cand = (p["present"] & p["visible"])[env] & (d_sq < p["neighbor_dist"] ** 2)
+        cand[np.arange(rows.size), me] = False
+        k = min(k_max, int(cand.sum(1).max()))
+        if k > 0:
+            order = np.argsort(np.where(cand, d_sq, np.inf), axis=1, kind="stable")[:, :k]
+            ok = np.take_along_axis(cand, order, 1)
+            flat = env[:, None] * n + order
+            opos, ovel = fpos[flat], fvel[flat]
+            a = _agent_lines(
+                px, py, vx, vy, r,
+                opos[..., 0], opos[..., 1], ovel[..., 0], ovel[..., 1], rad.ravel()[flat],
+                order > me[:, None], 1.0 / p["tau"], 1.0 / p["dt"],
+            )  # fmt: skip
+            parts.append(
+                (
+                    np.where(ok, a[0], 1.0),
+                    np.where(ok, a[1], 0.0),
+                    np.where(ok, a[2], 0.0),
+                    np.where(ok, a[3], 0.0),
+                    ok,
+                )
+            )
+    if parts:
+        dx, dy, lx, ly, valid = (np.concatenate(c, axis=1) for c in zip(*parts, strict=True))
+    else:
+        z = np.zeros((rows.size, 0))
+        dx, dy, lx, ly, valid = z, z, z, z, np.zeros((rows.size, 0), dtype=bool)
+    return dict(rows=rows, dx=dx, dy=dy, px=lx, py=ly, valid=valid, n_obst=n_obst, vmax=vm)
+
+
+def _solve_lines(p: dict[str, Any], lines: dict[str, Any]) -> tuple[FloatArray, NDArray[np.intp]]:
+    rows = lines["rows"]
+    pref = p["pref"].reshape(-1, 2)[rows]
+    dx, dy, lx, ly, valid, vm = (lines[k] for k in ("dx", "dy", "px", "py", "valid", "vmax"))
+    rx, ry, fail = _linear_program2(dx, dy, lx, ly, valid, vm, pref[:, 0], pref[:, 1], False)
+    failed = np.flatnonzero(fail < dx.shape[1])
+    if failed.size:
+        fx, fy = _linear_program3(
+            dx[failed], dy[failed], lx[failed], ly[failed], valid[failed],
+            lines["n_obst"], fail[failed], vm[failed], rx[failed], ry[failed],
+        )  # fmt: skip
+        rx[failed], ry[failed] = fx, fy
+    return np.stack([rx, ry], axis=-1), fail
+
+
+def solve(
+    positions: ArrayLike,
+    velocities: ArrayLike,
+    radii: ArrayLike,
+    pref_velocities: ArrayLike,
+    max_speeds: ArrayLike,
+    *,
+    dt: float,
+    time_horizon: float,
+    neighbor_dist: float,
+    max_neighbors: int,
+    mask: ArrayLike | None = None,
+    obstacles: Obstacles | None = None,
+    time_horizon_obst: float | None = None,
+    visible: ArrayLike | None = None,
+    update: ArrayLike | None = None,
+) -> FloatArray:
+    """New ORCA velocities of a batch of crowds: one RVO2 ``doStep`` velocity computation per agent.
+
+    Parameters
+    ----------
+    positions, velocities, pref_velocities:
+        ``(B, N, 2)`` (or unbatched ``(N, 2)``), world frame.
+    radii, max_speeds:
+        ``(B, N)`` (or ``(N,)``), anything broadcastable to it (e.g. scalars). Non-negative.
+    dt:
+        Simulator time step (RVO2 ``timeStep``): the separation time of already-overlapping agents.
+    time_horizon, time_horizon_obst:
+        ORCA time horizons for agents / obstacles (``time_horizon_obst`` defaults to ``time_horizon``);
+        ``time_horizon_obst`` also sets the obstacle query range ``time_horizon_obst * max_speed + radius``.
+    neighbor_dist, max_neighbors:
+        Agents at squared distance ``< neighbor_dist**2`` are neighbours, the nearest ``max_neighbors``.
+    mask:
+        ``(B, N)`` bool, True = agent present (default all). Absent agents are nobody's neighbour, are not
+        updated, get velocity 0, and their inputs may be anything (NaN included).
+    obstacles:
+        :class:`Obstacles` shared by every environment, or None.
+    visible:
+        ``(B, N)`` bool (default all True). An invisible agent is not a neighbour of the other agents but
+        still sees and avoids them (CrowdNav's invisible robot).
+    update:
+        ``(B, N)`` bool, which agents' velocities to compute (default: ``mask``). Present agents that are not
+        updated return their input velocity.
+
+    Returns
+    -------
+    ``(B, N, 2)`` (or ``(N, 2)``) float64 new velocities.
+    """
+    p = _prepare(
+        positions, velocities, radii, pref_velocities, max_speeds, dt, time_horizon, neighbor_dist,
+        max_neighbors, mask, obstacles, time_horizon_obst, visible, update,
+    )  # fmt: skip
+    out = p["vel"].copy()
+    if not p["present"].all():
+        out[~p["present"]] = 0.0
+    lines = _build_lines(p)
+    if lines["rows"].size:
+        new, _ = _solve_lines(p, lines)
+        out.reshape(-1, 2)[lines["rows"]] = new
+    return out[0] if p["unbatched"] else out
+
+
+def _orca_lines(*args: Any, **kwargs: Any) -> dict[str, Any]:
+    """Testing/diagnostics: the padded ORCA lines that :func:`solve` builds (same arguments).
+
+    Returns a dict with ``rows`` (flat indices ``b * N + i`` of the updated agents), ``directions`` and
+    ``points`` ``(R, L, 2)``, ``valid`` ``(R, L)``, ``n_obst`` (obstacle slots come first), ``velocities``
+    ``(R, 2)`` (the solution) and ``lp2_fail`` ``(R,)`` (index of LP2's failing line, ``L`` if feasible).
+    """
+    names = ("positions", "velocities", "radii", "pref_velocities", "max_speeds")
+    kw = dict(zip(names, args, strict=False), **kwargs)
+    p = _prepare(
+        kw["positions"], kw["velocities"], kw["radii"], kw["pref_velocities"], kw["max_speeds"],
+        kw["dt"], kw["time_horizon"], kw["neighbor_dist"], kw["max_neighbors"], kw.get("mask"),
+        kw.get("obstacles"), kw.get("time_horizon_obst"), kw.get("visible"), kw.get("update"),
+    )  # fmt: skip
+    lines = _build_lines(p)
+    new, fail = _solve_lines(p, lines)
+    return dict(
+        rows=lines["rows"],
+        directions=np.stack([lines["dx"], lines["dy"]], -1),
+        points=np.stack([lines["px"], lines["py"]], -1),
+        valid=lines["valid"],
+        n_obst=lines["n_obst"],
+        velocities=new,
+        lp2_fail=fail,
+    )
+
+
+def _as_polygons(polygons: Sequence[ArrayLike]) -> list[FloatArray]:  # pragma: no cover - helper for users
+    return [np.asarray(p, dtype=np.float64) for p in polygons]

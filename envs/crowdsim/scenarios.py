@@ -1,0 +1,293 @@
+"""Scenario generators: where the robot and the humans start, where they go, and the static map.
+
+The two paper scenarios reproduce CrowdNav's human generation call for call (``crowd_sim.py``
+``generate_circle_crossing_human`` / ``generate_square_crossing_human``), drawing from a
+``numpy.random.RandomState`` seeded like CrowdNav's global ``np.random.seed(1000 + i)``, so test case ``i``
+here is test case ``i`` there.  Further scenarios (a pillar in the crossing, a two-way corridor) follow the
+same pattern and add static obstacles, which the paper's method never saw.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+#: CrowdNav's ``discomfort_dist``: starts (and goals) closer than r_i + r_j + this are rejected.
+DISCOMFORT_DIST = 0.2
+#: Draws per human before a layout is declared impossible (CrowdNav loops forever instead).
+MAX_PLACEMENT_TRIES = 10_000
+
+
+@dataclass(frozen=True)
+class AgentSpec:
+    """Physical attributes of the robot or of a (non-randomised) human."""
+
+    radius: float = 0.3
+    v_pref: float = 1.0
+
+
+@dataclass
+class Layout:
+    """One episode's initial condition (world frame, metres)."""
+
+    robot_start: np.ndarray  # (2,)
+    robot_goal: np.ndarray  # (2,)
+    robot_radius: float
+    robot_v_pref: float
+    human_starts: np.ndarray  # (n, 2)
+    human_goals: np.ndarray  # (n, 2)
+    human_radii: np.ndarray  # (n,)
+    human_v_prefs: np.ndarray  # (n,)
+    obstacles: list[np.ndarray] = field(default_factory=list)  # CCW polygons (K, 2); K == 2 is a segment
+
+    @property
+    def n_humans(self) -> int:
+        return len(self.human_starts)
+
+
+class Scenario:
+    """Base class: subclasses implement :meth:`_place_human`; the robot and map come from attributes.
+
+    :param name: short identifier used in ids and tables.
+    """
+
+    name = "scenario"
+    #: extent of the drawing area, (xmin, xmax, ymin, ymax)
+    view = (-6.0, 6.0, -6.0, 6.0)
+
+    def __init__(self, robot_distance: float = 4.0) -> None:
+        # CrowdNav: robot at (0, -circle_radius) heading for (0, +circle_radius), whatever the scenario.
+        self.robot_distance = float(robot_distance)
+
+    def obstacles(self) -> list[np.ndarray]:
+        """Static polygons of the map (counter-clockwise vertices; two vertices = a segment)."""
+        return []
+
+    def generate(
+        self,
+        rng: np.random.RandomState,
+        n_humans: int,
+        robot: AgentSpec,
+        human: AgentSpec,
+        randomize_attributes: bool = False,
+    ) -> Layout:
+        robot_start = np.array([0.0, -self.robot_distance])
+        robot_goal = np.array([0.0, self.robot_distance])
+        placed = _Placed(robot_start, robot_goal, robot.radius)
+        radii, v_prefs = [], []
+        for k in range(n_humans):
+            radius, v_pref = human.radius, human.v_pref
+            if randomize_attributes:
+                # CrowdNav's Agent.sample_random_attributes, drawn before the position (same order)
+                v_pref = rng.uniform(0.5, 1.5)
+                radius = rng.uniform(0.3, 0.5)
+            start, goal = self._place_human(rng, placed, radius, v_pref, k)
+            placed.add(start, goal, radius)
+            radii.append(radius)
+            v_prefs.append(v_pref)
+        return Layout(
+            robot_start=robot_start,
+            robot_goal=robot_goal,
+            robot_radius=robot.radius,
+            robot_v_pref=robot.v_pref,
+            human_starts=placed.starts[1:].copy(),
+            human_goals=placed.goals[1:].copy(),
+            human_radii=np.asarray(radii, dtype=np.float64),
+            human_v_prefs=np.asarray(v_prefs, dtype=np.float64),
+            obstacles=self.obstacles(),
+        )
+
+    def _place_human(
+        self, rng: np.random.RandomState, placed: _Placed, radius: float, v_pref: float, index: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        raise NotImplementedError
+
+    def __repr__(self) -> str:
+        fields = ", ".join(f"{k}={v!r}" for k, v in vars(self).items())
+        return f"{type(self).__name__}({fields})"
+
+
+class _Placed:
+    """Starts/goals/radii of the agents placed so far (robot first), for CrowdNav's rejection tests."""
+
+    def __init__(self, robot_start: np.ndarray, robot_goal: np.ndarray, robot_radius: float) -> None:
+        self.starts = robot_start[None].copy()
+        self.goals = robot_goal[None].copy()
+        self.radii = np.array([robot_radius])
+
+    def add(self, start: np.ndarray, goal: np.ndarray, radius: float) -> None:
+        self.starts = np.vstack([self.starts, start])
+        self.goals = np.vstack([self.goals, goal])
+        self.radii = np.append(self.radii, radius)
+
+    def too_close(self, point: np.ndarray, to: np.ndarray, radius: float) -> bool:
+        # CrowdNav compares with `<` against r_i + r_j + discomfort_dist
+        gaps = np.hypot(point[0] - to[:, 0], point[1] - to[:, 1])
+        return bool(np.any(gaps < radius + self.radii + DISCOMFORT_DIST))
+
+
+def _impossible(scenario: Scenario, index: int) -> ValueError:
+    return ValueError(
+        f"{type(scenario).__name__}: could not place human {index} after {MAX_PLACEMENT_TRIES} draws; "
+        "the requested number of humans does not fit this scenario (reduce human_num or enlarge it)"
+    )
+
+
+class CircleCrossing(Scenario):
+    """CrowdNav circle crossing: humans start near a circle and head for the antipodal point.
+
+    :param circle_radius: radius of the circle (CrowdNav: 4 m).
+    """
+
+    name = "circle_crossing"
+
+    def __init__(self, circle_radius: float = 4.0) -> None:
+        super().__init__(robot_distance=circle_radius)
+        self.circle_radius = float(circle_radius)
+        half = self.circle_radius + 2.0
+        self.view = (-half, half, -half, half)
+
+    def _place_human(self, rng, placed, radius, v_pref, index):
+        for _ in range(MAX_PLACEMENT_TRIES):
+            # call order matters for seed-exact test cases: angle, x noise, y noise
+            angle = rng.random_sample() * np.pi * 2
+            px_noise = (rng.random_sample() - 0.5) * v_pref
+            py_noise = (rng.random_sample() - 0.5) * v_pref
+            start = np.array(
+                [self.circle_radius * np.cos(angle) + px_noise, self.circle_radius * np.sin(angle) + py_noise]
+            )
+            # CrowdNav checks the candidate start against every agent's position *and* goal
+            if not (placed.too_close(start, placed.starts, radius) or placed.too_close(start, placed.goals, radius)):
+                return start, -start
+        raise _impossible(self, index)
+
+
+class SquareCrossing(Scenario):
+    """CrowdNav square crossing: humans cross from one side of the y axis to the other.
+
+    :param square_width: side of the square (the paper and RGL: 20 m; CrowdNav's default: 10 m).
+    :param robot_distance: the robot goes from (0, -d) to (0, d) (CrowdNav uses circle_radius = 4).
+    """
+
+    name = "square_crossing"
+
+    def __init__(self, square_width: float = 20.0, robot_distance: float = 4.0) -> None:
+        super().__init__(robot_distance=robot_distance)
+        self.square_width = float(square_width)
+        half = self.square_width / 2 + 1.0
+        self.view = (-half, half, -half, half)
+
+    def _place_human(self, rng, placed, radius, v_pref, index):
+        width = self.square_width
+        sign = -1.0 if rng.random_sample() > 0.5 else 1.0
+        start = goal = None
+        for _ in range(MAX_PLACEMENT_TRIES):
+            start = np.array([rng.random_sample() * width * 0.5 * sign, (rng.random_sample() - 0.5) * width])
+            if not placed.too_close(start, placed.starts, radius):
+                break
+        else:
+            raise _impossible(self, index)
+        for _ in range(MAX_PLACEMENT_TRIES):
+            goal = np.array([rng.random_sample() * width * 0.5 * -sign, (rng.random_sample() - 0.5) * width])
+            if not placed.too_close(goal, placed.goals, radius):
+                break
+        else:
+            raise _impossible(self, index)
+        return start, goal
+
+
+def regular_polygon(center: tuple[float, float], radius: float, sides: int) -> np.ndarray:
+    """Counter-clockwise regular polygon circumscribed about a circle of ``radius`` (so it covers it)."""
+    outer = radius / np.cos(np.pi / sides)
+    angles = 2 * np.pi * (np.arange(sides) + 0.5) / sides
+    return np.stack([center[0] + outer * np.cos(angles), center[1] + outer * np.sin(angles)], axis=1)
+
+
+class PillarCrossing(CircleCrossing):
+    """Circle crossing around a central pillar: everybody's straight path is blocked.
+
+    Human starts come from circle crossing (same random stream); the pillar is an ORCA obstacle for the
+    humans, a pymunk static polygon in the world, and the robot must go round it.
+
+    :param circle_radius: radius of the crossing circle.
+    :param pillar_radius: radius of the circle the pillar polygon covers.
+    :param pillar_sides: number of polygon sides.
+    """
+
+    name = "pillar_crossing"
+
+    def __init__(self, circle_radius: float = 4.0, pillar_radius: float = 0.8, pillar_sides: int = 12) -> None:
+        super().__init__(circle_radius=circle_radius)
+        if not 0 < pillar_radius < circle_radius - 1.0:
+            raise ValueError(f"pillar_radius must be in (0, circle_radius - 1), got {pillar_radius}")
+        self.pillar_radius = float(pillar_radius)
+        self.pillar_sides = int(pillar_sides)
+
+    def obstacles(self) -> list[np.ndarray]:
+        return [regular_polygon((0.0, 0.0), self.pillar_radius, self.pillar_sides)]
+
+
+class Corridor(Scenario):
+    """A straight corridor along y with two-way pedestrian traffic; the robot walks up the middle.
+
+    Humans alternate direction (even index upwards, odd downwards), start in the lower/upper part of the
+    corridor at a random lateral offset and head for the opposite end, so the robot meets oncoming and
+    same-direction walkers between two walls.
+
+    :param width: distance between the walls (m).
+    :param length: length of the walls (m); the robot travels ``2 * robot_distance`` of it.
+    :param robot_distance: the robot goes from (0, -d) to (0, d).
+    """
+
+    name = "corridor"
+
+    def __init__(self, width: float = 3.0, length: float = 14.0, robot_distance: float = 4.0) -> None:
+        super().__init__(robot_distance=robot_distance)
+        if width < 1.2:
+            raise ValueError(f"corridor width must be >= 1.2 m so two agents can pass, got {width}")
+        if length < 2 * robot_distance + 2:
+            raise ValueError("corridor length must exceed the robot's path by 2 m")
+        self.width = float(width)
+        self.length = float(length)
+        self.view = (-self.length / 2, self.length / 2, -self.length / 2, self.length / 2)
+
+    def obstacles(self) -> list[np.ndarray]:
+        half_w, half_l = self.width / 2, self.length / 2
+        # segments are obstacles on both sides in ORCA and thin walls in pymunk
+        return [
+            np.array([[-half_w, -half_l], [-half_w, half_l]]),
+            np.array([[half_w, half_l], [half_w, -half_l]]),
+        ]
+
+    def _place_human(self, rng, placed, radius, v_pref, index):
+        lateral = self.width / 2 - radius - 0.05
+        half_l = self.length / 2 - 0.5
+        direction = 1.0 if index % 2 == 0 else -1.0
+        for _ in range(MAX_PLACEMENT_TRIES):
+            x0 = (rng.random_sample() * 2 - 1) * lateral
+            y0 = -direction * rng.random_sample() * half_l
+            x1 = (rng.random_sample() * 2 - 1) * lateral
+            start, goal = np.array([x0, y0]), np.array([x1, direction * half_l])
+            if not (placed.too_close(start, placed.starts, radius) or placed.too_close(goal, placed.goals, radius)):
+                return start, goal
+        raise _impossible(self, index)
+
+
+SCENARIOS: dict[str, type[Scenario]] = {
+    cls.name: cls for cls in (CircleCrossing, SquareCrossing, PillarCrossing, Corridor)
+}
+
+
+def make_scenario(name: str | Scenario, **kwargs) -> Scenario:
+    """Build a scenario from its name (``circle_crossing``, ``square_crossing``, ...) or pass one through."""
+    if isinstance(name, Scenario):
+        if kwargs:
+            raise ValueError("scenario options cannot be combined with a Scenario instance")
+        return name
+    if name not in SCENARIOS:
+        raise ValueError(f"unknown scenario {name!r}; known: {sorted(SCENARIOS)}")
+    try:
+        return SCENARIOS[name](**kwargs)
+    except TypeError as err:
+        raise ValueError(f"bad option for scenario {name!r}: {err}") from None

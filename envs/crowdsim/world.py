@@ -1,0 +1,124 @@
+"""The physical world of one episode, held in a :class:`pymunk.Space`.
+
+Agents (robot = index 0, then humans) are kinematic circles: their motion is dictated by their commanded
+velocities (ORCA or the policy), which pymunk integrates exactly (p <- p + v dt, CrowdNav's holonomic
+update).  Static obstacles (pillars, walls) are static shapes.  From the space come
+
+* the agents' positions (the space is the state; arrays are read back after each step),
+* clearance queries: signed distance from an agent's disc to the nearest obstacle,
+* swept robot-obstacle collision checks (a circle cast along the step),
+* contact events between agents and obstacles (``on_collision`` begin callbacks), counted per agent,
+* the geometry used for rendering.
+
+A fresh space is built on every reset: pymunk caches contact impulses, so reusing a space would make
+episodes depend on what happened before (pymunk issue #181).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pymunk
+
+AGENT_TYPE = 1
+OBSTACLE_TYPE = 2
+# agents (category 01) touch obstacles (category 10) only; a query filter posing as an agent sees obstacles only
+_AGENT_FILTER = pymunk.ShapeFilter(categories=0b01, mask=0b10)
+_OBSTACLE_FILTER = pymunk.ShapeFilter(categories=0b10, mask=0b01)
+_OBSTACLES_ONLY = _AGENT_FILTER
+#: thickness of segment walls in pymunk (m): thin, so clearance matches the ORCA segment geometry
+WALL_RADIUS = 0.0
+
+
+class World:
+    """Agents and static obstacles of one episode.
+
+    :param positions: (n_agents, 2) initial positions, robot first.
+    :param radii: (n_agents,) agent radii.
+    :param obstacles: polygons (K, 2) counter-clockwise; K == 2 is a wall segment.
+    :param dt: integration step (s).
+    """
+
+    def __init__(self, positions: np.ndarray, radii: np.ndarray, obstacles: list[np.ndarray], dt: float):
+        self.dt = float(dt)
+        self.space = pymunk.Space()
+        # metres, not pixels: pymunk's default slop of 0.1 would hide 10 cm overlaps
+        self.space.collision_slop = 1e-3
+        self.bodies: list[pymunk.Body] = []
+        self.agent_shapes: list[pymunk.Circle] = []
+        self.obstacle_shapes: list[pymunk.Shape] = []
+        self.contact_counts = np.zeros(len(positions), dtype=np.int64)
+        for i, (pos, radius) in enumerate(zip(positions, radii, strict=True)):
+            body = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
+            body.position = (float(pos[0]), float(pos[1]))
+            shape = pymunk.Circle(body, float(radius))
+            shape.collision_type = AGENT_TYPE
+            shape.filter = _AGENT_FILTER
+            shape.agent_index = i
+            self.space.add(body, shape)
+            self.bodies.append(body)
+            self.agent_shapes.append(shape)
+        for polygon in obstacles:
+            self._add_obstacle(np.asarray(polygon, dtype=np.float64))
+        self.space.on_collision(AGENT_TYPE, OBSTACLE_TYPE, begin=self._on_agent_obstacle_contact)
+        self.positions = np.array(positions, dtype=np.float64)
+
+    def _add_obstacle(self, polygon: np.ndarray) -> None:
+        body = self.space.static_body
+        if len(polygon) == 2:
+            shape: pymunk.Shape = pymunk.Segment(body, tuple(polygon[0]), tuple(polygon[1]), WALL_RADIUS)
+        else:
+            shape = pymunk.Poly(body, [tuple(v) for v in polygon], radius=0.0)
+        shape.collision_type = OBSTACLE_TYPE
+        shape.filter = _OBSTACLE_FILTER
+        self.space.add(shape)
+        self.obstacle_shapes.append(shape)
+
+    def _on_agent_obstacle_contact(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data) -> None:
+        agent_shape = arbiter.shapes[0] if arbiter.shapes[0].collision_type == AGENT_TYPE else arbiter.shapes[1]
+        self.contact_counts[agent_shape.agent_index] += 1
+        arbiter.process_collision = False  # kinematic bodies: we only want the event, not a response
+
+    @property
+    def has_obstacles(self) -> bool:
+        return bool(self.obstacle_shapes)
+
+    def step(self, velocities: np.ndarray) -> np.ndarray:
+        """Move every agent with its velocity for one ``dt``; returns the new positions (n_agents, 2)."""
+        for body, velocity in zip(self.bodies, velocities.tolist(), strict=True):
+            body.velocity = velocity
+        self.space.step(self.dt)
+        self.positions = np.array([body.position for body in self.bodies], dtype=np.float64)
+        return self.positions
+
+    def clearance(self, index: int) -> float:
+        """Signed gap between agent ``index``'s disc and the nearest obstacle (inf without obstacles)."""
+        if not self.obstacle_shapes:
+            return float("inf")
+        body = self.bodies[index]
+        hit = self.space.point_query_nearest(body.position, float("inf"), _OBSTACLES_ONLY)
+        if hit is None:
+            return float("inf")
+        return float(hit.distance) - self.agent_shapes[index].radius
+
+    def swept_hit(self, index: int, displacement: np.ndarray) -> bool:
+        """Whether agent ``index``'s disc touches an obstacle anywhere along ``displacement`` from now."""
+        if not self.obstacle_shapes:
+            return False
+        start = self.bodies[index].position
+        end = (start[0] + float(displacement[0]), start[1] + float(displacement[1]))
+        radius = self.agent_shapes[index].radius
+        # segment_query with a radius is a circle cast; a zero-length cast is a point query
+        if start == end:
+            return self.clearance(index) < 0
+        return self.space.segment_query_first(start, end, radius, _OBSTACLES_ONLY) is not None
+
+    def obstacle_segments(self) -> np.ndarray:
+        """All obstacle edges as (E, 2, 2) world-frame segments, from the space's shapes."""
+        segments = []
+        for shape in self.obstacle_shapes:
+            if isinstance(shape, pymunk.Segment):
+                segments.append([tuple(shape.a), tuple(shape.b)])
+            else:
+                vertices = [tuple(v) for v in shape.get_vertices()]
+                segments.extend([vertices[k], vertices[(k + 1) % len(vertices)]] for k in range(len(vertices)))
+        return np.asarray(segments, dtype=np.float64).reshape(-1, 2, 2)

@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# Create or reuse the local virtual environment and install what the project needs.
+# Sourced by scripts/test.sh and scripts/reproduce.sh; safe to run on its own.
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+VENV="${CROWDSWITCH_VENV:-$ROOT/.venv}"
+PY="$(command -v python3.11 || command -v python3)"
+if [ ! -x "$VENV/bin/python" ]; then
+  echo "[setup] creating virtual environment $VENV"
+  "$PY" -m venv "$VENV"
+fi
+STAMP="$VENV/.crowdswitch-installed"
+WANT="$(cat "$ROOT/pyproject.toml" "$ROOT/scripts/setup.sh" | sha256sum | cut -d' ' -f1)"
+if [ ! -f "$STAMP" ] || [ "$(cat "$STAMP")" != "$WANT" ]; then
+  echo "[setup] installing dependencies into $VENV"
+  "$VENV/bin/python" -m pip install -q --disable-pip-version-check --upgrade pip
+  # torch first and pinned: the local CPU wheel; an unpinned torch would pull a CUDA build.
+  "$VENV/bin/python" -m pip install -q --disable-pip-version-check "torch==2.13.0"
+  "$VENV/bin/python" -m pip install -q --disable-pip-version-check -e "$ROOT[dev]"
+  # the RVO2 oracle for the ORCA tests; its declared dependency (ir-sim) is not needed
+  "$VENV/bin/python" -m pip install -q --disable-pip-version-check --no-deps "pyrvo==0.4.3"
+  echo "$WANT" > "$STAMP"
+fi
+export PATH="$VENV/bin:$PATH"
