@@ -144,7 +144,9 @@ class CrowdBatch:
         self.v_prefs[index, 1:] = layout.human_v_prefs
         self.time[index] = 0.0
         self.layouts[index] = layout
-        self.worlds[index] = World(self.positions[index], self.radii[index], layout.obstacles, self.config.time_step)
+        self.worlds[index] = World(
+            self.positions[index], self.radii[index], layout.obstacles, self.config.time_step
+        )
 
     def observe(self, indices: np.ndarray | slice = slice(None)) -> dict[str, np.ndarray]:
         return build_observation(
@@ -243,7 +245,13 @@ class CrowdBatch:
             self.velocities[b] = new_vel[b]
             self.time[b] += dt
             outcome = (
-                "timeout" if timeout[b] else "collision" if collision[b] else "success" if success[b] else "running"
+                "timeout"
+                if timeout[b]
+                else "collision"
+                if collision[b]
+                else "success"
+                if success[b]
+                else "running"
             )
             infos.append(
                 {

@@ -120,7 +120,9 @@ class CrowdNavEnv(gym.Env):
             valid = [name for name in inspect.signature(build_config).parameters if name != "scenario"]
             raise TypeError(f"{err}; valid CrowdNavEnv options: {valid}") from None
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"unknown render_mode {render_mode!r}; choose from {self.metadata['render_modes']}")
+            raise ValueError(
+                f"unknown render_mode {render_mode!r}; choose from {self.metadata['render_modes']}"
+            )
         self.render_mode = render_mode
         self.sim = CrowdBatch(config, num_envs=1)
         self.config = config

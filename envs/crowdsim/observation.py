@@ -96,7 +96,8 @@ def build_observation(
         dist = np.hypot(offsets[..., 0], offsets[..., 1])
         human_r = radii[:, 1:]
         humans[:, :n_humans] = np.concatenate(
-            [rel_pos, rel_vel, human_r[..., None], dist[..., None], (human_r + radii[:, :1])[..., None]], axis=-1
+            [rel_pos, rel_vel, human_r[..., None], dist[..., None], (human_r + radii[:, :1])[..., None]],
+            axis=-1,
         )
         mask[:, :n_humans] = 1.0
     obs = {"robot": robot, "humans": humans, "mask": mask}

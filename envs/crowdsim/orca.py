@@ -59,7 +59,7 @@ are clamped at 0 and divisions are guarded.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
@@ -201,7 +201,8 @@ class Obstacles:
         return int(self._edges.shape[0])
 
     def __repr__(self) -> str:
-        return f"Obstacles(polygons={len(self._polygons)}, edges={len(self)}, rvo_vertices={self.num_vertices})"
+        n_poly, n_vert = len(self._polygons), self.num_vertices
+        return f"Obstacles(polygons={n_poly}, edges={len(self)}, rvo_vertices={n_vert})"
 
     # -- RVO2 obstacle kd-tree ------------------------------------------------------------------------------
     def _build_tree(self, ids: list[int]) -> int:
@@ -301,6 +302,10 @@ class Obstacles:
 # Small vector helpers (component arrays: no (..., 2) temporaries in the hot path)
 # --------------------------------------------------------------------------------------------------------
 
+# Additive masks: t + _OFF_R[m] is t where m and +inf elsewhere (exact, and branch-free unlike np.where).
+_OFF_R = np.array([np.inf, 0.0])
+_OFF_L = np.array([-np.inf, 0.0])
+
 
 def _safe_div(num: FloatArray, den: FloatArray) -> FloatArray:
     """num / den with 0 where den == 0 (only used where RVO2 guarantees den != 0 in the selected branch)."""
@@ -309,15 +314,29 @@ def _safe_div(num: FloatArray, den: FloatArray) -> FloatArray:
 
 
 def _unit(x: FloatArray, y: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Normalised (x, y); (1, 0) for the zero vector (only reached where RVO2 would divide by zero)."""
     n = np.sqrt(x * x + y * y)
     ok = n > 0.0
-    inv = np.where(ok, 1.0, 0.0) / np.where(ok, n, 1.0)
-    return np.where(ok, x * inv, 1.0), y * inv
+    n = np.where(ok, n, 1.0)
+    return np.where(ok, x / n, 1.0), y / n
 
 
 # --------------------------------------------------------------------------------------------------------
-# Linear programs (RVO2 linearProgram1/2/3, vectorised over rows)
+# Linear programs (RVO2 linearProgram1/2/3). Lines are (L, R) component arrays: line index first, rows last.
 # --------------------------------------------------------------------------------------------------------
+
+_PAIR_CACHE: dict[int, tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.intp]]] = {}
+
+
+def _pairs(n: int) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.intp]]:
+    """Pairs (i, j), j < i < n, grouped by i, and the start of each group i = 1..n-1 (for reduceat)."""
+    tab = _PAIR_CACHE.get(n)
+    if tab is None:
+        ii = np.concatenate([np.full(i, i, dtype=np.intp) for i in range(1, n)])
+        jj = np.concatenate([np.arange(i, dtype=np.intp) for i in range(1, n)])
+        starts = np.array([i * (i - 1) // 2 for i in range(1, n)], dtype=np.intp)
+        tab = _PAIR_CACHE[n] = (ii, jj, starts)
+    return tab
 
 
 def _linear_program1(
@@ -333,63 +352,40 @@ def _linear_program1(
 ) -> tuple[BoolArray, FloatArray, FloatArray]:
     """RVO2 ``linearProgram1`` for every line i of every row at once, against the valid lines j < i.
 
-    Lines are ``(R, L)`` component arrays, ``radius``/``opt`` are ``(R,)``. Returns ``(feasible, x, y)``
-    ``(R, L)``: whether line i's segment inside the speed disk survives the earlier lines, and LP1's result
-    on it (closest point to ``opt`` or, in direction mode, the extreme along ``opt``). LP1 does not read
-    the current LP2 result, which is why it can be evaluated for all i up front.
+    Lines are ``(L, R)``, ``radius``/``opt`` ``(R,)``. Returns ``(feasible, x, y)``, each ``(L, R)``: whether
+    the part of line i inside the speed disk survives the earlier lines, and LP1's result on it (the point
+    closest to ``opt`` or, in direction mode, the extreme along ``opt``). LP1 never reads the current LP2
+    result, which is why it can be evaluated for all i up front.
     """
     dot = px * dx + py * dy
-    disc = dot * dot + (radius * radius)[:, None] - (px * px + py * py)
+    disc = dot * dot + radius * radius - (px * px + py * py)
     sq = np.sqrt(np.maximum(disc, 0.0))
     t_left = -dot - sq
     t_right = -dot + sq
     feasible = disc >= 0.0
-    n = dx.shape[1]
+    n = dx.shape[0]
     if n > 1:
-        # Pairs (i, j), j < i, flattened so that the pairs of one line i are contiguous (reduceat groups).
-        ii, jj = _pairs(n)
-        dix, diy, djx, djy = dx[:, ii], dy[:, ii], dx[:, jj], dy[:, jj]
+        ii, jj, starts = _pairs(n)
+        dix, diy, djx, djy = dx[ii], dy[ii], dx[jj], dy[jj]
         denom = dix * djy - diy * djx  # det(d_i, d_j)
-        numer = djx * (py[:, ii] - py[:, jj]) - djy * (px[:, ii] - px[:, jj])  # det(d_j, p_i - p_j)
-        vj = valid[:, jj]
+        numer = djx * (py[ii] - py[jj]) - djy * (px[ii] - px[jj])  # det(d_j, p_i - p_j)
+        vj = valid[jj]
         parallel = np.abs(denom) <= RVO_EPSILON
         t = numer / np.where(parallel, 1.0, denom)
-        bound_r = np.where(vj & (denom > RVO_EPSILON), t, np.inf)
-        bound_l = np.where(vj & (denom < -RVO_EPSILON), t, -np.inf)
-        blocked = (vj & parallel & (numer < 0.0)).view(np.uint8)
-        starts = _pair_starts(n)
-        t_right[:, 1:] = np.minimum(t_right[:, 1:], np.minimum.reduceat(bound_r, starts, axis=1))
-        t_left[:, 1:] = np.maximum(t_left[:, 1:], np.maximum.reduceat(bound_l, starts, axis=1))
-        feasible[:, 1:] &= np.maximum.reduceat(blocked, starts, axis=1) == 0
+        # Line j bounds line i on the right when det > 0, on the left when det < 0 (parallel: no bound).
+        bound_r = t + _OFF_R.take((vj & (denom > RVO_EPSILON)).view(np.uint8))
+        bound_l = t + _OFF_L.take((vj & (denom < -RVO_EPSILON)).view(np.uint8))
+        blocked = (vj & parallel & (numer < 0.0)).view(np.uint8)  # parallel and i outside j: infeasible
+        np.minimum(t_right[1:], np.minimum.reduceat(bound_r, starts, axis=0), out=t_right[1:])
+        np.maximum(t_left[1:], np.maximum.reduceat(bound_l, starts, axis=0), out=t_left[1:])
+        feasible[1:] &= np.maximum.reduceat(blocked, starts, axis=0) == 0
     feasible &= t_left <= t_right
     if direction_opt:
-        t = np.where(optx[:, None] * dx + opty[:, None] * dy > 0.0, t_right, t_left)
+        t = np.where(optx * dx + opty * dy > 0.0, t_right, t_left)
     else:
-        t = dx * (optx[:, None] - px) + dy * (opty[:, None] - py)
-        t = np.where(t < t_left, t_left, np.where(t > t_right, t_right, t))
+        # Clamp of the projection (RVO2's if/else chain; identical whenever the line is feasible).
+        t = np.minimum(np.maximum(dx * (optx - px) + dy * (opty - py), t_left), t_right)
     return feasible, px + t * dx, py + t * dy
-
-
-_PAIR_CACHE: dict[int, tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.intp]]] = {}
-
-
-def _pair_tables(n: int) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.intp]]:
-    tab = _PAIR_CACHE.get(n)
-    if tab is None:
-        ii = np.concatenate([np.full(i, i, dtype=np.intp) for i in range(1, n)])
-        jj = np.concatenate([np.arange(i, dtype=np.intp) for i in range(1, n)])
-        starts = np.array([i * (i - 1) // 2 for i in range(1, n)], dtype=np.intp)
-        tab = _PAIR_CACHE[n] = (ii, jj, starts)
-    return tab
-
-
-def _pairs(n: int) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
-    ii, jj, _ = _pair_tables(n)
-    return ii, jj
-
-
-def _pair_starts(n: int) -> NDArray[np.intp]:
-    return _pair_tables(n)[2]
 
 
 def _linear_program2(
@@ -403,36 +399,35 @@ def _linear_program2(
     opty: FloatArray,
     direction_opt: bool,
 ) -> tuple[FloatArray, FloatArray, NDArray[np.intp]]:
-    """RVO2 ``linearProgram2``: incremental 2-D LP over the lines in order.
+    """RVO2 ``linearProgram2``: incremental 2-D LP over the lines ``(L, R)`` in order.
 
     Returns ``(x, y, fail)``: the result and, per row, the index of the first line whose LP1 failed (the
-    result is then the last feasible one), or ``L`` (number of line slots) on success.
+    result is then the last feasible one), or ``L`` on success.
     """
-    r_count, n = dx.shape
+    n, n_rows = dx.shape
     if direction_opt:
         rx, ry = optx * radius, opty * radius
     else:
         sq = optx * optx + opty * opty
         out = sq > radius * radius
-        scale = np.where(out, radius, 1.0) / np.where(out, np.sqrt(sq), 1.0)
-        rx, ry = np.where(out, optx * scale, optx), np.where(out, opty * scale, opty)
-    fail = np.full(r_count, n, dtype=np.intp)
+        norm = np.sqrt(np.where(out, sq, 1.0))
+        rx = np.where(out, optx / norm * radius, optx)
+        ry = np.where(out, opty / norm * radius, opty)
+    fail = np.full(n_rows, n, dtype=np.intp)
     if n == 0:
         return rx, ry, fail
     feasible, cx, cy = _linear_program1(dx, dy, px, py, valid, radius, optx, opty, direction_opt)
-    # Columns as contiguous rows for the sequential scan.
-    dxt, dyt, pxt, pyt, vt = dx.T.copy(), dy.T.copy(), px.T.copy(), py.T.copy(), valid.T.copy()
-    ft, cxt, cyt = feasible.T.copy(), cx.T.copy(), cy.T.copy()
-    alive = np.ones(r_count, dtype=bool)
+    alive = valid.copy()
     for i in range(n):
-        viol = (dxt[i] * (pyt[i] - ry) - dyt[i] * (pxt[i] - rx) > 0.0) & vt[i] & alive
-        take = viol & ft[i]
-        rx = np.where(take, cxt[i], rx)
-        ry = np.where(take, cyt[i], ry)
-        bad = viol & ~ft[i]
+        viol = dx[i] * (py[i] - ry) - dy[i] * (px[i] - rx) > 0.0
+        viol &= alive[i]
+        take = viol & feasible[i]
+        rx = np.where(take, cx[i], rx)
+        ry = np.where(take, cy[i], ry)
+        bad = viol > feasible[i]
         if bad.any():
             fail[bad] = i
-            alive &= ~bad
+            alive[i + 1 :] &= ~bad
     return rx, ry, fail
 
 
@@ -453,36 +448,36 @@ def _linear_program3(
     hard. Line i is handled when it is violated by more than the current distance: LP2 in direction mode
     on [obstacle lines, bisectors of lines n_obst..i-1 with line i], optimising along line i's inward
     normal; a failure of that LP2 (floating-point only) keeps the previous result."""
-    n = dx.shape[1]
+    n = dx.shape[0]
     dist = np.zeros(rx.shape[0])
     rx, ry = rx.copy(), ry.copy()
     for i in range(int(begin.min()), n):
-        act = (i >= begin) & valid[:, i] & (dx[:, i] * (py[:, i] - ry) - dy[:, i] * (px[:, i] - rx) > dist)
+        act = (dx[i] * (py[i] - ry) - dy[i] * (px[i] - rx) > dist) & valid[i] & (i >= begin)
         rows = np.flatnonzero(act)
         if rows.size == 0:
             continue
-        dix, diy, pix, piy = dx[rows, i, None], dy[rows, i, None], px[rows, i, None], py[rows, i, None]
-        ldx, ldy = dx[rows, :n_obst], dy[rows, :n_obst]
-        lpx, lpy, lv = px[rows, :n_obst], py[rows, :n_obst], valid[rows, :n_obst]
+        dix, diy, pix, piy = dx[i, rows], dy[i, rows], px[i, rows], py[i, rows]
+        ldx, ldy = dx[:n_obst, rows], dy[:n_obst, rows]
+        lpx, lpy, lv = px[:n_obst, rows], py[:n_obst, rows], valid[:n_obst, rows]
         if i > n_obst:
-            djx, djy = dx[rows, n_obst:i], dy[rows, n_obst:i]
-            pjx, pjy = px[rows, n_obst:i], py[rows, n_obst:i]
+            djx, djy = dx[n_obst:i, rows], dy[n_obst:i, rows]
+            pjx, pjy = px[n_obst:i, rows], py[n_obst:i, rows]
             det = dix * djy - diy * djx
             parallel = np.abs(det) <= RVO_EPSILON
-            same = parallel & (dix * djx + diy * djy > 0.0)
+            same = parallel & (dix * djx + diy * djy > 0.0)  # same direction: no bisector
             s = (djx * (piy - pjy) - djy * (pix - pjx)) / np.where(parallel, 1.0, det)
             bpx = np.where(parallel, 0.5 * (pix + pjx), pix + s * dix)
             bpy = np.where(parallel, 0.5 * (piy + pjy), piy + s * diy)
             bdx, bdy = _unit(djx - dix, djy - diy)
-            ldx, ldy = np.concatenate([ldx, bdx], 1), np.concatenate([ldy, bdy], 1)
-            lpx, lpy = np.concatenate([lpx, bpx], 1), np.concatenate([lpy, bpy], 1)
-            lv = np.concatenate([lv, valid[rows, n_obst:i] & ~same], 1)
-        nx, ny = -dy[rows, i], dx[rows, i]
-        qx, qy, qfail = _linear_program2(ldx, ldy, lpx, lpy, lv, radius[rows], nx, ny, True)
-        ok = qfail == ldx.shape[1]
-        rx[rows] = np.where(ok, qx, rx[rows])
-        ry[rows] = np.where(ok, qy, ry[rows])
-        dist[rows] = dix[:, 0] * (piy[:, 0] - ry[rows]) - diy[:, 0] * (pix[:, 0] - rx[rows])
+            ldx, ldy = np.concatenate([ldx, bdx]), np.concatenate([ldy, bdy])
+            lpx, lpy = np.concatenate([lpx, bpx]), np.concatenate([lpy, bpy])
+            lv = np.concatenate([lv, valid[n_obst:i, rows] & ~same])
+        qx, qy, qfail = _linear_program2(ldx, ldy, lpx, lpy, lv, radius[rows], -diy, dix, True)
+        ok = qfail == ldx.shape[0]
+        nx = np.where(ok, qx, rx[rows])
+        ny = np.where(ok, qy, ry[rows])
+        rx[rows], ry[rows] = nx, ny
+        dist[rows] = dix * (piy - ny) - diy * (pix - nx)
     return rx, ry
 
 
@@ -506,51 +501,45 @@ def _agent_lines(
     inv_tau: float,
     inv_dt: float,
 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-    """Agent-agent ORCA lines (half responsibility); self arrays (R,), neighbour arrays (R, K)."""
-    rpx, rpy = opx - px[:, None], opy - py[:, None]  # p_B - p_A
-    rvx, rvy = vx[:, None] - ovx, vy[:, None] - ovy  # v_A - v_B
+    """Agent-agent ORCA lines (half responsibility); self arrays (R,), neighbour arrays (K, R)."""
+    rpx, rpy = opx - px, opy - py  # p_B - p_A
+    rvx, rvy = vx - ovx, vy - ovy  # v_A - v_B
     dist_sq = rpx * rpx + rpy * rpy
-    comb = r[:, None] + orad
+    comb = r + orad
     comb_sq = comb * comb
     free = dist_sq > comb_sq
-
-    # No collision: w from the cut-off centre p/tau to the relative velocity.
-    wx, wy = rvx - inv_tau * rpx, rvy - inv_tau * rpy
+    # w: from the cut-off centre (p / tau, or p / dt when already overlapping) to the relative velocity.
+    inv_t = np.where(free, inv_tau, inv_dt)
+    wx, wy = rvx - inv_t * rpx, rvy - inv_t * rpy
     w_sq = wx * wx + wy * wy
     dot1 = wx * rpx + wy * rpy
-    on_circle = free & (dot1 < 0.0) & (dot1 * dot1 > comb_sq * w_sq)
-    # Collision: cut-off circle of time dt.
-    wx = np.where(free, wx, rvx - inv_dt * rpx)
-    wy = np.where(free, wy, rvy - inv_dt * rpy)
-    w_len = np.sqrt(wx * wx + wy * wy)
-    # RVO2 divides by |w| = 0 for coincident agents with equal velocity (or v_rel == p_rel/dt): push apart.
+    circ = (dot1 < 0.0) & (dot1 * dot1 > comb_sq * w_sq)
+    circ |= ~free  # the overlapping case always projects on the (dt) cut-off circle
+    w_len = np.sqrt(w_sq)
+    u_len = comb * inv_t - w_len
     zero = w_len == 0.0
     if zero.any():
+        # RVO2 divides by |w| = 0 here (coincident agents with equal velocities, or v_rel == p_rel / dt):
+        # push the pair apart along -p_rel, or along -+x by agent order when p_rel == 0 too.
         fx, fy = _unit(-rpx, -rpy)
-        fx = np.where(rpx * rpx + rpy * rpy > 0.0, fx, np.where(other_after, -1.0, 1.0))
+        fx = np.where(dist_sq > 0.0, fx, np.where(other_after, -1.0, 1.0))
         wx, wy = np.where(zero, fx, wx), np.where(zero, fy, wy)
         w_len = np.where(zero, 1.0, w_len)
-        scale_len = np.where(zero, 0.0, w_len)
-    else:
-        scale_len = w_len
-    uwx, uwy = _safe_div(wx, w_len), _safe_div(wy, w_len)
-    inv_t = np.where(free, inv_tau, inv_dt)
-    u_circ = comb * inv_t - scale_len
-    circ = on_circle | ~free
+    uwx, uwy = wx / w_len, wy / w_len
 
-    # Legs.
+    # Legs: left when det(p, w) > 0, else right (so an exactly head-on pair, det == 0, goes right).
     leg = np.sqrt(np.maximum(dist_sq - comb_sq, 0.0))
+    leg *= (rpx * wy - rpy * wx > 0.0) * 2.0 - 1.0  # signed leg length: + left, - right
     ds = np.where(free, dist_sq, 1.0)
-    left_leg = rpx * wy - rpy * wx > 0.0  # det(p, w) > 0; head-on (== 0) takes the right leg
-    lx = np.where(left_leg, rpx * leg - rpy * comb, -(rpx * leg + rpy * comb)) / ds
-    ly = np.where(left_leg, rpx * comb + rpy * leg, -(-rpx * comb + rpy * leg)) / ds
+    lx = (rpx * leg - rpy * comb) / ds
+    ly = (rpx * comb + rpy * leg) / ds
     dot2 = rvx * lx + rvy * ly
 
     dirx = np.where(circ, uwy, lx)
     diry = np.where(circ, -uwx, ly)
-    ux = np.where(circ, u_circ * uwx, dot2 * lx - rvx)
-    uy = np.where(circ, u_circ * uwy, dot2 * ly - rvy)
-    return dirx, diry, vx[:, None] + 0.5 * ux, vy[:, None] + 0.5 * uy
+    ux = np.where(circ, u_len * uwx, dot2 * lx - rvx)
+    uy = np.where(circ, u_len * uwy, dot2 * ly - rvy)
+    return dirx, diry, vx + 0.5 * ux, vy + 0.5 * uy
 
 
 def _obstacle_lines(
@@ -563,7 +552,7 @@ def _obstacle_lines(
     vmax: FloatArray,
     tau_obst: float,
 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, BoolArray]:
-    """Obstacle ORCA lines (full responsibility) for rows (R,), as (R, O) arrays plus a validity mask."""
+    """Obstacle ORCA lines (full responsibility) for rows (R,), as (O, R) arrays plus a validity mask."""
     n_rows = px.shape[0]
     verts, nxt = obs.vertices, obs.next_vertex
     ax, ay = verts[:, 0], verts[:, 1]
@@ -581,8 +570,8 @@ def _obstacle_lines(
     counts = cand.sum(1)
     n_slots = int(counts.max()) if n_rows else 0
     if n_slots == 0:
-        z = np.zeros((n_rows, 0))
-        return z, z, z, z, np.zeros((n_rows, 0), dtype=bool)
+        z = np.zeros((0, n_rows))
+        return z, z, z, z, np.zeros((0, n_rows), dtype=bool)
     # Sort by distance; ties in RVO2's tree traversal order.
     rank = obs._edge_rank(left_of >= 0.0)
     order = np.lexsort((rank, np.where(cand, seg_sq, np.inf)), axis=-1)[:, :n_slots]
@@ -691,12 +680,9 @@ def _obstacle_lines(
         a1x, a1y, a2x, a2y = inv_t * r1x, inv_t * r1y, inv_t * r2x, inv_t * r2y
         rt = (rc * inv_t)[:, :, None]
         # cov[k, j]: both endpoints of edge k (cut-off scaled) at least r/tau beyond line j.
-        c1 = (a1x[:, :, None] - lpx[:, None, :]) * ldy[:, None, :] - (a1y[:, :, None] - lpy[:, None, :]) * ldx[
-            :, None, :
-        ]
-        c2 = (a2x[:, :, None] - lpx[:, None, :]) * ldy[:, None, :] - (a2y[:, :, None] - lpy[:, None, :]) * ldx[
-            :, None, :
-        ]
+        jx, jy, jdx, jdy = lpx[:, None, :], lpy[:, None, :], ldx[:, None, :], ldy[:, None, :]
+        c1 = (a1x[:, :, None] - jx) * jdy - (a1y[:, :, None] - jy) * jdx
+        c2 = (a2x[:, :, None] - jx) * jdy - (a2y[:, :, None] - jy) * jdx
         cov = (c1 - rt >= -RVO_EPSILON) & (c2 - rt >= -RVO_EPSILON)
         for k in range(1, n_slots):
             valid[:, k] = made[:, k] & ~(valid[:, :k] & cov[:, k, :k]).any(1)
@@ -704,7 +690,7 @@ def _obstacle_lines(
     ldy = np.where(valid, ldy, 0.0)
     lpx = np.where(valid, lpx, 0.0)
     lpy = np.where(valid, lpy, 0.0)
-    return ldx, ldy, lpx, lpy, valid
+    return tuple(np.ascontiguousarray(a.T) for a in (ldx, ldy, lpx, lpy, valid))  # type: ignore[return-value]
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -732,6 +718,21 @@ def _per_agent(name: str, value: ArrayLike | None, shape: tuple[int, int], defau
         return np.broadcast_to(arr, shape)
     except ValueError:
         raise ValueError(f"{name} must broadcast to (B, N) = {shape}, got shape {arr.shape}") from None
+
+
+def _clean(name: str, arr: FloatArray, present: BoolArray, nonneg: bool = False) -> FloatArray:
+    """Check the present agents' values; zero the absent ones (they may hold anything, NaN included)."""
+    ok = np.isfinite(arr)
+    if nonneg:
+        ok &= arr >= 0.0
+    if ok.all():
+        return arr
+    if ok.ndim == 3:
+        ok = ok.all(-1)
+    if not ok[present].all():
+        what = "finite and non-negative" if nonneg else "finite"
+        raise ValueError(f"{name} must be {what} for present agents")
+    return np.where(present[..., None] if arr.ndim == 3 else present, arr, 0.0)
 
 
 def _prepare(
@@ -782,24 +783,11 @@ def _prepare(
     if obstacles is not None and not isinstance(obstacles, Obstacles):
         raise TypeError(f"obstacles must be None or an Obstacles instance, got {type(obstacles).__name__}")
 
-    all_present = bool(present.all())
-    for name, arr in (("positions", pos), ("velocities", vel), ("pref_velocities", pref)):
-        if not np.isfinite(arr).all() and not (all_present or np.isfinite(arr[present]).all()):
-            raise ValueError(f"{name} must be finite for present agents")
-        elif not all_present or not np.isfinite(arr).all():
-            arr = np.where(present[..., None], arr, 0.0)  # absent rows may hold anything
-            if name == "positions":
-                pos = arr
-            elif name == "velocities":
-                vel = arr
-            else:
-                pref = arr
-    for name, arr in (("radii", rad), ("max_speeds", vmax)):
-        ok = np.isfinite(arr) & (arr >= 0.0)
-        if not ok.all() and not (all_present or ok[present].all()):
-            raise ValueError(f"{name} must be finite and non-negative for present agents")
-    if not all_present and not np.isfinite(pos).all():
-        raise ValueError("positions must be finite for present agents")
+    pos = _clean("positions", pos, present)
+    vel = _clean("velocities", vel, present)
+    pref = _clean("pref_velocities", pref, present)
+    rad = _clean("radii", rad, present, nonneg=True)
+    vmax = _clean("max_speeds", vmax, present, nonneg=True)
     return dict(
         pos=pos,
         vel=vel,
@@ -819,69 +807,96 @@ def _prepare(
     )
 
 
+def _neighbours(p: dict[str, Any], rows: NDArray[np.intp], px: FloatArray, py: FloatArray) -> tuple[Any, Any]:
+    """RVO2's agent neighbours of each row: ``(order, ok)`` both (K, R), nearest first (ties in index order),
+    ``order`` the neighbour's index within its environment and ``ok`` whether the slot holds one."""
+    pos, n = p["pos"], p["pos"].shape[1]
+    k_max = min(p["max_neighbors"], n - 1)
+    if k_max <= 0 or rows.size == 0:
+        return None, None
+    n_env = pos.shape[0]
+    seen = p["present"] & p["visible"]
+    nd_sq = p["neighbor_dist"] ** 2
+    if 2 * rows.size >= n_env * n:
+        # Most agents are updated: all pairwise distances per environment, then pick the rows.
+        gx, gy = pos[..., 0], pos[..., 1]
+        ddx, ddy = gx[:, None, :] - gx[:, :, None], gy[:, None, :] - gy[:, :, None]
+        d_sq = ddx * ddx + ddy * ddy
+        cand = (d_sq < nd_sq) & seen[:, None, :]
+        cand.reshape(n_env, n * n)[:, :: n + 1] = False  # not one's own neighbour
+        d_sq, cand = d_sq.reshape(-1, n), cand.reshape(-1, n)
+        if rows.size < n_env * n:
+            d_sq, cand = d_sq[rows], cand[rows]
+    else:
+        env, me = np.divmod(rows, n)
+        gx, gy = pos[env, :, 0], pos[env, :, 1]
+        ddx, ddy = gx - px[:, None], gy - py[:, None]
+        d_sq = ddx * ddx + ddy * ddy
+        cand = seen[env] & (d_sq < nd_sq)
+        cand[np.arange(rows.size), me] = False
+    count = cand.sum(1)
+    k = min(k_max, int(count.max()))
+    if k == 0:
+        return None, None
+    order = np.argsort(np.where(cand, d_sq, np.inf), axis=1, kind="stable")[:, :k]
+    # Candidates have finite keys (d_sq < nd_sq), so they sort before every non-candidate.
+    ok = np.arange(k)[:, None] < count
+    return np.ascontiguousarray(order.T), ok
+
+
 def _build_lines(p: dict[str, Any]) -> dict[str, Any]:
-    """All ORCA lines of the rows to update, padded: (R, O) obstacle slots then (R, K) agent slots."""
+    """All ORCA lines of the rows to update, padded, as (L, R) arrays: O obstacle then K agent slots."""
     pos, vel, rad, vmax = p["pos"], p["vel"], p["rad"], p["vmax"]
-    n_env, n = pos.shape[:2]
+    n = pos.shape[1]
     rows = np.flatnonzero(p["update"].ravel())
-    env, me = np.divmod(rows, n)
-    fpos, fvel = pos.reshape(-1, 2), vel.reshape(-1, 2)
-    px, py = fpos[rows, 0], fpos[rows, 1]
-    vx, vy = fvel[rows, 0], fvel[rows, 1]
-    r = rad.ravel()[rows]
+    fpx, fpy = pos[..., 0].ravel(), pos[..., 1].ravel()
+    fvx, fvy = vel[..., 0].ravel(), vel[..., 1].ravel()
+    frad = rad.ravel()
+    px, py, vx, vy = fpx[rows], fpy[rows], fvx[rows], fvy[rows]
+    r = frad[rows]
     vm = vmax.ravel()[rows]
 
     parts = []
     n_obst = 0
     if p["obstacles"] is not None and rows.size:
         o = _obstacle_lines(p["obstacles"], px, py, vx, vy, r, vm, p["tau_obst"])
-        n_obst = o[0].shape[1]
+        n_obst = o[0].shape[0]
         parts.append(o)
-
-    k_max = min(p["max_neighbors"], n - 1)
-    if k_max > 0 and rows.size:
-        epos = pos[env]  # (R, N, 2)
-        ddx, ddy = epos[..., 0] - px[:, None], epos[..., 1] - py[:, None]
-        d_sq = ddx * ddx + ddy * ddy
-        cand = (p["present"] & p["visible"])[env] & (d_sq < p["neighbor_dist"] ** 2)
-        cand[np.arange(rows.size), me] = False
-        k = min(k_max, int(cand.sum(1).max()))
-        if k > 0:
-            order = np.argsort(np.where(cand, d_sq, np.inf), axis=1, kind="stable")[:, :k]
-            ok = np.take_along_axis(cand, order, 1)
-            flat = env[:, None] * n + order
-            opos, ovel = fpos[flat], fvel[flat]
-            a = _agent_lines(
-                px, py, vx, vy, r,
-                opos[..., 0], opos[..., 1], ovel[..., 0], ovel[..., 1], rad.ravel()[flat],
-                order > me[:, None], 1.0 / p["tau"], 1.0 / p["dt"],
-            )  # fmt: skip
-            parts.append(
-                (
-                    np.where(ok, a[0], 1.0),
-                    np.where(ok, a[1], 0.0),
-                    np.where(ok, a[2], 0.0),
-                    np.where(ok, a[3], 0.0),
-                    ok,
-                )
+    order, ok = _neighbours(p, rows, px, py)
+    if order is not None:
+        flat = order + (rows - rows % n)  # flat index of each neighbour
+        a = _agent_lines(
+            px, py, vx, vy, r,
+            fpx.take(flat), fpy.take(flat), fvx.take(flat), fvy.take(flat), frad.take(flat),
+            order > rows % n, 1.0 / p["tau"], 1.0 / p["dt"],
+        )  # fmt: skip
+        if not ok.all():
+            a = (
+                np.where(ok, a[0], 1.0),
+                np.where(ok, a[1], 0.0),
+                np.where(ok, a[2], 0.0),
+                np.where(ok, a[3], 0.0),
             )
-    if parts:
-        dx, dy, lx, ly, valid = (np.concatenate(c, axis=1) for c in zip(*parts, strict=True))
+        parts.append((*a, ok))
+    if len(parts) == 1:
+        dx, dy, lx, ly, valid = parts[0]
+    elif parts:
+        dx, dy, lx, ly, valid = (np.concatenate(c, axis=0) for c in zip(*parts, strict=True))
     else:
-        z = np.zeros((rows.size, 0))
-        dx, dy, lx, ly, valid = z, z, z, z, np.zeros((rows.size, 0), dtype=bool)
+        z = np.zeros((0, rows.size))
+        dx, dy, lx, ly, valid = z, z, z, z, np.zeros((0, rows.size), dtype=bool)
     return dict(rows=rows, dx=dx, dy=dy, px=lx, py=ly, valid=valid, n_obst=n_obst, vmax=vm)
 
 
 def _solve_lines(p: dict[str, Any], lines: dict[str, Any]) -> tuple[FloatArray, NDArray[np.intp]]:
     rows = lines["rows"]
-    pref = p["pref"].reshape(-1, 2)[rows]
+    prx, pry = p["pref"][..., 0].ravel()[rows], p["pref"][..., 1].ravel()[rows]
     dx, dy, lx, ly, valid, vm = (lines[k] for k in ("dx", "dy", "px", "py", "valid", "vmax"))
-    rx, ry, fail = _linear_program2(dx, dy, lx, ly, valid, vm, pref[:, 0], pref[:, 1], False)
-    failed = np.flatnonzero(fail < dx.shape[1])
+    rx, ry, fail = _linear_program2(dx, dy, lx, ly, valid, vm, prx, pry, False)
+    failed = np.flatnonzero(fail < dx.shape[0])
     if failed.size:
         fx, fy = _linear_program3(
-            dx[failed], dy[failed], lx[failed], ly[failed], valid[failed],
+            dx[:, failed], dy[:, failed], lx[:, failed], ly[:, failed], valid[:, failed],
             lines["n_obst"], fail[failed], vm[failed], rx[failed], ry[failed],
         )  # fmt: skip
         rx[failed], ry[failed] = fx, fy
@@ -968,14 +983,10 @@ def _orca_lines(*args: Any, **kwargs: Any) -> dict[str, Any]:
     new, fail = _solve_lines(p, lines)
     return dict(
         rows=lines["rows"],
-        directions=np.stack([lines["dx"], lines["dy"]], -1),
-        points=np.stack([lines["px"], lines["py"]], -1),
-        valid=lines["valid"],
+        directions=np.stack([lines["dx"].T, lines["dy"].T], -1),
+        points=np.stack([lines["px"].T, lines["py"].T], -1),
+        valid=lines["valid"].T,
         n_obst=lines["n_obst"],
         velocities=new,
         lp2_fail=fail,
     )
-
-
-def _as_polygons(polygons: Sequence[ArrayLike]) -> list[FloatArray]:  # pragma: no cover - helper for users
-    return [np.asarray(p, dtype=np.float64) for p in polygons]

@@ -28,7 +28,9 @@ def as_batch(observation: dict) -> tuple[dict[str, np.ndarray], bool]:
         batched = {key: value[None] for key, value in batched.items()}
     robot, humans, mask = batched["robot"], batched["humans"], batched["mask"]
     if robot.ndim != 2 or robot.shape[1] != ROBOT_DIM:
-        raise ValueError(f"observation['robot'] must have shape (B, {ROBOT_DIM}) or ({ROBOT_DIM},), got {robot.shape}")
+        raise ValueError(
+            f"observation['robot'] must have shape (B, {ROBOT_DIM}) or ({ROBOT_DIM},), got {robot.shape}"
+        )
     if humans.ndim != 3 or humans.shape[2] != HUMAN_DIM or humans.shape[0] != robot.shape[0]:
         raise ValueError(f"observation['humans'] must have shape (B, n, {HUMAN_DIM}), got {humans.shape}")
     if mask.shape != humans.shape[:2]:
@@ -104,7 +106,9 @@ class ORCAPolicy:
         safe = {k: np.where(_row_mask(ok, v), v, 0.0) for k, v in obs.items()}
         velocities = self._plan(safe)
         v_pref = safe["robot"][:, 1]
-        actions = np.where(ok[:, None] & (v_pref[:, None] > 0), velocities / np.maximum(v_pref, 1e-12)[:, None], 0.0)
+        actions = np.where(
+            ok[:, None] & (v_pref[:, None] > 0), velocities / np.maximum(v_pref, 1e-12)[:, None], 0.0
+        )
         self.last_unplanned = ~ok
         actions = actions.astype(np.float32)
         return (actions[0] if single else actions), None

@@ -158,7 +158,10 @@ class CircleCrossing(Scenario):
                 [self.circle_radius * np.cos(angle) + px_noise, self.circle_radius * np.sin(angle) + py_noise]
             )
             # CrowdNav checks the candidate start against every agent's position *and* goal
-            if not (placed.too_close(start, placed.starts, radius) or placed.too_close(start, placed.goals, radius)):
+            if not (
+                placed.too_close(start, placed.starts, radius)
+                or placed.too_close(start, placed.goals, radius)
+            ):
                 return start, -start
         raise _impossible(self, index)
 
@@ -210,22 +213,36 @@ class PillarCrossing(CircleCrossing):
     Human starts come from circle crossing (same random stream); the pillar is an ORCA obstacle for the
     humans, a pymunk static polygon in the world, and the robot must go round it.
 
+    The pillar sits slightly off the centre by default: every circle-crossing path passes through the
+    centre, and ORCA -- a local planner -- stops dead in front of an obstacle approached exactly head-on
+    (its preferred velocity projects to zero), whereas an oblique approach slides round it.
+
     :param circle_radius: radius of the crossing circle.
     :param pillar_radius: radius of the circle the pillar polygon covers.
+    :param pillar_center: centre of the pillar.
     :param pillar_sides: number of polygon sides.
     """
 
     name = "pillar_crossing"
 
-    def __init__(self, circle_radius: float = 4.0, pillar_radius: float = 0.8, pillar_sides: int = 12) -> None:
+    def __init__(
+        self,
+        circle_radius: float = 4.0,
+        pillar_radius: float = 0.8,
+        pillar_center: tuple[float, float] = (0.4, 0.3),
+        pillar_sides: int = 12,
+    ) -> None:
         super().__init__(circle_radius=circle_radius)
-        if not 0 < pillar_radius < circle_radius - 1.0:
-            raise ValueError(f"pillar_radius must be in (0, circle_radius - 1), got {pillar_radius}")
+        if not 0 < pillar_radius + np.hypot(*pillar_center) < circle_radius - 1.0:
+            raise ValueError(
+                f"the pillar (radius {pillar_radius} at {pillar_center}) must lie within circle_radius - 1"
+            )
         self.pillar_radius = float(pillar_radius)
+        self.pillar_center = (float(pillar_center[0]), float(pillar_center[1]))
         self.pillar_sides = int(pillar_sides)
 
     def obstacles(self) -> list[np.ndarray]:
-        return [regular_polygon((0.0, 0.0), self.pillar_radius, self.pillar_sides)]
+        return [regular_polygon(self.pillar_center, self.pillar_radius, self.pillar_sides)]
 
 
 class Corridor(Scenario):
@@ -268,8 +285,11 @@ class Corridor(Scenario):
             x0 = (rng.random_sample() * 2 - 1) * lateral
             y0 = -direction * rng.random_sample() * half_l
             x1 = (rng.random_sample() * 2 - 1) * lateral
-            start, goal = np.array([x0, y0]), np.array([x1, direction * half_l])
-            if not (placed.too_close(start, placed.starts, radius) or placed.too_close(goal, placed.goals, radius)):
+            y1 = direction * (half_l - rng.random_sample() * 3.0)  # goals spread over the far 3 m
+            start, goal = np.array([x0, y0]), np.array([x1, y1])
+            if not (
+                placed.too_close(start, placed.starts, radius) or placed.too_close(goal, placed.goals, radius)
+            ):
                 return start, goal
         raise _impossible(self, index)
 

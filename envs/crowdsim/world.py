@@ -74,7 +74,9 @@ class World:
         self.obstacle_shapes.append(shape)
 
     def _on_agent_obstacle_contact(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data) -> None:
-        agent_shape = arbiter.shapes[0] if arbiter.shapes[0].collision_type == AGENT_TYPE else arbiter.shapes[1]
+        agent_shape = (
+            arbiter.shapes[0] if arbiter.shapes[0].collision_type == AGENT_TYPE else arbiter.shapes[1]
+        )
         self.contact_counts[agent_shape.agent_index] += 1
         arbiter.process_collision = False  # kinematic bodies: we only want the event, not a response
 
@@ -120,5 +122,7 @@ class World:
                 segments.append([tuple(shape.a), tuple(shape.b)])
             else:
                 vertices = [tuple(v) for v in shape.get_vertices()]
-                segments.extend([vertices[k], vertices[(k + 1) % len(vertices)]] for k in range(len(vertices)))
+                segments.extend(
+                    [vertices[k], vertices[(k + 1) % len(vertices)]] for k in range(len(vertices))
+                )
         return np.asarray(segments, dtype=np.float64).reshape(-1, 2, 2)

@@ -1,0 +1,661 @@
+"""Advantage Weighted Actor-Critic (AWAC) for offline RL, as an SB3 ``OffPolicyAlgorithm``."""
+
+from __future__ import annotations
+
+import math
+import os
+import warnings
+from pathlib import Path
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
+from stable_baselines3.common.noise import ActionNoise
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, ReplayBufferSamples, Schedule
+from stable_baselines3.common.utils import get_parameters_by_name, polyak_update
+from torch.nn import functional as F
+
+from sb3_crowdswitch.awac.policies import Actor, AWACPolicy, Critic, MlpPolicy, MultiInputPolicy
+
+SelfAWAC = TypeVar("SelfAWAC", bound="AWAC")
+
+ADVANTAGE_MODES = ("clipped", "unclipped")
+WEIGHTING_MODES = ("exp", "softmax")
+# Room for online transitions when fine-tuning and no buffer_size was given (SB3's default buffer size).
+DEFAULT_ONLINE_BUFFER_SIZE = 1_000_000
+# Offline learn(): dump the logger every this many gradient steps unless log_interval is given.
+DEFAULT_OFFLINE_LOG_INTERVAL = 1000
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Loss pieces. Every per-sample tensor is (B, 1): SB3's replay samples give rewards/dones as (B, 1), critics
+# return (B, 1), and the actor's log-prob is (B,) -- mixing (B,) with (B, 1) silently broadcasts to (B, B).
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def _check_column(name: str, tensor: th.Tensor, batch_size: int | None = None) -> None:
+    if tensor.dim() != 2 or tensor.shape[1] != 1 or (batch_size is not None and tensor.shape[0] != batch_size):
+        expected = f"({batch_size}, 1)" if batch_size is not None else "(B, 1)"
+        raise ValueError(f"{name} must have shape {expected}, got {tuple(tensor.shape)}")
+
+
+def td_target(
+    rewards: th.Tensor, dones: th.Tensor, next_q: th.Tensor, gamma: float | th.Tensor
+) -> th.Tensor:
+    """Critic target ``y = r + gamma (1 - done) min_i Q'_i(s', a')`` (Algorithm 1 l.6 plus the done mask)."""
+    batch = rewards.shape[0]
+    for name, tensor in (("rewards", rewards), ("dones", dones), ("next_q", next_q)):
+        _check_column(name, tensor, batch)
+    return rewards + gamma * (1.0 - dones) * next_q
+
+
+def awac_weights(
+    advantages: th.Tensor,
+    awac_lambda: float,
+    advantage: str = "clipped",
+    weighting: str = "exp",
+    max_weight: float | None = 100.0,
+) -> th.Tensor:
+    """
+    Regression weights from advantages ``Q(s, a) - Q(s, a_hat)`` of shape ``(B, 1)``.
+
+    ``advantage="clipped"``: ``W = max(0, A)`` (the paper's Algorithm 1 l.9); ``"unclipped"``: ``W = A``.
+    ``weighting="exp"``: ``min(exp(W / lambda), max_weight)``; ``"softmax"``: ``B * softmax_batch(W / lambda)``
+    (mean weight 1, as Nair et al.'s rlkit and d3rlpy; ``max_weight`` does not apply).
+    """
+    _check_column("advantages", advantages)
+    if advantage == "clipped":
+        advantages = advantages.clamp(min=0.0)
+    scores = advantages / awac_lambda
+    if weighting == "softmax":
+        return th.softmax(scores, dim=0) * scores.shape[0]
+    if max_weight is not None:
+        # clamp before exp: the same result as clamping exp(.), without overflowing to inf first
+        scores = scores.clamp(max=math.log(max_weight))
+    return th.exp(scores)
+
+
+def awac_actor_loss(log_prob: th.Tensor, weights: th.Tensor) -> th.Tensor:
+    """``-mean_B[log pi(a|s) * weight]`` (Algorithm 1 l.10) with ``log_prob`` ``(B,)`` or ``(B, 1)``."""
+    _check_column("weights", weights)
+    log_prob = log_prob.reshape(-1, 1)
+    if log_prob.shape != weights.shape:
+        raise ValueError(f"log_prob {tuple(log_prob.shape)} and weights {tuple(weights.shape)} differ")
+    return -(log_prob * weights.detach()).mean()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Minari datasets -> replay buffer
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def _space_differences(expected: spaces.Space, got: spaces.Space, where: str) -> list[str]:
+    """Human-readable differences between two spaces (recursing into Dict spaces)."""
+    if isinstance(expected, spaces.Dict) and isinstance(got, spaces.Dict):
+        diffs: list[str] = []
+        missing, extra = sorted(set(expected.spaces) - set(got.spaces)), sorted(set(got.spaces) - set(expected.spaces))
+        if missing:
+            diffs.append(f"{where}: keys {missing} missing from the dataset")
+        if extra:
+            diffs.append(f"{where}: unexpected keys {extra} in the dataset")
+        for key in sorted(set(expected.spaces) & set(got.spaces)):
+            diffs += _space_differences(expected.spaces[key], got.spaces[key], f"{where}[{key!r}]")
+        return diffs
+    if type(expected) is not type(got):
+        return [f"{where}: env has {type(expected).__name__}, dataset has {type(got).__name__}"]
+    if isinstance(expected, spaces.Box):
+        if expected.shape != got.shape:
+            return [f"{where}: env shape {expected.shape}, dataset shape {got.shape}"]
+        diffs = []
+        if expected.dtype != got.dtype:
+            diffs.append(f"{where}: env dtype {expected.dtype}, dataset dtype {got.dtype}")
+        if not (np.allclose(expected.low, got.low) and np.allclose(expected.high, got.high)):
+            diffs.append(f"{where}: env bounds [{expected.low}, {expected.high}], dataset [{got.low}, {got.high}]")
+        return diffs
+    return [] if expected == got else [f"{where}: env {expected}, dataset {got}"]
+
+
+def _dataset_reference(dataset: Any) -> str:
+    """The id of a Minari dataset when it lives under the datasets root by that id, else its data path."""
+    from minari.storage.datasets_root_dir import get_dataset_path
+
+    data_path = Path(dataset.storage.data_path).resolve()
+    by_id = (get_dataset_path(dataset.id) / "data").resolve()
+    return dataset.id if data_path == by_id else str(data_path)
+
+
+def open_dataset(dataset: Any) -> tuple[Any, str]:
+    """
+    Open a Minari dataset given as a ``minari.MinariDataset``, a local path (the dataset folder or its
+    ``data`` folder) or a local dataset id (``minari.load_dataset``, no download).
+
+    :return: the dataset and the reference to store in a saved model (its id, or an absolute path)
+    """
+    import minari
+
+    if isinstance(dataset, minari.MinariDataset):
+        return dataset, _dataset_reference(dataset)
+    if isinstance(dataset, os.PathLike) or (isinstance(dataset, str) and os.path.exists(dataset)):
+        path = Path(dataset)
+        data_dir = path / "data" if (path / "data").is_dir() else path
+        if not data_dir.exists():
+            raise FileNotFoundError(f"No Minari dataset at {str(path)!r}: no such file or directory")
+        try:
+            opened = minari.MinariDataset(data_dir)
+        except Exception as error:  # minari raises ValueError/KeyError/OSError for a non-dataset folder
+            raise ValueError(f"{str(path)!r} is not a readable Minari dataset: {error}") from error
+        return opened, str(data_dir.resolve())
+    if isinstance(dataset, str):
+        try:
+            return minari.load_dataset(dataset), dataset
+        except FileNotFoundError as error:
+            from minari.storage.datasets_root_dir import get_dataset_path
+
+            raise FileNotFoundError(
+                f"No local Minari dataset with id {dataset!r} under {str(get_dataset_path())!r} "
+                "(MINARI_DATASETS_PATH), and no file or directory of that name"
+            ) from error
+    raise TypeError(f"dataset must be a minari.MinariDataset, a dataset id or a path, got {type(dataset).__name__}")
+
+
+def _episode_arrays(dataset: Any, observation_space: spaces.Space) -> tuple[dict[str, Any], np.ndarray]:
+    """Concatenate all episodes into transition arrays; returns them and each transition's episode id."""
+    is_dict = isinstance(observation_space, spaces.Dict)
+    keys = list(observation_space.spaces) if is_dict else [None]
+    obs: dict[Any, list[np.ndarray]] = {k: [] for k in keys}
+    next_obs: dict[Any, list[np.ndarray]] = {k: [] for k in keys}
+    columns: dict[str, list[np.ndarray]] = {"actions": [], "rewards": [], "terminations": []}
+    episode_ids = []
+    for episode in dataset.iterate_episodes():
+        n_steps = len(episode.actions)
+        episode_obs = episode.observations if is_dict else {None: episode.observations}
+        for key in keys:
+            values = np.asarray(episode_obs[key])
+            # Minari stores T+1 observations (the last one included) for T actions
+            if len(values) != n_steps + 1:
+                raise ValueError(
+                    f"Episode {episode.id}: {len(values)} observations for {n_steps} actions "
+                    f"(key {key!r}); Minari episodes have one more observation than actions"
+                )
+            obs[key].append(values[:-1])
+            next_obs[key].append(values[1:])
+        columns["actions"].append(np.asarray(episode.actions))
+        columns["rewards"].append(np.asarray(episode.rewards, dtype=np.float64))
+        columns["terminations"].append(np.asarray(episode.terminations, dtype=bool))
+        episode_ids.append(np.full(n_steps, episode.id))
+    if not episode_ids or sum(len(ids) for ids in episode_ids) == 0:
+        raise ValueError("The dataset holds no transitions")
+    data: dict[str, Any] = {name: np.concatenate(parts) for name, parts in columns.items()}
+    data["observations"] = {k: np.concatenate(v) for k, v in obs.items()}
+    data["next_observations"] = {k: np.concatenate(v) for k, v in next_obs.items()}
+    return data, np.concatenate(episode_ids)
+
+
+def _check_arrays(data: dict[str, Any], observation_space: spaces.Space, action_space: spaces.Box, episode_ids) -> None:
+    """Shapes as the spaces say and finite values, or a ValueError naming the field and the episode."""
+    subspaces = observation_space.spaces if isinstance(observation_space, spaces.Dict) else {None: observation_space}
+    fields: list[tuple[str, np.ndarray, tuple[int, ...]]] = [
+        ("actions", data["actions"], action_space.shape),
+        ("rewards", data["rewards"], ()),
+    ]
+    for part in ("observations", "next_observations"):
+        for key, values in data[part].items():
+            name = part if key is None else f"{part}[{key!r}]"
+            fields.append((name, values, subspaces[key].shape))
+    for name, values, shape in fields:
+        if values.shape[1:] != shape:
+            raise ValueError(f"Dataset {name} have per-step shape {values.shape[1:]}, the space says {shape}")
+        if np.issubdtype(values.dtype, np.floating) or np.issubdtype(values.dtype, np.complexfloating):
+            bad = ~np.isfinite(values.reshape(len(values), -1)).all(axis=1)
+            if bad.any():
+                first = int(np.argmax(bad))
+                raise ValueError(
+                    f"Dataset {name} contain {int(bad.sum())} transitions with NaN or inf values "
+                    f"(first in episode {int(episode_ids[first])})"
+                )
+
+
+def _write_into_buffer(buffer: ReplayBuffer, data: dict[str, Any]) -> None:
+    """Vectorised fill of an empty SB3 (Dict)ReplayBuffer with ``n`` transitions, laid out over ``n_envs``."""
+    n, n_envs = len(data["rewards"]), buffer.n_envs
+    rows = math.ceil(n / n_envs)
+    if rows > buffer.buffer_size:
+        raise ValueError(f"{n} transitions do not fit a buffer of {buffer.buffer_size} x {n_envs}")
+    # (row, env) cells beyond n repeat the first transitions (at most n_envs - 1 duplicates)
+    index = np.arange(rows * n_envs) % n
+
+    def cells(values: np.ndarray) -> np.ndarray:
+        return values[index].reshape(rows, n_envs, *values.shape[1:])
+
+    if isinstance(buffer, DictReplayBuffer):
+        for key in buffer.observations:
+            buffer.observations[key][:rows] = cells(data["observations"][key])
+            buffer.next_observations[key][:rows] = cells(data["next_observations"][key])
+    else:
+        buffer.observations[:rows] = cells(data["observations"][None])
+        buffer.next_observations[:rows] = cells(data["next_observations"][None])
+    buffer.actions[:rows] = cells(data["actions"])
+    buffer.rewards[:rows] = cells(data["rewards"].astype(np.float32))
+    # truncation is not terminal: the target bootstraps through time limits
+    buffer.dones[:rows] = cells(data["terminations"].astype(np.float32))
+    buffer.timeouts[:rows] = 0.0
+    buffer.pos = rows % buffer.buffer_size
+    buffer.full = rows == buffer.buffer_size
+
+
+class AWAC(OffPolicyAlgorithm):
+    """
+    Advantage Weighted Actor-Critic (AWAC), offline first, with optional online fine-tuning.
+
+    Paper: Nair et al., "AWAC: Accelerating Online Reinforcement Learning with Offline Datasets" (2020,
+    https://arxiv.org/abs/2006.09359); this follows Algorithm 1 of Matsumoto et al., "Crowd-Aware Robot Navigation
+    with Switching Between Learning-Based and Rule-Based Methods Using Normalizing Flows". Each gradient step:
+
+    1. ``a' ~ pi(.|s')``, ``y = r + gamma (1 - done) min_i Q'_i(s', a')`` (the paper omits ``(1 - done)``;
+       goal and collision are terminal), and each critic minimises ``mean_B (Q_i(s, a) - y)^2``;
+    2. ``a_hat ~ pi(.|s)``, ``W = max(0, min_i Q_i(s, a) - min_i Q_i(s, a_hat))`` with the updated critics.
+       This is Algorithm 1's sign (the advantage of the dataset action). The paper's eq. (6) writes the
+       difference the other way round, ``min Q(s, pi) - min Q(s, a)``, which would up-weight dataset actions
+       that are *worse* than the policy; we take eq. (6) for a typo;
+    3. the actor minimises ``-mean_B[log pi(a|s) * min(exp(W / lambda), max_weight)]``, weight detached;
+    4. polyak update of the target critics, ``phi' <- (1 - tau) phi' + tau phi`` (the paper's ``rho = 1 - tau``).
+
+    ``advantage="unclipped"`` uses ``W = A`` (the original AWAC and CORL); ``weighting="softmax"`` uses
+    ``B * softmax_batch(W / lambda)`` (Nair et al.'s rlkit code and d3rlpy). With the clipped advantage every
+    weight is >= 1: worse-than-policy actions keep plain behaviour-cloning weight 1, and a large ``lambda`` is
+    plain behaviour cloning.
+
+    Offline mode (the default): ``learn(total_timesteps)`` does ``total_timesteps`` gradient steps on the replay
+    buffer filled from ``dataset`` -- no env interaction. ``num_timesteps`` counts gradient steps; callbacks'
+    ``on_step`` runs after each one (so ``EvalCallback(eval_freq=...)`` counts gradient steps) and the env is used
+    only for its spaces and by callbacks. Online mode (``offline=False`` or :meth:`set_online`): ``learn`` is
+    SB3's off-policy loop (collect ``train_freq`` steps, then ``gradient_steps`` updates) and the dataset, if
+    any, stays in the replay buffer, as in AWAC's offline-to-online fine-tuning.
+
+    The dataset is never pickled: a saved model stores its id or path (``dataset_ref``) and reloads it on the
+    first offline ``learn()`` or :meth:`set_online`; ``predict()`` needs no dataset.
+
+    :param policy: The policy model to use (``MlpPolicy``, ``MultiInputPolicy``; on the crowd observation space
+        ``MultiInputPolicy`` uses :class:`~sb3_crowdswitch.extractors.RelationalGraphExtractor` by default)
+    :param env: The environment: its spaces must equal the dataset's. It is not stepped in offline mode, but
+        callbacks (evaluation, progress bar) use it. ``None`` with a dataset: ``dataset.recover_environment()``
+    :param dataset: A ``minari.MinariDataset``, a local Minari dataset id (``minari.load_dataset``) or a path to
+        a dataset folder. Observations, actions, rewards, terminations (truncation is not terminal) and next
+        observations are copied into the replay buffer once; actions are clipped to the action Box and scaled
+        to [-1, 1] as SB3 stores them.
+    :param learning_rate: learning rate for the actor and critic Adam optimisers (3e-4: CORL, d3rlpy, rlkit),
+        it can be a function of the current progress remaining (from 1 to 0)
+    :param buffer_size: replay buffer capacity (transitions). ``None``: the dataset size in offline mode, the
+        dataset size + 1e6 in online mode. A given size is raised to the dataset size if that is larger.
+    :param learning_starts: online mode: steps to collect before training starts (0: the buffer holds the
+        dataset already; with a random warm-up, SB3 samples uniform actions before that)
+    :param batch_size: Minibatch size for each gradient update (256: CORL; d3rlpy/rlkit use 1024)
+    :param tau: the soft update coefficient ("Polyak update", between 0 and 1; 0.005 in all references)
+    :param gamma: the discount factor (0.99 in CORL/d3rlpy/rlkit; CrowdNav's value network uses 0.9)
+    :param train_freq: online mode: update the model every ``train_freq`` steps (or ``(n, "episode")``)
+    :param gradient_steps: online mode: how many gradient steps after each rollout (-1: as many as env steps)
+    :param awac_lambda: the temperature ``lambda`` of ``exp(W / lambda)`` (1.0: CORL's and d3rlpy's default;
+        CORL's configs use 0.1-0.33, rlkit 0.5-2). Larger is closer to behaviour cloning.
+    :param advantage: ``"clipped"`` (the paper: ``W = max(0, A)``) or ``"unclipped"`` (original AWAC, CORL)
+    :param weighting: ``"exp"`` (the paper, CORL) or ``"softmax"`` (rlkit, d3rlpy: batch-normalised weights)
+    :param max_weight: upper clamp of ``exp(W / lambda)`` (100: CORL's ``exp_adv_max``; ``None``: no clamp as in
+        the paper, risky). Not applied to ``"softmax"`` weights, which are at most the batch size.
+    :param offline: whether ``learn()`` trains on the fixed buffer without env interaction (see :meth:`set_online`)
+    :param action_noise: online mode: action noise added to the (already stochastic) policy actions
+    :param replay_buffer_class: Replay buffer class (default: ``DictReplayBuffer`` for Dict observations, else
+        ``ReplayBuffer``)
+    :param replay_buffer_kwargs: Keyword arguments to pass to the replay buffer on creation.
+    :param optimize_memory_usage: memory efficient replay buffer variant (not supported with a dataset)
+    :param stats_window_size: Window size for the rollout logging (online mode)
+    :param tensorboard_log: the log location for tensorboard (if None, no logging)
+    :param policy_kwargs: additional arguments to be passed to the policy on creation (see :class:`AWACPolicy`)
+    :param verbose: Verbosity level: 0 for no output, 1 for info messages, 2 for debug messages
+    :param seed: Seed for the pseudo random generators
+    :param device: Device (cpu, cuda, ...) on which the code should be run.
+    :param _init_setup_model: Whether or not to build the network at the creation of the instance
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
+        "MlpPolicy": MlpPolicy,
+        "MultiInputPolicy": MultiInputPolicy,
+    }
+    policy: AWACPolicy
+    actor: Actor
+    critic: Critic
+    critic_target: Critic
+    replay_buffer: ReplayBuffer
+
+    def __init__(
+        self,
+        policy: str | type[AWACPolicy],
+        env: GymEnv | str | None,
+        dataset: Any = None,
+        learning_rate: float | Schedule = 3e-4,
+        buffer_size: int | None = None,
+        learning_starts: int = 0,
+        batch_size: int = 256,
+        tau: float = 0.005,
+        gamma: float = 0.99,
+        train_freq: int | tuple[int, str] = 1,
+        gradient_steps: int = 1,
+        awac_lambda: float = 1.0,
+        advantage: str = "clipped",
+        weighting: str = "exp",
+        max_weight: float | None = 100.0,
+        offline: bool = True,
+        action_noise: ActionNoise | None = None,
+        replay_buffer_class: type[ReplayBuffer] | None = None,
+        replay_buffer_kwargs: dict[str, Any] | None = None,
+        optimize_memory_usage: bool = False,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+    ) -> None:
+        _check_hyperparameters(awac_lambda, advantage, weighting, max_weight)
+        opened = open_dataset(dataset) if dataset is not None else None
+        if env is None and opened is not None:
+            env = _recover_env(opened[0])
+        placeholder = buffer_size if buffer_size is not None else DEFAULT_ONLINE_BUFFER_SIZE
+        super().__init__(
+            policy,
+            env,  # type: ignore[arg-type]  # None only when loading (SB3 convention)
+            learning_rate,
+            # with a dataset the buffer is rebuilt at its size right after setup (a zero-filled buffer costs
+            # untouched memory pages only)
+            1 if opened is not None and buffer_size is None else placeholder,
+            learning_starts,
+            batch_size,
+            tau,
+            gamma,
+            train_freq,
+            gradient_steps,
+            action_noise,
+            replay_buffer_class=replay_buffer_class,
+            replay_buffer_kwargs=replay_buffer_kwargs,
+            optimize_memory_usage=optimize_memory_usage,
+            policy_kwargs=policy_kwargs,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            verbose=verbose,
+            device=device,
+            seed=seed,
+            sde_support=False,
+            supported_action_spaces=(spaces.Box,),
+            support_multi_env=True,
+        )
+        self.awac_lambda = awac_lambda
+        self.advantage = advantage
+        self.weighting = weighting
+        self.max_weight = max_weight
+        self.offline = offline
+        self.dataset_ref: str | None = None
+        self._requested_buffer_size = buffer_size
+        self._dataset: Any = None  # the open MinariDataset; never saved
+        self._buffer_holds_dataset = False  # never saved: a loaded model starts with an empty buffer
+
+        if _init_setup_model:
+            self._setup_model()
+            if opened is not None:
+                self._load_opened_dataset(*opened)
+
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        self._create_aliases()
+        # running mean/var of batch norm layers, copied to the target with tau = 1 (SB3 GH#996)
+        self.batch_norm_stats = get_parameters_by_name(self.critic, ["running_"])
+        self.batch_norm_stats_target = get_parameters_by_name(self.critic_target, ["running_"])
+
+    def _create_aliases(self) -> None:
+        self.actor = self.policy.actor
+        self.critic = self.policy.critic
+        self.critic_target = self.policy.critic_target
+
+    # ----------------------------------------------------------------------------------------------------------
+    # dataset and modes
+    # ----------------------------------------------------------------------------------------------------------
+
+    def load_dataset(self, dataset: Any) -> None:
+        """
+        Replace the replay buffer by one holding ``dataset`` (a ``minari.MinariDataset``, id or path).
+
+        Raises ``ValueError`` when the dataset's spaces differ from the model's (naming what differs) or its
+        arrays hold NaN/inf, ``FileNotFoundError`` for an unknown id or a missing path.
+        """
+        self._load_opened_dataset(*open_dataset(dataset))
+
+    def _load_opened_dataset(self, dataset: Any, reference: str) -> None:
+        if self.optimize_memory_usage:
+            raise ValueError("optimize_memory_usage=True is not supported when loading a dataset")
+        diffs = _space_differences(self.observation_space, dataset.observation_space, "observation_space")
+        diffs += _space_differences(self.action_space, dataset.action_space, "action_space")
+        if diffs:
+            raise ValueError(f"Dataset {reference!r} does not match the env: " + "; ".join(diffs))
+        data, episode_ids = _episode_arrays(dataset, self.observation_space)
+        _check_arrays(data, self.observation_space, self.action_space, episode_ids)
+        data["actions"] = self._scale_dataset_actions(data["actions"])
+        n = len(data["rewards"])
+        self.replay_buffer = self._make_buffer(self._buffer_capacity(n))
+        _write_into_buffer(self.replay_buffer, data)
+        self._dataset, self.dataset_ref, self._buffer_holds_dataset = dataset, reference, True
+        if self.verbose >= 1:
+            print(f"Loaded {n} transitions from {dataset.total_episodes} episodes of {reference!r}")
+
+    def _scale_dataset_actions(self, actions: np.ndarray) -> np.ndarray:
+        """Clip dataset actions to the action Box and scale them to [-1, 1] as SB3 stores actions."""
+        low, high = self.action_space.low, self.action_space.high
+        outside = int(np.sum(np.any((actions < low - 1e-6) | (actions > high + 1e-6), axis=1)))
+        if outside:
+            warnings.warn(f"{outside} dataset actions lie outside the action space and were clipped", stacklevel=3)
+        return self.policy.scale_action(np.clip(actions, low, high)).astype(np.float32)
+
+    def _buffer_capacity(self, n_transitions: int) -> int:
+        if self._requested_buffer_size is not None:
+            capacity = max(self._requested_buffer_size, n_transitions)
+        else:
+            capacity = n_transitions + (0 if self.offline else DEFAULT_ONLINE_BUFFER_SIZE)
+        # whole rows of n_envs cells, so that the SB3 buffer keeps exactly this many rows
+        rows = math.ceil(capacity / self.n_envs)
+        return rows * self.n_envs
+
+    def _make_buffer(self, capacity: int) -> ReplayBuffer:
+        assert self.replay_buffer_class is not None  # set by _setup_model
+        self.buffer_size = capacity
+        return self.replay_buffer_class(
+            capacity,
+            self.observation_space,
+            self.action_space,
+            device=self.device,
+            n_envs=self.n_envs,
+            optimize_memory_usage=self.optimize_memory_usage,
+            **self.replay_buffer_kwargs,
+        )
+
+    def set_online(self: SelfAWAC, buffer_size: int | None = None, keep_dataset: bool = True) -> SelfAWAC:
+        """
+        Switch to online fine-tuning: from now on ``learn()`` interacts with the env (SB3's off-policy loop).
+
+        The replay buffer is rebuilt: with ``keep_dataset`` (AWAC's offline-to-online recipe) it starts with the
+        dataset's transitions (reloaded from ``dataset_ref`` if needed) and online transitions are appended,
+        overwriting the oldest once it is full. Use ``learn(..., reset_num_timesteps=False)`` to keep counting.
+        Set ``model.offline = True`` to go back to training on the buffer alone.
+
+        :param buffer_size: total capacity; default: the dataset size + 1e6 (or the constructor's buffer_size)
+        :param keep_dataset: start the online buffer with the dataset
+        """
+        self.offline = False
+        if buffer_size is not None:
+            self._requested_buffer_size = buffer_size
+        source = self._dataset if self._dataset is not None else self.dataset_ref
+        if keep_dataset and source is not None:
+            self.load_dataset(source)
+        else:
+            self.replay_buffer = self._make_buffer(self._buffer_capacity(0))
+            self._buffer_holds_dataset = False
+        return self
+
+    def _ensure_offline_data(self) -> None:
+        buffer = self.replay_buffer
+        if buffer is not None and (buffer.full or buffer.pos > 0):
+            return  # the dataset, or data the user put in the buffer
+        if self.dataset_ref is None:
+            raise ValueError(
+                "AWAC is in offline mode but has no data: pass dataset=..., call load_dataset(), "
+                "fill model.replay_buffer, or call set_online() to learn from env interaction"
+            )
+        self.load_dataset(self.dataset_ref)
+
+    # ----------------------------------------------------------------------------------------------------------
+    # training
+    # ----------------------------------------------------------------------------------------------------------
+
+    def train(self, gradient_steps: int, batch_size: int = 256) -> None:
+        self.policy.set_training_mode(True)
+        self._update_learning_rate([self.actor.optimizer, self.critic.optimizer])
+        for _ in range(gradient_steps):
+            replay_data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
+            stats = self._gradient_step(replay_data)
+            for key in ("actor_loss", "critic_loss", "q_values", "q_pi", "advantage", "log_prob", "std"):
+                self.logger.record_mean(f"train/{key}", stats[key].mean().item())
+            weights = stats["weights"]
+            self.logger.record_mean("train/mean_weight", weights.mean().item())
+            self.logger.record_mean("train/weight_max", weights.max().item())
+            if self.weighting == "exp" and self.max_weight is not None:
+                clipped = (weights >= self.max_weight * (1 - 1e-6)).float().mean().item()
+                self.logger.record_mean("train/weight_clipped_fraction", clipped)
+        self._n_updates += gradient_steps
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+
+    def _gradient_step(self, replay_data: ReplayBufferSamples) -> dict[str, th.Tensor]:
+        """One step of Algorithm 1 on a batch; returns detached per-sample tensors ``(B, 1)`` and the losses."""
+        obs, actions, next_obs = replay_data.observations, replay_data.actions, replay_data.next_observations
+        discounts = replay_data.discounts if replay_data.discounts is not None else self.gamma
+
+        # Algorithm 1 l.5-7: critics towards y = r + gamma (1 - done) min_i Q'_i(s', a'), a' ~ pi(.|s')
+        with th.no_grad():
+            next_actions = self.actor(next_obs, deterministic=False)
+            next_q = self.critic_target.min_q(next_obs, next_actions)
+            target_q = td_target(replay_data.rewards, replay_data.dones, next_q, discounts)
+        current_q = self.critic(obs, actions)
+        critic_loss = sum(F.mse_loss(q, target_q) for q in current_q)
+        assert isinstance(critic_loss, th.Tensor)
+        self.critic.optimizer.zero_grad()
+        critic_loss.backward()
+        self.critic.optimizer.step()
+
+        # l.8-9: W from the updated critics; one actor pass gives a_hat (no grad) and log pi(a|s)
+        dist = self.actor.distribution(obs)
+        with th.no_grad():
+            pi_actions = th.clamp(dist.sample(), -1.0, 1.0)
+            q_data, q_pi = self._min_q_data_and_pi(obs, actions, pi_actions)
+            advantages = q_data - q_pi
+            weights = awac_weights(advantages, self.awac_lambda, self.advantage, self.weighting, self.max_weight)
+        # l.10: weighted maximum likelihood of the dataset actions
+        log_prob = dist.log_prob(actions).sum(dim=-1).reshape(-1, 1)
+        actor_loss = awac_actor_loss(log_prob, weights)
+        self.actor.optimizer.zero_grad()
+        actor_loss.backward()
+        self.actor.optimizer.step()
+
+        # l.11: polyak averaging of the target critics
+        polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
+        polyak_update(self.batch_norm_stats, self.batch_norm_stats_target, 1.0)
+        return {
+            "actor_loss": actor_loss.detach(),
+            "critic_loss": critic_loss.detach(),
+            "target_q": target_q,
+            "next_q": next_q,
+            "q_values": q_data,
+            "q_pi": q_pi,
+            "advantage": advantages,
+            "weights": weights,
+            "log_prob": log_prob.detach(),
+            "std": dist.stddev.detach().mean(dim=-1, keepdim=True),
+        }
+
+    def _min_q_data_and_pi(
+        self, obs: Any, actions: th.Tensor, pi_actions: th.Tensor
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """``min_i Q_i(s, a)`` and ``min_i Q_i(s, a_hat)`` in one critic pass over a doubled batch."""
+        if isinstance(obs, dict):
+            doubled = {key: th.cat([value, value]) for key, value in obs.items()}
+        else:
+            doubled = th.cat([obs, obs])
+        q = self.critic.min_q(doubled, th.cat([actions, pi_actions]))
+        return q[: len(actions)], q[len(actions) :]
+
+    def learn(
+        self: SelfAWAC,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int | None = None,
+        tb_log_name: str = "AWAC",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfAWAC:
+        """
+        Offline mode: ``total_timesteps`` gradient steps on the replay buffer (no env interaction), logging
+        every ``log_interval`` gradient steps (default 1000). Online mode: SB3's off-policy ``learn`` with
+        ``total_timesteps`` env steps and ``log_interval`` in episodes (default 4).
+        """
+        if not self.offline:
+            return super().learn(
+                total_timesteps,
+                callback=callback,
+                log_interval=4 if log_interval is None else log_interval,
+                tb_log_name=tb_log_name,
+                reset_num_timesteps=reset_num_timesteps,
+                progress_bar=progress_bar,
+            )
+        self._ensure_offline_data()
+        log_interval = DEFAULT_OFFLINE_LOG_INTERVAL if log_interval is None else log_interval
+        total_timesteps, callback = self._setup_learn(
+            total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
+        )
+        callback.on_training_start(locals(), globals())
+        while self.num_timesteps < total_timesteps:
+            self._update_current_progress_remaining(self.num_timesteps, total_timesteps)
+            self.train(gradient_steps=1, batch_size=self.batch_size)
+            self.num_timesteps += 1
+            callback.update_locals(locals())
+            if not callback.on_step():
+                break
+            if log_interval > 0 and self.num_timesteps % log_interval == 0:
+                self.dump_logs()
+        callback.on_training_end()
+        return self
+
+    def _excluded_save_params(self) -> list[str]:
+        # the dataset is referenced by dataset_ref, never pickled (the replay buffer is excluded by SB3)
+        return [*super()._excluded_save_params(), "actor", "critic", "critic_target", "_dataset", "_buffer_holds_dataset"]
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        return ["policy", "actor.optimizer", "critic.optimizer"], []
+
+
+def _check_hyperparameters(awac_lambda: float, advantage: str, weighting: str, max_weight: float | None) -> None:
+    if not awac_lambda > 0:
+        raise ValueError(f"awac_lambda must be > 0, got {awac_lambda}")
+    if advantage not in ADVANTAGE_MODES:
+        raise ValueError(f"advantage must be one of {ADVANTAGE_MODES}, got {advantage!r}")
+    if weighting not in WEIGHTING_MODES:
+        raise ValueError(f"weighting must be one of {WEIGHTING_MODES}, got {weighting!r}")
+    if max_weight is not None and not max_weight > 0:
+        raise ValueError(f"max_weight must be > 0 or None, got {max_weight}")
+
+
+def _recover_env(dataset: Any) -> Any:
+    try:
+        return dataset.recover_environment()
+    except Exception as error:
+        raise ValueError(
+            "AWAC needs an env (for its spaces, evaluation and callbacks) and none was given; recovering it "
+            f"from the dataset failed: {error}"
+        ) from error

@@ -1,0 +1,80 @@
+import numpy as np
+import pytest
+from crowdsim import CrowdNavEnv, LinearPolicy, ORCAPolicy
+from crowdsim.observation import stack_observations
+
+
+def _observations(n=6, scenario="circle_crossing"):
+    env = CrowdNavEnv(scenario)
+    obs = []
+    for i in range(n):
+        o, _ = env.reset(seed=1000 + i)
+        for _ in range(i * 3):
+            o, *_ = env.step(ORCAPolicy().predict(o)[0])
+        obs.append(o)
+    return obs
+
+
+@pytest.mark.parametrize("policy_cls", [ORCAPolicy, LinearPolicy])
+def test_batch_equals_single(policy_cls):
+    policy = policy_cls()
+    obs = _observations()
+    batch, state = policy.predict(stack_observations(obs))
+    assert state is None and batch.shape == (len(obs), 2) and batch.dtype == np.float32
+    for k, o in enumerate(obs):
+        single, _ = policy.predict(o, state=None, episode_start=None, deterministic=True)
+        assert single.shape == (2,)
+        np.testing.assert_array_equal(single, batch[k])
+
+
+def test_orca_batch_with_obstacles_equals_single():
+    policy = ORCAPolicy()
+    obs = _observations(4, "pillar_crossing")
+    batch, _ = policy.predict(stack_observations(obs))
+    for k, o in enumerate(obs):
+        np.testing.assert_allclose(policy.predict(o)[0], batch[k], atol=1e-7)
+
+
+def test_linear_goes_straight_at_full_speed():
+    action, _ = LinearPolicy().predict(_observations(1)[0])
+    np.testing.assert_array_equal(action, [1.0, 0.0])
+
+
+def test_orca_alone_heads_for_the_goal_and_slows_near_it():
+    env = CrowdNavEnv(human_num=0)
+    obs, _ = env.reset(seed=0)
+    np.testing.assert_allclose(ORCAPolicy().predict(obs)[0], [1.0, 0.0], atol=1e-6)
+    obs["robot"][0] = 0.5  # half a metre from the goal: CrowdNav's preferred velocity is the goal vector
+    np.testing.assert_allclose(ORCAPolicy().predict(obs)[0], [0.5, 0.0], atol=1e-6)
+
+
+def test_orca_action_is_within_unit_norm():
+    batch, _ = ORCAPolicy().predict(stack_observations(_observations(8)))
+    assert np.all(np.hypot(*batch.T) <= 1 + 1e-5)
+
+
+def test_orca_fails_safe_on_non_finite_observations():
+    policy = ORCAPolicy()
+    obs = stack_observations(_observations(3))
+    obs["humans"][1, 0, 0] = np.nan
+    obs["robot"][2, 4] = np.inf
+    actions, _ = policy.predict(obs)
+    assert np.all(np.isfinite(actions))
+    np.testing.assert_array_equal(actions[1:], 0.0)
+    np.testing.assert_array_equal(policy.last_unplanned, [False, True, True])
+    # a NaN in a padded row is ignored
+    obs = _observations(1)[0]
+    env = CrowdNavEnv(max_humans=7)
+    obs, _ = env.reset(seed=1000)
+    obs["humans"][6] = np.nan
+    assert np.all(np.isfinite(policy.predict(obs)[0])) and not policy.last_unplanned[0]
+
+
+def test_bad_observations_raise():
+    obs = _observations(1)[0]
+    with pytest.raises(KeyError, match="mask"):
+        ORCAPolicy().predict({"robot": obs["robot"], "humans": obs["humans"]})
+    with pytest.raises(ValueError, match="robot"):
+        ORCAPolicy().predict({**obs, "robot": obs["robot"][:4]})
+    with pytest.raises(TypeError):
+        LinearPolicy().predict(np.zeros(6))

@@ -1,0 +1,102 @@
+import numpy as np
+import pytest
+from crowdsim.scenarios import (
+    AgentSpec,
+    CircleCrossing,
+    Corridor,
+    PillarCrossing,
+    SquareCrossing,
+    make_scenario,
+    regular_polygon,
+)
+
+ROBOT, HUMAN = AgentSpec(), AgentSpec()
+
+
+def _layout(scenario, seed, n=5, randomize=False):
+    return scenario.generate(np.random.RandomState(seed), n, ROBOT, HUMAN, randomize)
+
+
+def _pairwise_min(points):
+    diff = points[:, None] - points[None]
+    dist = np.hypot(diff[..., 0], diff[..., 1])
+    return dist[np.triu_indices(len(points), 1)].min()
+
+
+@pytest.mark.parametrize("seed", [1000, 1001, 1234, 1499])
+def test_circle_crossing_follows_crowdnav_rules(seed):
+    layout = _layout(CircleCrossing(), seed)
+    np.testing.assert_array_equal(layout.robot_start, [0, -4])
+    np.testing.assert_array_equal(layout.robot_goal, [0, 4])
+    np.testing.assert_array_equal(layout.human_goals, -layout.human_starts)
+    # starts are at radius 4 +- the (U - 0.5) * v_pref noise in each coordinate
+    radius = np.hypot(*layout.human_starts.T)
+    assert np.all(np.abs(radius - 4) <= np.sqrt(0.5))
+    starts = np.vstack([layout.robot_start, layout.human_starts])
+    goals = np.vstack([layout.robot_goal, layout.human_goals])
+    # every human start is >= 0.8 m from every earlier agent's position and goal
+    for k in range(1, len(starts)):
+        gaps = np.hypot(*(starts[k] - np.vstack([starts[:k], goals[:k]])).T)
+        assert gaps.min() >= 0.8
+
+
+def test_circle_crossing_first_draws_are_crowdnavs():
+    # CrowdNav draws angle, x noise, y noise per human from the global numpy stream seeded 1000 + i;
+    # without rejections the first human is fully determined by the first three draws.
+    rng = np.random.RandomState(1000)
+    angle, nx, ny = rng.random_sample() * 2 * np.pi, rng.random_sample() - 0.5, rng.random_sample() - 0.5
+    layout = _layout(CircleCrossing(), 1000)
+    np.testing.assert_allclose(layout.human_starts[0], [4 * np.cos(angle) + nx, 4 * np.sin(angle) + ny])
+
+
+@pytest.mark.parametrize("seed", range(2000, 2010))
+def test_square_crossing_humans_cross_the_y_axis(seed):
+    layout = _layout(SquareCrossing(square_width=20), seed)
+    starts, goals = layout.human_starts, layout.human_goals
+    assert np.all(np.sign(starts[:, 0]) == -np.sign(goals[:, 0]))
+    assert np.all(np.abs(starts) <= 10) and np.all(np.abs(goals) <= 10)
+    assert _pairwise_min(np.vstack([layout.robot_start, starts])) >= 0.8
+    assert _pairwise_min(np.vstack([layout.robot_goal, goals])) >= 0.8
+
+
+def test_same_seed_same_layout_and_different_seeds_differ():
+    a, b, c = (_layout(SquareCrossing(), s) for s in (7, 7, 8))
+    np.testing.assert_array_equal(a.human_starts, b.human_starts)
+    assert not np.array_equal(a.human_starts, c.human_starts)
+
+
+def test_randomized_attributes_in_crowdnav_ranges():
+    layout = _layout(SquareCrossing(), 3, n=20, randomize=True)
+    assert np.all((layout.human_v_prefs >= 0.5) & (layout.human_v_prefs <= 1.5))
+    assert np.all((layout.human_radii >= 0.3) & (layout.human_radii <= 0.5))
+    assert len(np.unique(layout.human_radii)) == 20
+
+
+def test_too_many_humans_is_a_clear_error():
+    with pytest.raises(ValueError, match="does not fit"):
+        _layout(CircleCrossing(circle_radius=1.0), 0, n=40)
+
+
+def test_pillar_polygon_covers_the_circle_and_is_ccw():
+    poly = regular_polygon((0, 0), 0.8, 12)
+    edge_mid = (poly + np.roll(poly, -1, axis=0)) / 2
+    assert np.allclose(np.hypot(*edge_mid.T), 0.8)
+    x, y = poly.T
+    assert 0.5 * np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y) > 0  # positive area = counter-clockwise
+    assert len(PillarCrossing().obstacles()) == 1
+
+
+def test_corridor_humans_walk_both_ways_inside_the_walls():
+    layout = _layout(Corridor(), 11, n=6)
+    up = layout.human_goals[:, 1] > layout.human_starts[:, 1]
+    assert up.any() and (~up).any()
+    assert np.all(np.abs(layout.human_starts[:, 0]) < 1.5 - 0.3)
+
+
+def test_make_scenario_errors_name_the_problem():
+    with pytest.raises(ValueError, match="unknown scenario"):
+        make_scenario("spiral")
+    with pytest.raises(ValueError, match="bad option"):
+        make_scenario("circle_crossing", width=3)
+    with pytest.raises(ValueError, match="pillar"):
+        PillarCrossing(pillar_radius=5)

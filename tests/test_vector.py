@@ -1,0 +1,73 @@
+import gymnasium as gym
+import numpy as np
+import pytest
+from crowdsim import CrowdNavEnv, CrowdNavVectorEnv, ORCAPolicy
+from gymnasium.vector import AutoresetMode
+
+
+def _noisy_orca(obs, rng):
+    # ORCA plus noise so that some episodes collide and autoreset happens mid-run
+    action, _ = ORCAPolicy().predict(obs)
+    return action + rng.normal(0, 0.6, size=np.shape(action))
+
+
+@pytest.mark.parametrize("scenario", ["circle_crossing", "corridor"])
+def test_vector_episodes_equal_single_env_episodes(scenario):
+    num_envs, steps, seed = 4, 70, 1000
+    venv = CrowdNavVectorEnv(num_envs, scenario)
+    singles = [CrowdNavEnv(scenario) for _ in range(num_envs)]
+    vobs, _ = venv.reset(seed=seed)
+    sobs = [env.reset(seed=seed + i)[0] for i, env in enumerate(singles)]
+    done = [False] * num_envs
+    rng = np.random.default_rng(0)
+    resets = 0
+    for _ in range(steps):
+        actions = _noisy_orca(vobs, rng)
+        vobs, vrew, vterm, vtrunc, _ = venv.step(actions)
+        for i, env in enumerate(singles):
+            if done[i]:  # NEXT_STEP autoreset: this step resets, like an unseeded single-env reset
+                sobs[i], _ = env.reset()
+                done[i], resets = False, resets + 1
+                assert vrew[i] == 0 and not vterm[i] and not vtrunc[i]
+            else:
+                sobs[i], r, term, trunc, _ = env.step(actions[i])
+                assert (r, term, trunc) == (vrew[i], vterm[i], vtrunc[i])
+                done[i] = term or trunc
+            for key in sobs[i]:
+                np.testing.assert_array_equal(vobs[key][i], sobs[i][key])
+    assert resets > 0, "the run should include autoresets"
+
+
+def test_same_step_autoreset_puts_final_observation_in_info():
+    venv = CrowdNavVectorEnv(3, autoreset_mode=AutoresetMode.SAME_STEP, human_num=0)
+    venv.reset(seed=0)
+    for _ in range(31):  # straight to the goal takes 31 steps
+        obs, rewards, terminated, _, infos = venv.step(np.tile([1.0, 0.0], (3, 1)))
+    assert terminated.all() and np.allclose(rewards, 1.0)
+    assert infos["_final_obs"].all()
+    assert infos["final_obs"][0]["robot"][0] < 0.3  # final obs: at the goal
+    assert np.allclose(obs["robot"][:, 0], 8.0)  # returned obs: a fresh episode
+
+
+def test_make_vec_uses_the_batched_entry_point():
+    venv = gym.make_vec("crowdsim/SquareCrossing-v0", num_envs=8, vectorization_mode="vector_entry_point")
+    assert isinstance(venv.unwrapped, CrowdNavVectorEnv)
+    obs, infos = venv.reset(seed=[1000 + i for i in range(8)])
+    assert obs["humans"].shape == (8, 5, 7)
+    assert list(infos["case_seed"]) == [1000 + i for i in range(8)]
+    assert venv.observation_space["robot"].shape == (8, 6)
+
+
+def test_vector_env_errors():
+    venv = CrowdNavVectorEnv(2)
+    with pytest.raises(RuntimeError, match="reset"):
+        venv.step(np.zeros((2, 2)))
+    venv.reset(seed=0)
+    with pytest.raises(ValueError, match="finite"):
+        venv.step(np.array([[0.0, 0.0], [np.nan, 0.0]]))
+    with pytest.raises(ValueError, match="shape"):
+        venv.step(np.zeros((3, 2)))
+    with pytest.raises(ValueError, match="seeds"):
+        venv.reset(seed=[1, 2, 3])
+    with pytest.raises(ValueError, match="autoreset_mode"):
+        CrowdNavVectorEnv(2, autoreset_mode="Disabled")
