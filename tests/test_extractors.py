@@ -112,7 +112,10 @@ def _with(key: str, sub: spaces.Space, max_humans: int = N) -> spaces.Dict:
     ("space", "message"),
     [
         (spaces.Box(-1, 1, (6,)), "Dict"),
-        (spaces.Dict(robot=spaces.Box(-1, 1, (6,)), humans=spaces.Box(-1, 1, (N, 7))), "missing \\['mask'\\]"),
+        (
+            spaces.Dict(robot=spaces.Box(-1, 1, (6,)), humans=spaces.Box(-1, 1, (N, 7))),
+            "missing \\['mask'\\]",
+        ),
         (spaces.Dict({**crowd_space().spaces, "goal": spaces.Box(-1, 1, (2,))}), "unexpected \\['goal'\\]"),
         (_with("mask", spaces.Box(0, 1, (N + 1,))), "mask"),
         (_with("humans", spaces.Box(-1, 1, (N * 7,))), "2-D"),

@@ -94,7 +94,9 @@ class ToyCrowdEnv(gym.Env):
         a = np.clip(np.asarray(action, dtype=float).reshape(2), -1, 1)
         a = a / max(1.0, np.linalg.norm(a))
         # goal-aligned frame -> world frame
-        self.vel = np.array([a[0] * np.cos(rot) - a[1] * np.sin(rot), a[0] * np.sin(rot) + a[1] * np.cos(rot)])
+        self.vel = np.array(
+            [a[0] * np.cos(rot) - a[1] * np.sin(rot), a[0] * np.sin(rot) + a[1] * np.cos(rot)]
+        )
         before = np.linalg.norm(to_goal)
         self.pos = self.pos + self.vel * self.dt
         self.h_pos = self.h_pos + self.h_vel * self.dt
@@ -147,7 +149,9 @@ def collect_episodes(
     return episodes
 
 
-def make_dataset(dataset_id: str, episodes: list, observation_space: spaces.Space, action_space: spaces.Space):
+def make_dataset(
+    dataset_id: str, episodes: list, observation_space: spaces.Space, action_space: spaces.Space
+):
     """Write episode buffers as a local Minari dataset (under $MINARI_DATASETS_PATH)."""
     import warnings
 

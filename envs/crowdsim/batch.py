@@ -107,7 +107,7 @@ class CrowdBatch:
         self.segments: np.ndarray | None = None
         self.max_segments = 0
         if self.observe_obstacles:
-            self.segments = _polygon_edges(self.polygons)
+            self.segments = polygon_edges(self.polygons)
             self.max_segments = max(1, len(self.segments))
         self.positions = np.zeros((num_envs, n_agents, 2))
         self.velocities = np.zeros((num_envs, n_agents, 2))
@@ -321,7 +321,8 @@ def _human_overlaps(positions: np.ndarray, radii: np.ndarray) -> np.ndarray:
     return ((dist < limit) & upper).sum(axis=(1, 2))
 
 
-def _polygon_edges(polygons: list[np.ndarray]) -> np.ndarray:
+def polygon_edges(polygons: list[np.ndarray]) -> np.ndarray:
+    """Edges of polygons (a 2-vertex polygon is one segment) as (E, 2, 2)."""
     edges = []
     for poly in polygons:
         poly = np.asarray(poly, dtype=np.float64)

@@ -81,12 +81,11 @@ class Renderer:
         self.plt.close(self.fig)
 
 
-def plot_trajectory(ax, trajectory: dict, *, title: str | None = None, obstacles=None, markers=None) -> None:
+def plot_trajectory(ax, trajectory: dict, *, title: str | None = None, markers=None) -> None:
     """RGL-style trajectory plot: start circles, goal stars, positions every second with time labels.
 
     :param trajectory: ``robot`` (T, 2), ``humans`` (T, n, 2), ``robot_goal`` (2,), ``human_goals``
-        (n, 2), ``radii`` (1 + n,), ``dt``.
-    :param obstacles: optional (E, 2, 2) segments to draw.
+        (n, 2), ``radii`` (1 + n,), ``dt`` and optionally ``obstacles`` (E, 2, 2) segments.
     :param markers: optional boolean (T,) -- steps to mark on the robot path (e.g. shield active).
     """
     import matplotlib.pyplot as plt
@@ -96,9 +95,8 @@ def plot_trajectory(ax, trajectory: dict, *, title: str | None = None, obstacles
     radii, dt = np.asarray(trajectory["radii"]), float(trajectory["dt"])
     cmap = plt.get_cmap(HUMAN_CMAP)
     every = max(1, int(round(1.0 / dt)))
-    if obstacles is not None:
-        for seg in np.asarray(obstacles):
-            ax.plot(seg[:, 0], seg[:, 1], color=OBSTACLE_COLOR, lw=3)
+    for seg in np.asarray(trajectory.get("obstacles", np.zeros((0, 2, 2)))):
+        ax.plot(seg[:, 0], seg[:, 1], color=OBSTACLE_COLOR, lw=3)
     for k in range(humans.shape[1]):
         color = cmap(k % 10)
         ax.plot(humans[:, k, 0], humans[:, k, 1], color=color, lw=1, alpha=0.7)

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from crowdsim.batch import CrowdBatch
+from crowdsim.batch import CrowdBatch, polygon_edges
 from crowdsim.env import build_config
 
 #: test case i has seed 1000 + i (CrowdNav's case offset for the test phase)
@@ -47,6 +47,7 @@ class Episode:
     rewards: np.ndarray  # (T,)
     separations: np.ndarray  # (T,) closest robot-human gap during each step
     extras: dict[str, np.ndarray] = field(default_factory=dict)  # per-step values a caller recorded
+    obstacles: np.ndarray = field(default_factory=lambda: np.zeros((0, 2, 2)))  # (E, 2, 2) static edges
 
     @property
     def success(self) -> bool:
@@ -61,6 +62,7 @@ class Episode:
             "human_goals": self.human_goals,
             "radii": self.radii,
             "dt": self.dt,
+            "obstacles": self.obstacles,
         }
 
 
@@ -161,6 +163,7 @@ def _run_chunk(act: PolicyFn, seeds: list[int], config, on_step, bar) -> list[Ep
                 rewards=rewards_arr[:t, b],
                 separations=sep_arr[:t, b],
                 extras=episode_extras,
+                obstacles=polygon_edges(layout.obstacles),
             )
         )
     return episodes

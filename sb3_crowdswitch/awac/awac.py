@@ -20,6 +20,7 @@ from stable_baselines3.common.utils import get_parameters_by_name, polyak_update
 from torch.nn import functional as F
 
 from sb3_crowdswitch.awac.policies import Actor, AWACPolicy, Critic, MlpPolicy, MultiInputPolicy
+from sb3_crowdswitch.extractors import is_crowd_observation_space
 
 SelfAWAC = TypeVar("SelfAWAC", bound="AWAC")
 
@@ -27,6 +28,8 @@ ADVANTAGE_MODES = ("clipped", "unclipped")
 WEIGHTING_MODES = ("exp", "softmax")
 # Room for online transitions when fine-tuning and no buffer_size was given (SB3's default buffer size).
 DEFAULT_ONLINE_BUFFER_SIZE = 1_000_000
+# per-sample statistics of a gradient step that train() logs as batch means (train/<name>)
+LOGGED_STATS = ("actor_loss", "critic_loss", "q_values", "q_pi", "advantage", "log_prob", "std")
 # Offline learn(): dump the logger every this many gradient steps unless log_interval is given.
 DEFAULT_OFFLINE_LOG_INTERVAL = 1000
 
@@ -38,14 +41,16 @@ DEFAULT_OFFLINE_LOG_INTERVAL = 1000
 
 
 def _check_column(name: str, tensor: th.Tensor, batch_size: int | None = None) -> None:
-    if tensor.dim() != 2 or tensor.shape[1] != 1 or (batch_size is not None and tensor.shape[0] != batch_size):
+    if (
+        tensor.dim() != 2
+        or tensor.shape[1] != 1
+        or (batch_size is not None and tensor.shape[0] != batch_size)
+    ):
         expected = f"({batch_size}, 1)" if batch_size is not None else "(B, 1)"
         raise ValueError(f"{name} must have shape {expected}, got {tuple(tensor.shape)}")
 
 
-def td_target(
-    rewards: th.Tensor, dones: th.Tensor, next_q: th.Tensor, gamma: float | th.Tensor
-) -> th.Tensor:
+def td_target(rewards: th.Tensor, dones: th.Tensor, next_q: th.Tensor, gamma: float | th.Tensor) -> th.Tensor:
     """Critic target ``y = r + gamma (1 - done) min_i Q'_i(s', a')`` (Algorithm 1 l.6 plus the done mask)."""
     batch = rewards.shape[0]
     for name, tensor in (("rewards", rewards), ("dones", dones), ("next_q", next_q)):
@@ -97,7 +102,10 @@ def _space_differences(expected: spaces.Space, got: spaces.Space, where: str) ->
     """Human-readable differences between two spaces (recursing into Dict spaces)."""
     if isinstance(expected, spaces.Dict) and isinstance(got, spaces.Dict):
         diffs: list[str] = []
-        missing, extra = sorted(set(expected.spaces) - set(got.spaces)), sorted(set(got.spaces) - set(expected.spaces))
+        missing, extra = (
+            sorted(set(expected.spaces) - set(got.spaces)),
+            sorted(set(got.spaces) - set(expected.spaces)),
+        )
         if missing:
             diffs.append(f"{where}: keys {missing} missing from the dataset")
         if extra:
@@ -114,7 +122,9 @@ def _space_differences(expected: spaces.Space, got: spaces.Space, where: str) ->
         if expected.dtype != got.dtype:
             diffs.append(f"{where}: env dtype {expected.dtype}, dataset dtype {got.dtype}")
         if not (np.allclose(expected.low, got.low) and np.allclose(expected.high, got.high)):
-            diffs.append(f"{where}: env bounds [{expected.low}, {expected.high}], dataset [{got.low}, {got.high}]")
+            diffs.append(
+                f"{where}: env bounds [{expected.low}, {expected.high}], dataset [{got.low}, {got.high}]"
+            )
         return diffs
     return [] if expected == got else [f"{where}: env {expected}, dataset {got}"]
 
@@ -159,7 +169,9 @@ def open_dataset(dataset: Any) -> tuple[Any, str]:
                 f"No local Minari dataset with id {dataset!r} under {str(get_dataset_path())!r} "
                 "(MINARI_DATASETS_PATH), and no file or directory of that name"
             ) from error
-    raise TypeError(f"dataset must be a minari.MinariDataset, a dataset id or a path, got {type(dataset).__name__}")
+    raise TypeError(
+        f"dataset must be a minari.MinariDataset, a dataset id or a path, got {type(dataset).__name__}"
+    )
 
 
 def _episode_arrays(dataset: Any, observation_space: spaces.Space) -> tuple[dict[str, Any], np.ndarray]:
@@ -195,9 +207,13 @@ def _episode_arrays(dataset: Any, observation_space: spaces.Space) -> tuple[dict
     return data, np.concatenate(episode_ids)
 
 
-def _check_arrays(data: dict[str, Any], observation_space: spaces.Space, action_space: spaces.Box, episode_ids) -> None:
+def _check_arrays(
+    data: dict[str, Any], observation_space: spaces.Space, action_space: spaces.Box, episode_ids
+) -> None:
     """Shapes as the spaces say and finite values, or a ValueError naming the field and the episode."""
-    subspaces = observation_space.spaces if isinstance(observation_space, spaces.Dict) else {None: observation_space}
+    subspaces = (
+        observation_space.spaces if isinstance(observation_space, spaces.Dict) else {None: observation_space}
+    )
     fields: list[tuple[str, np.ndarray, tuple[int, ...]]] = [
         ("actions", data["actions"], action_space.shape),
         ("rewards", data["rewards"], ()),
@@ -245,6 +261,46 @@ def _write_into_buffer(buffer: ReplayBuffer, data: dict[str, Any]) -> None:
     buffer.timeouts[:rows] = 0.0
     buffer.pos = rows % buffer.buffer_size
     buffer.full = rows == buffer.buffer_size
+
+
+def check_observation(observation: Any, observation_space: spaces.Space) -> None:
+    """
+    Raise a ValueError naming the key when an observation (single or batched) does not fit the space or holds
+    NaN/inf. Padded rows of the crowd observation (``mask == 0``) may hold anything: they have no influence.
+    """
+    subspaces = observation_space.spaces if isinstance(observation_space, spaces.Dict) else None
+    if subspaces is None:
+        if isinstance(observation_space, spaces.Box):
+            _check_finite("observation", np.asarray(observation))
+        return
+    if not isinstance(observation, dict):
+        raise ValueError(
+            f"Expected a dict observation with keys {list(subspaces)}, got {type(observation).__name__}"
+        )
+    missing = sorted(set(subspaces) - set(observation))
+    if missing:
+        raise ValueError(f"Observation is missing {missing} (expected keys {list(subspaces)})")
+    values = {key: np.asarray(observation[key]) for key in subspaces}
+    for key, sub in subspaces.items():
+        shape = values[key].shape
+        if isinstance(sub, spaces.Box) and shape != sub.shape and shape[1:] != sub.shape:
+            raise ValueError(
+                f"observation[{key!r}] has shape {shape}, expected {sub.shape} or (n_env, *{sub.shape})"
+            )
+    padded = None
+    if is_crowd_observation_space(observation_space):
+        padded = values["mask"] <= 0.5
+    for key, sub in subspaces.items():
+        if isinstance(sub, spaces.Box):
+            value = values[key]
+            if key == "humans" and padded is not None:
+                value = np.where(padded[..., None], 0.0, value)
+            _check_finite(f"observation[{key!r}]", value)
+
+
+def _check_finite(name: str, value: np.ndarray) -> None:
+    if np.issubdtype(value.dtype, np.floating) and not np.isfinite(value).all():
+        raise ValueError(f"{name} holds NaN or inf values")
 
 
 class AWAC(OffPolicyAlgorithm):
@@ -363,14 +419,13 @@ class AWAC(OffPolicyAlgorithm):
         opened = open_dataset(dataset) if dataset is not None else None
         if env is None and opened is not None:
             env = _recover_env(opened[0])
-        placeholder = buffer_size if buffer_size is not None else DEFAULT_ONLINE_BUFFER_SIZE
+        # with a dataset the buffer is rebuilt at the dataset's size right after setup: start it tiny
+        initial_buffer_size = 1 if opened is not None else (buffer_size or DEFAULT_ONLINE_BUFFER_SIZE)
         super().__init__(
             policy,
             env,  # type: ignore[arg-type]  # None only when loading (SB3 convention)
             learning_rate,
-            # with a dataset the buffer is rebuilt at its size right after setup (a zero-filled buffer costs
-            # untouched memory pages only)
-            1 if opened is not None and buffer_size is None else placeholder,
+            initial_buffer_size,
             learning_starts,
             batch_size,
             tau,
@@ -398,8 +453,7 @@ class AWAC(OffPolicyAlgorithm):
         self.offline = offline
         self.dataset_ref: str | None = None
         self._requested_buffer_size = buffer_size
-        self._dataset: Any = None  # the open MinariDataset; never saved
-        self._buffer_holds_dataset = False  # never saved: a loaded model starts with an empty buffer
+        self._dataset: Any = None  # the open MinariDataset; never saved (a loaded model reopens dataset_ref)
 
         if _init_setup_model:
             self._setup_model()
@@ -444,7 +498,7 @@ class AWAC(OffPolicyAlgorithm):
         n = len(data["rewards"])
         self.replay_buffer = self._make_buffer(self._buffer_capacity(n))
         _write_into_buffer(self.replay_buffer, data)
-        self._dataset, self.dataset_ref, self._buffer_holds_dataset = dataset, reference, True
+        self._dataset, self.dataset_ref = dataset, reference
         if self.verbose >= 1:
             print(f"Loaded {n} transitions from {dataset.total_episodes} episodes of {reference!r}")
 
@@ -453,7 +507,9 @@ class AWAC(OffPolicyAlgorithm):
         low, high = self.action_space.low, self.action_space.high
         outside = int(np.sum(np.any((actions < low - 1e-6) | (actions > high + 1e-6), axis=1)))
         if outside:
-            warnings.warn(f"{outside} dataset actions lie outside the action space and were clipped", stacklevel=3)
+            warnings.warn(
+                f"{outside} dataset actions lie outside the action space and were clipped", stacklevel=3
+            )
         return self.policy.scale_action(np.clip(actions, low, high)).astype(np.float32)
 
     def _buffer_capacity(self, n_transitions: int) -> int:
@@ -498,7 +554,6 @@ class AWAC(OffPolicyAlgorithm):
             self.load_dataset(source)
         else:
             self.replay_buffer = self._make_buffer(self._buffer_capacity(0))
-            self._buffer_holds_dataset = False
         return self
 
     def _ensure_offline_data(self) -> None:
@@ -521,17 +576,21 @@ class AWAC(OffPolicyAlgorithm):
         self._update_learning_rate([self.actor.optimizer, self.critic.optimizer])
         for _ in range(gradient_steps):
             replay_data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
-            stats = self._gradient_step(replay_data)
-            for key in ("actor_loss", "critic_loss", "q_values", "q_pi", "advantage", "log_prob", "std"):
-                self.logger.record_mean(f"train/{key}", stats[key].mean().item())
-            weights = stats["weights"]
-            self.logger.record_mean("train/mean_weight", weights.mean().item())
-            self.logger.record_mean("train/weight_max", weights.max().item())
-            if self.weighting == "exp" and self.max_weight is not None:
-                clipped = (weights >= self.max_weight * (1 - 1e-6)).float().mean().item()
-                self.logger.record_mean("train/weight_clipped_fraction", clipped)
+            self._record_stats(self._gradient_step(replay_data))
         self._n_updates += gradient_steps
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+
+    def _record_stats(self, stats: dict[str, th.Tensor]) -> None:
+        """Batch means (and the largest weight) into the logger, averaged until the next dump."""
+        weights = stats["weights"]
+        logged = {f"train/{key}": stats[key].mean() for key in LOGGED_STATS}
+        logged["train/mean_weight"] = weights.mean()
+        logged["train/weight_max"] = weights.max()
+        if self.weighting == "exp" and self.max_weight is not None:
+            logged["train/weight_clipped_fraction"] = (weights >= self.max_weight * (1 - 1e-6)).float().mean()
+        # one device->host copy per step rather than one per value
+        for key, value in zip(logged, th.stack(list(logged.values())).tolist(), strict=True):
+            self.logger.record_mean(key, value)
 
     def _gradient_step(self, replay_data: ReplayBufferSamples) -> dict[str, th.Tensor]:
         """One step of Algorithm 1 on a batch; returns detached per-sample tensors ``(B, 1)`` and the losses."""
@@ -556,7 +615,9 @@ class AWAC(OffPolicyAlgorithm):
             pi_actions = th.clamp(dist.sample(), -1.0, 1.0)
             q_data, q_pi = self._min_q_data_and_pi(obs, actions, pi_actions)
             advantages = q_data - q_pi
-            weights = awac_weights(advantages, self.awac_lambda, self.advantage, self.weighting, self.max_weight)
+            weights = awac_weights(
+                advantages, self.awac_lambda, self.advantage, self.weighting, self.max_weight
+            )
         # l.10: weighted maximum likelihood of the dataset actions
         log_prob = dist.log_prob(actions).sum(dim=-1).reshape(-1, 1)
         actor_loss = awac_actor_loss(log_prob, weights)
@@ -632,15 +693,34 @@ class AWAC(OffPolicyAlgorithm):
         callback.on_training_end()
         return self
 
+    def predict(
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """SB3's ``predict``, after checking the observation's keys, shapes and values (clear ValueErrors)."""
+        check_observation(observation, self.observation_space)
+        return super().predict(observation, state, episode_start, deterministic)
+
     def _excluded_save_params(self) -> list[str]:
         # the dataset is referenced by dataset_ref, never pickled (the replay buffer is excluded by SB3)
-        return [*super()._excluded_save_params(), "actor", "critic", "critic_target", "_dataset", "_buffer_holds_dataset"]
+        return [
+            *super()._excluded_save_params(),
+            "actor",
+            "critic",
+            "critic_target",
+            "_dataset",
+        ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "actor.optimizer", "critic.optimizer"], []
 
 
-def _check_hyperparameters(awac_lambda: float, advantage: str, weighting: str, max_weight: float | None) -> None:
+def _check_hyperparameters(
+    awac_lambda: float, advantage: str, weighting: str, max_weight: float | None
+) -> None:
     if not awac_lambda > 0:
         raise ValueError(f"awac_lambda must be > 0, got {awac_lambda}")
     if advantage not in ADVANTAGE_MODES:
