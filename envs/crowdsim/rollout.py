@@ -48,6 +48,8 @@ class Episode:
     separations: np.ndarray  # (T,) closest robot-human gap during each step
     extras: dict[str, np.ndarray] = field(default_factory=dict)  # per-step values a caller recorded
     obstacles: np.ndarray = field(default_factory=lambda: np.zeros((0, 2, 2)))  # (E, 2, 2) static edges
+    actions: np.ndarray | None = None  # (T, 2) the robot's actions, when recorded
+    observations: dict[str, np.ndarray] | None = None  # key -> (T + 1, ...), when recorded
 
     @property
     def success(self) -> bool:
@@ -84,6 +86,7 @@ def rollout(
     env_kwargs: dict | None = None,
     batch_size: int = 500,
     on_step: Callable[[dict, np.ndarray, np.ndarray], dict | None] | None = None,
+    record: bool = False,
     progress: bool = False,
 ) -> list[Episode]:
     """Run ``policy`` once on each case seed; returns the episodes in seed order.
@@ -95,7 +98,11 @@ def rollout(
     :param batch_size: cases run side by side.
     :param on_step: optional ``f(obs, actions, active) -> dict of (B,) arrays`` called each step; its values
         for active cases are stored per step in ``Episode.extras`` (e.g. whether a shield was active).
+    :param record: keep every observation and action in the episodes (for datasets).
     :param progress: show a tqdm progress bar over cases.
+
+    A policy with a ``start(case_seeds)`` method is told which cases the rows of the coming batch are
+    (per-episode behaviour such as mixtures needs it).
     """
     act = _as_policy_fn(policy)
     config = build_config(**(env_kwargs or {}))
@@ -107,25 +114,30 @@ def rollout(
         bar = tqdm(total=len(seeds), desc="episodes", leave=False)
     for start in range(0, len(seeds), batch_size):
         chunk = list(seeds[start : start + batch_size])
-        episodes.extend(_run_chunk(act, chunk, config, on_step, bar))
+        if hasattr(policy, "start"):
+            policy.start(chunk)
+        episodes.extend(_run_chunk(act, chunk, config, on_step, record, bar))
     if bar is not None:
         bar.close()
     return episodes
 
 
-def _run_chunk(act: PolicyFn, seeds: list[int], config, on_step, bar) -> list[Episode]:
+def _run_chunk(act: PolicyFn, seeds: list[int], config, on_step, record: bool, bar) -> list[Episode]:
     sim = CrowdBatch(config, num_envs=len(seeds))
     for b, seed in enumerate(seeds):
         sim.reset_env(b, sim.generate(seed))
     active = np.ones(len(seeds), dtype=bool)
     positions = [sim.positions.copy()]
-    rewards, separations, extras = [], [], []
+    rewards, separations, extras, observations, actions_taken = [], [], [], [], []
     outcomes = [""] * len(seeds)
     end_step = np.zeros(len(seeds), dtype=np.int64)
     step = 0
     while active.any():
         obs = sim.observe()
         actions = np.asarray(act(obs), dtype=np.float64).reshape(len(seeds), 2)
+        if record:
+            observations.append(obs)
+            actions_taken.append(actions)
         if on_step is not None:
             extras.append(on_step(obs, actions, active.copy()) or {})
         result = sim.step(actions, active=active)
@@ -140,6 +152,8 @@ def _run_chunk(act: PolicyFn, seeds: list[int], config, on_step, bar) -> list[Ep
         active &= ~done
         if bar is not None and done.any():
             bar.update(int(done.sum()))
+    if record:
+        observations.append(sim.observe())
     positions_arr = np.stack(positions)  # (T + 1, B, 1 + n, 2)
     rewards_arr, sep_arr = np.stack(rewards), np.stack(separations)
     episodes = []
@@ -164,6 +178,10 @@ def _run_chunk(act: PolicyFn, seeds: list[int], config, on_step, bar) -> list[Ep
                 separations=sep_arr[:t, b],
                 extras=episode_extras,
                 obstacles=polygon_edges(layout.obstacles),
+                actions=np.stack([a[b] for a in actions_taken[:t]]) if record else None,
+                observations={k: np.stack([o[k][b] for o in observations[: t + 1]]) for k in observations[0]}
+                if record
+                else None,
             )
         )
     return episodes
