@@ -18,6 +18,7 @@ import gymnasium as gym
 import minari
 import numpy as np
 from minari.data_collector import EpisodeBuffer
+from minari.dataset.minari_dataset import parse_dataset_id
 
 import crowdsim
 from crowdsim import LinearPolicy, ORCAPolicy
@@ -172,6 +173,12 @@ def collect(
     name = behavior if isinstance(behavior, str) else "custom"
     policy = make_behavior(behavior, seed)
     dataset_id = dataset_id or default_dataset_id(env_id, name, n_episodes, seed)
+    try:  # before anything touches the disk: a malformed id would leave a folder minari cannot list
+        version = parse_dataset_id(dataset_id)[-1]
+    except ValueError as err:
+        raise ValueError(f"bad dataset_id {dataset_id!r}: {err}") from None
+    if version is None:
+        raise ValueError(f"bad dataset_id {dataset_id!r}: it needs a version suffix such as '-v0'")
     if dataset_id in minari.list_local_datasets():
         if not overwrite:
             raise FileExistsError(f"local dataset {dataset_id!r} exists; pass overwrite=True to replace it")
@@ -180,12 +187,13 @@ def collect(
     episodes = rollout(policy, seeds, env_kwargs=options, record=True, progress=progress)
     env = gym.make(env_id, **(env_kwargs or {}))
     with warnings.catch_warnings():
-        # no public code URL to link; the metadata records the package version instead
-        warnings.filterwarnings("ignore", message=".*code_permalink.*")
+        # no public code URL or contact address to link; the metadata records the package version
+        warnings.filterwarnings("ignore", message=".*(code_permalink|author_email).*")
         dataset = minari.create_dataset_from_buffers(
             dataset_id=dataset_id,
             buffer=[_episode_buffer(i, e) for i, e in enumerate(episodes)],
             env=env,
+            eval_env=env,
             algorithm_name=f"crowdswitch-behavior:{name}",
             author="sb3-crowdswitch",
             description=f"{n_episodes} episodes of {env_id} driven by behaviour {name!r} {policy.describe()}",

@@ -90,6 +90,7 @@ def test_neighbor_dist_cutoff():
         return solve(pos, vel, 0.3, [[1.0, 0.0], [-1.0, 0.0]], 1.0, **KW)
 
     np.testing.assert_array_equal(run(10.5)[0], [1.0, 0.0])  # beyond neighbor_dist = 10: ignored
+    np.testing.assert_array_equal(run(10.0)[0], [1.0, 0.0])  # RVO2's test is distSq < neighborDist^2
     assert np.abs(run(9.5)[0] - [1.0, 0.0]).max() > 1e-3
 
 
@@ -766,6 +767,26 @@ def test_agrees_with_rvo2_at_obstacle_corners_and_segment_ends():
                     rvo_vel, rvo_lines, _ = _rvo2(scene, 0.25, 5.0, 10.0, 10, 2.0, polygons)
                     d = _lines(scene, obstacles=obstacles, time_horizon_obst=2.0)
                     _compare_with_rvo2(scene, d, rvo_vel, rvo_lines, stats)
+    # cases where RVO2's kd-tree traversal order (not the vertex order) decides between equidistant edges
+    unit_box = [
+        _square(0.5, 0.5, 0.5),
+        np.array([[-2.0, 2.0], [3.0, 2.0]]),
+        np.array([[2.0, -2.0], [2.0, 3.0]]),
+    ]
+    for polys, p, v, pref in (
+        (_POLYGONS, (-0.75, -3.25), (-0.19, 0.91), (0.25, -0.4)),
+        (unit_box, (1.5, 1.5), (-0.33, 0.31), (0.77, -0.62)),
+    ):
+        scene = dict(
+            positions=_f32([p]),
+            velocities=_f32([v]),
+            radii=np.array([0.3]),
+            pref_velocities=_f32([pref]),
+            max_speeds=np.array([1.0]),
+        )
+        rvo_vel, rvo_lines, _ = _rvo2(scene, 0.25, 5.0, 10.0, 10, 2.0, polys)
+        d = _lines(scene, obstacles=Obstacles(polys), time_horizon_obst=2.0)
+        _compare_with_rvo2(scene, d, rvo_vel, rvo_lines, stats)
     # segment approached end-on: projection parameter s == 1 exactly
     seg = [np.array([[0.0, 0.0], [1.0, 0.0]])]
     for y in (0.2, -0.2, 0.3, 0.0):
@@ -781,6 +802,26 @@ def test_agrees_with_rvo2_at_obstacle_corners_and_segment_ends():
         assert np.isfinite(d["velocities"]).all()
         _compare_with_rvo2(scene, d, rvo_vel, rvo_lines, stats)
     assert stats["max_err"] <= 1e-4 and stats["precision_cases"] == 0
+
+
+def test_agrees_with_rvo2_on_exact_degenerate_lp():
+    """An agent overlapping two neighbours on opposite sides: two exactly anti-parallel lines make LP1
+    infeasible (parallel-line branch), and LP3 meets an exact objective tie (takes the left extreme)."""
+    pytest.importorskip("pyrvo")
+    scene = dict(
+        positions=np.array([[0.0, 0.0], [1.0, 0.0], [-1.0, 0.0]]),
+        velocities=np.zeros((3, 2)),
+        radii=np.full(3, 0.6),
+        pref_velocities=np.zeros((3, 2)),
+        max_speeds=np.ones(3),
+    )
+    d = _lines(scene)
+    assert d["lp2_fail"][0] < d["valid"].shape[1]
+    rvo_vel, rvo_lines, _ = _rvo2(scene, 0.25, 5.0, 10.0, 10, 5.0)
+    stats = dict(solves=0, lp3=0, precision_cases=0, max_err=0.0)
+    _compare_with_rvo2(scene, d, rvo_vel, rvo_lines, stats)
+    assert stats["precision_cases"] == 0
+    np.testing.assert_allclose(d["velocities"][0], [0.0, -1.0], atol=1e-12)
 
 
 def test_multi_step_trajectory_matches_rvo2():

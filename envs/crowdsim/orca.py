@@ -859,7 +859,10 @@ def _build_lines(p: dict[str, Any]) -> dict[str, Any]:
     parts = []
     n_obst = 0
     if p["obstacles"] is not None and rows.size:
-        o = _obstacle_lines(p["obstacles"], px, py, vx, vy, r, vm, p["tau_obst"])
+        # Every branch is evaluated on every lane; lanes of other branches may overflow (an agent 1e-100
+        # from a vertex) but are never selected.
+        with np.errstate(over="ignore"):
+            o = _obstacle_lines(p["obstacles"], px, py, vx, vy, r, vm, p["tau_obst"])
         n_obst = o[0].shape[0]
         parts.append(o)
     order, ok = _neighbours(p, rows, px, py)
