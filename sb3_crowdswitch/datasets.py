@@ -174,11 +174,11 @@ def collect(
     policy = make_behavior(behavior, seed)
     dataset_id = dataset_id or default_dataset_id(env_id, name, n_episodes, seed)
     try:  # before anything touches the disk: a malformed id would leave a folder minari cannot list
-        version = parse_dataset_id(dataset_id)[-1]
-    except ValueError as err:
-        raise ValueError(f"bad dataset_id {dataset_id!r}: {err}") from None
-    if version is None:
-        raise ValueError(f"bad dataset_id {dataset_id!r}: it needs a version suffix such as '-v0'")
+        parse_dataset_id(dataset_id)
+    except (ValueError, TypeError):  # minari raises TypeError when the version is missing
+        raise ValueError(
+            f"bad dataset_id {dataset_id!r}: use (namespace/)name-v<version>, e.g. 'crowdswitch/square/mix-v0'"
+        ) from None
     if dataset_id in minari.list_local_datasets():
         if not overwrite:
             raise FileExistsError(f"local dataset {dataset_id!r} exists; pass overwrite=True to replace it")
