@@ -9,7 +9,6 @@ from __future__ import annotations
 import time
 
 import numpy as np
-
 from crowdsim import CrowdNavEnv, CrowdNavVectorEnv, LinearPolicy, ORCAPolicy
 from crowdsim.rollout import case_seeds, rollout
 
@@ -51,7 +50,9 @@ def main() -> None:
     for scenario in ("circle_crossing", "square_crossing"):
         for policy in (ORCAPolicy(), LinearPolicy()):
             seconds = _evaluation_time(policy, scenario)
-            print(f"500-case evaluation {scenario:16s} {type(policy).__name__:12s} {seconds:6.2f} s (target < 5 s)")
+            print(
+                f"500-case evaluation {scenario:16s} {type(policy).__name__:12s} {seconds:6.2f} s (target < 5 s)"
+            )
 
 
 if __name__ == "__main__":

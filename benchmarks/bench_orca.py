@@ -8,7 +8,14 @@ Figures are agent-updates per second: one new velocity for one agent. For pyrvo,
 is built once; each step sets every agent's position, velocity and preferred velocity from Python, calls
 do_step and reads the velocities back (what a batched environment must do with RVO2).
 
-Run: ``python benchmarks/bench_orca.py [--batches 1 64 512] [--seconds 1.0]``
+A second table repeats B = 512 with a square pillar (0.6 m wide) in the middle of the circle (obstacle
+lines, RVO2's obstacle kd-tree in pyrvo).
+
+Run: ``python benchmarks/bench_orca.py [--batches 1 64 512] [--seconds 1.0] [--malloc-warmup]``
+
+``--malloc-warmup`` allocates and frees one 4 MiB array first. glibc then raises its trim threshold and
+recycles the solver's ~100 KiB temporaries instead of returning them to the OS (and page-faulting them
+back) after every call; it is off by default because it is not what a fresh process sees.
 """
 
 from __future__ import annotations
@@ -23,6 +30,7 @@ from crowdsim import orca
 N_AGENTS = 6
 RADIUS = 0.3 + 0.01  # CrowdNav's ORCA padding
 KW = dict(dt=0.25, time_horizon=5.0, neighbor_dist=10.0, max_neighbors=10, time_horizon_obst=5.0)
+PILLAR = np.array([[-0.3, -0.3], [0.3, -0.3], [0.3, 0.3], [-0.3, 0.3]])
 
 
 def _pref(pos: np.ndarray, goal: np.ndarray) -> np.ndarray:
@@ -31,7 +39,9 @@ def _pref(pos: np.ndarray, goal: np.ndarray) -> np.ndarray:
     return np.where(dist > 1.0, d / np.maximum(dist, 1e-12), d)
 
 
-def make_scenes(batch: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def make_scenes(
+    batch: int, seed: int = 0, obstacles: orca.Obstacles | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(positions, velocities, pref_velocities), each (batch, 6, 2): mid-episode circle crossings."""
     rng = np.random.default_rng(seed)
     ang = rng.uniform(0.0, 2 * np.pi, (batch, N_AGENTS))
@@ -42,45 +52,43 @@ def make_scenes(batch: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.n
     vel = np.zeros_like(pos)
     stop = rng.integers(4, 21, batch)
     for t in range(20):
-        new = orca.solve(pos, vel, RADIUS, _pref(pos, goal), 1.0, **KW)
+        new = orca.solve(pos, vel, RADIUS, _pref(pos, goal), 1.0, obstacles=obstacles, **KW)
         go = (t < stop)[:, None, None]
         vel = np.where(go, new, vel)
         pos = np.where(go, pos + KW["dt"] * new, pos)
     return pos, vel, _pref(pos, goal)
 
 
-def _best_rate(fn, updates_per_call: int, seconds: float) -> tuple[float, float]:
-    """(agent-updates/s, seconds per call): best of several timing windows (robust to a busy machine)."""
-    fn()
-    calls = 1
-    t0 = time.perf_counter()
-    fn()
-    one = max(time.perf_counter() - t0, 1e-6)
-    calls = max(1, int(0.1 * seconds / one))
-    best = np.inf
-    deadline = time.perf_counter() + seconds
-    while True:
+def _best_rates(fns, seconds: float) -> list[float]:
+    """Best seconds per call of each function. Timing windows of the functions alternate until the budget is
+    spent, so that a busy machine slows them alike; the best window of each is kept."""
+    per_window = []
+    for fn in fns:
+        fn()
         t0 = time.perf_counter()
-        for _ in range(calls):
-            fn()
-        best = min(best, (time.perf_counter() - t0) / calls)
-        if time.perf_counter() > deadline:
-            break
-    return updates_per_call / best, best
+        fn()
+        per_window.append(max(1, int(0.05 * seconds / max(time.perf_counter() - t0, 1e-6))))
+    best = [np.inf] * len(fns)
+    deadline = time.perf_counter() + seconds * len(fns)
+    while time.perf_counter() < deadline:
+        for k, fn in enumerate(fns):
+            t0 = time.perf_counter()
+            for _ in range(per_window[k]):
+                fn()
+            best[k] = min(best[k], (time.perf_counter() - t0) / per_window[k])
+    return best
 
 
-def bench_numpy(pos, vel, pref, seconds: float, robot_only: bool = False) -> tuple[float, float]:
+def numpy_step(pos, vel, pref, robot_only: bool = False, obstacles=None):
     update = None
     if robot_only:
         update = np.zeros(pos.shape[:2], dtype=bool)
         update[:, 0] = True
-    n_updates = pos.shape[0] * (1 if robot_only else N_AGENTS)
-    return _best_rate(
-        lambda: orca.solve(pos, vel, RADIUS, pref, 1.0, update=update, **KW), n_updates, seconds
-    )
+    return lambda: orca.solve(pos, vel, RADIUS, pref, 1.0, update=update, obstacles=obstacles, **KW)
 
 
-def bench_pyrvo(pos, vel, pref, seconds: float):
+def pyrvo_step(pos, vel, pref, polygons=()):
+    """One do_step per scene on prebuilt simulators, state set from and read back to Python."""
     import pyrvo
 
     sims = []
@@ -88,11 +96,15 @@ def bench_pyrvo(pos, vel, pref, seconds: float):
         sim = pyrvo.RVOSimulator(KW["dt"], 10.0, 10, 5.0, 5.0, RADIUS, 1.0)
         for i in range(N_AGENTS):
             sim.add_agent(tuple(pos[b, i]), 10.0, 10, 5.0, 5.0, RADIUS, 1.0, tuple(vel[b, i]))
+        for poly in polygons:
+            sim.add_obstacle([tuple(v) for v in poly])
+        if len(polygons):
+            sim.process_obstacles()
         sims.append(sim)
     pos_l, vel_l, pref_l = pos.tolist(), vel.tolist(), pref.tolist()
     out = np.empty_like(vel)
 
-    def step() -> None:
+    def step() -> np.ndarray:
         for b, sim in enumerate(sims):
             p, v, q = pos_l[b], vel_l[b], pref_l[b]
             for i in range(N_AGENTS):
@@ -101,16 +113,38 @@ def bench_pyrvo(pos, vel, pref, seconds: float):
                 sim.set_agent_pref_velocity(i, q[i])
             sim.do_step()
             out[b] = [sim.get_agent_velocity(i).to_tuple() for i in range(N_AGENTS)]
+        return out
 
-    rate, per_call = _best_rate(step, pos.shape[0] * N_AGENTS, seconds)
-    return rate, per_call, out.copy()
+    return step
+
+
+def _row(batch: int, seconds: float, have_pyrvo: bool, polygons=()) -> str:
+    obstacles = orca.Obstacles(polygons) if len(polygons) else None
+    pos, vel, pref = make_scenes(batch, obstacles=obstacles)
+    # pyrvo is float32: both run on float32-representable inputs
+    pos, vel, pref = (a.astype(np.float32).astype(np.float64) for a in (pos, vel, pref))
+    ours = numpy_step(pos, vel, pref, obstacles=obstacles)
+    n_upd = batch * N_AGENTS
+    if not have_pyrvo:
+        (t_ours,) = _best_rates([ours], seconds)
+        return f"{batch:>5} {t_ours * 1e3:>13.3f} {n_upd / t_ours:>12,.0f}"
+    theirs = pyrvo_step(pos, vel, pref, polygons)
+    t_ours, t_theirs = _best_rates([ours, theirs], seconds)
+    diff = np.abs(ours() - theirs()).max(-1)
+    return (
+        f"{batch:>5} {t_ours * 1e3:>13.3f} {n_upd / t_ours:>12,.0f} {n_upd / t_theirs:>12,.0f}"
+        f" {t_theirs / t_ours:>7.2f} {diff.max():>9.1e} {(diff > 1e-4).mean():>8.2%}"
+    )
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 64, 512])
     ap.add_argument("--seconds", type=float, default=1.0, help="timing budget per measurement")
+    ap.add_argument("--malloc-warmup", action="store_true", help="allocate and free a 4 MiB array first")
     args = ap.parse_args()
+    if args.malloc_warmup:
+        np.ones(1 << 19).sum()
     try:
         import pyrvo  # noqa: F401
 
@@ -119,25 +153,20 @@ def main() -> None:
         have_pyrvo = False
     print(f"crowdsim.orca benchmark  numpy {np.__version__}  python {platform.python_version()}")
     print(f"{N_AGENTS} agents per scene (circle crossing, mid-episode), float64; pyrvo: {have_pyrvo}")
+    print("ratio = orca / pyrvo agent-updates/s; max|dv|, >1e-4: agreement with pyrvo on the timed scenes")
     header = (
         f"{'B':>5} {'orca ms/call':>13} {'orca upd/s':>12} {'pyrvo upd/s':>12} {'ratio':>7} {'max|dv|':>9}"
     )
-    print(header)
+    print(header + f" {'>1e-4':>8}")
     for batch in args.batches:
-        pos, vel, pref = make_scenes(batch)
-        rate, per_call = bench_numpy(pos, vel, pref, args.seconds)
-        line = f"{batch:>5} {per_call * 1e3:>13.3f} {rate:>12,.0f}"
-        if have_pyrvo:
-            # pyrvo is float32: compare on float32-representable inputs
-            p32, v32, q32 = (a.astype(np.float32).astype(np.float64) for a in (pos, vel, pref))
-            rvo_rate, _, rvo_out = bench_pyrvo(p32, v32, q32, args.seconds)
-            diff = np.abs(orca.solve(p32, v32, RADIUS, q32, 1.0, **KW) - rvo_out).max()
-            line += f" {rvo_rate:>12,.0f} {rate / rvo_rate:>7.2f} {diff:>9.1e}"
-        print(line)
-    robot_rate, robot_call = bench_numpy(*make_scenes(args.batches[-1]), args.seconds, robot_only=True)
+        print(_row(batch, args.seconds, have_pyrvo))
+    big = args.batches[-1]
+    print(f"with a square pillar (obstacle lines), B={big}:")
+    print(_row(big, args.seconds, have_pyrvo, [PILLAR]))
+    (robot_call,) = _best_rates([numpy_step(*make_scenes(big), robot_only=True)], args.seconds)
     print(
-        f"robot-only update (update[:, 0]), B={args.batches[-1]}: {robot_call * 1e3:.3f} ms/call, "
-        f"{robot_rate:,.0f} robot velocities/s"
+        f"robot-only update (update[:, 0]), B={big}: {robot_call * 1e3:.3f} ms/call, "
+        f"{big / robot_call:,.0f} robot velocities/s"
     )
 
 

@@ -25,7 +25,44 @@ def _collect(args: argparse.Namespace) -> int:
         overwrite=args.overwrite,
         progress=not args.no_progress,
     )
-    print(f"wrote dataset {dataset.spec.dataset_id}: {dataset.total_episodes} episodes, {dataset.total_steps} steps")
+    print(
+        f"wrote dataset {dataset.spec.dataset_id}: {dataset.total_episodes} episodes, {dataset.total_steps} steps"
+    )
+    return 0
+
+
+def _train(args: argparse.Namespace) -> int:
+    import json
+
+    from sb3_crowdswitch.training import train
+
+    _, report = train(
+        args.env,
+        args.algo,
+        seed=args.seed,
+        n_timesteps=args.n_timesteps,
+        save_path=args.out,
+        progress_bar=not args.no_progress,
+    )
+    print(json.dumps(report, indent=2))
+    print(f"saved {args.out}")
+    return 0
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    import json
+
+    import gymnasium as gym
+    from crowdsim.rollout import case_seeds, rollout, summarize
+
+    from sb3_crowdswitch.policies_io import load_policy
+
+    policy = load_policy(args.policy)
+    env_kwargs = dict(gym.spec(args.env).kwargs)
+    summary = summarize(
+        rollout(policy, case_seeds(args.cases), env_kwargs=env_kwargs, progress=not args.no_progress)
+    )
+    print(json.dumps(summary, indent=2))
     return 0
 
 
@@ -41,12 +78,30 @@ def build_parser() -> argparse.ArgumentParser:
     collect = commands.add_parser("collect", help="roll out a behaviour policy into a local Minari dataset")
     collect.add_argument("--env", default="crowdsim/SquareCrossing-v0", help="crowdsim environment id")
     collect.add_argument("--episodes", type=int, default=200)
-    collect.add_argument("--behavior", default="default", help="orca, linear, noisy_orca, noisy_linear, mixture, default")
+    collect.add_argument(
+        "--behavior", default="default", help="orca, linear, noisy_orca, noisy_linear, mixture, default"
+    )
     collect.add_argument("--seed", type=int, default=2000, help="episode i uses case seed SEED + i")
     collect.add_argument("--dataset-id", default=None)
     collect.add_argument("--overwrite", action="store_true")
     collect.add_argument("--no-progress", action="store_true")
     collect.set_defaults(handler=_collect)
+
+    train = commands.add_parser("train", help="train a policy with its zoo/hyperparams recipe")
+    train.add_argument("--algo", default="awac")
+    train.add_argument("--env", default="crowdsim/SquareCrossing-v0")
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--n-timesteps", type=int, default=None, help="override the recipe's gradient steps")
+    train.add_argument("--out", default="awac_square_crossing.zip", help="where to save the model")
+    train.add_argument("--no-progress", action="store_true")
+    train.set_defaults(handler=_train)
+
+    evaluate = commands.add_parser("evaluate", help="evaluate a policy over CrowdNav's test cases")
+    evaluate.add_argument("--policy", required=True, help="orca, linear, or the path of a saved AWAC model")
+    evaluate.add_argument("--env", default="crowdsim/CircleCrossing-v0")
+    evaluate.add_argument("--cases", type=int, default=500, help="test cases 0 .. N-1 (seeds 1000 + i)")
+    evaluate.add_argument("--no-progress", action="store_true")
+    evaluate.set_defaults(handler=_evaluate)
     return parser
 
 

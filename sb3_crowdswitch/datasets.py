@@ -14,15 +14,14 @@ import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
+import crowdsim
 import gymnasium as gym
 import minari
 import numpy as np
-from minari.data_collector import EpisodeBuffer
-from minari.dataset.minari_dataset import parse_dataset_id
-
-import crowdsim
 from crowdsim import LinearPolicy, ORCAPolicy
 from crowdsim.rollout import TRAIN_SEED_OFFSET, Episode, rollout
+from minari.data_collector import EpisodeBuffer
+from minari.dataset.minari_dataset import parse_dataset_id
 
 RULE_POLICIES = {"orca": ORCAPolicy, "linear": LinearPolicy}
 
@@ -45,10 +44,14 @@ class Behavior:
     def __post_init__(self) -> None:
         unknown = set(self.weights) - set(RULE_POLICIES)
         if unknown or not self.weights:
-            raise ValueError(f"behaviour weights must name policies from {sorted(RULE_POLICIES)}, got {dict(self.weights)}")
+            raise ValueError(
+                f"behaviour weights must name policies from {sorted(RULE_POLICIES)}, got {dict(self.weights)}"
+            )
         total = float(sum(self.weights.values()))
         if total <= 0 or any(w < 0 for w in self.weights.values()):
-            raise ValueError(f"behaviour weights must be non-negative and sum to > 0, got {dict(self.weights)}")
+            raise ValueError(
+                f"behaviour weights must be non-negative and sum to > 0, got {dict(self.weights)}"
+            )
         if self.noise_std < 0:
             raise ValueError(f"noise_std must be >= 0, got {self.noise_std}")
         self.names = list(self.weights)
@@ -75,7 +78,10 @@ class Behavior:
         return effective_actions(actions), None
 
     def describe(self) -> dict:
-        return {"weights": {n: float(p) for n, p in zip(self.names, self.probs, strict=True)}, "noise_std": self.noise_std}
+        return {
+            "weights": {n: float(p) for n, p in zip(self.names, self.probs, strict=True)},
+            "noise_std": self.noise_std,
+        }
 
 
 def effective_actions(actions: np.ndarray) -> np.ndarray:

@@ -13,15 +13,25 @@ import time
 from pathlib import Path
 
 import numpy as np
-
 from crowdsim import LinearPolicy, ORCAPolicy
 from crowdsim.rollout import Episode, case_seeds, rollout, summarize
+
 from sb3_crowdswitch.recipes import preset as load_preset
 
-TABLE_COLUMNS = ("success", "collision", "timeout", "nav_time_mean", "nav_time_std", "path_length", "min_dist")
+TABLE_COLUMNS = (
+    "success",
+    "collision",
+    "timeout",
+    "nav_time_mean",
+    "nav_time_std",
+    "path_length",
+    "min_dist",
+)
 
 
-def evaluate_baselines(settings: dict, progress: bool = True) -> tuple[dict, dict[str, dict[str, list[Episode]]]]:
+def evaluate_baselines(
+    settings: dict, progress: bool = True
+) -> tuple[dict, dict[str, dict[str, list[Episode]]]]:
     """ORCA and straight-line policies on every scenario of the preset."""
     seeds = case_seeds(settings["n_cases"])
     methods = {"ORCA": ORCAPolicy(), "Linear": LinearPolicy()}
@@ -31,7 +41,9 @@ def evaluate_baselines(settings: dict, progress: bool = True) -> tuple[dict, dic
         results[scenario], episodes[scenario] = {}, {}
         for name, policy in methods.items():
             start = time.perf_counter()
-            runs = rollout(policy, seeds, env_kwargs=options, batch_size=settings["batch_size"], progress=progress)
+            runs = rollout(
+                policy, seeds, env_kwargs=options, batch_size=settings["batch_size"], progress=progress
+            )
             metrics = summarize(runs)
             metrics["wall_time_s"] = time.perf_counter() - start
             results[scenario][name] = metrics
@@ -66,7 +78,9 @@ def render_tables(results: dict, paper: dict, settings: dict) -> str:
         for method, metrics in methods.items():
             lines.append(f"| {method} | " + " | ".join(_fmt(metrics.get(c)) for c in TABLE_COLUMNS) + " |")
         for method, metrics in paper.get(scenario, {}).items():
-            lines.append(f"| {method} (paper) | " + " | ".join(_fmt(metrics.get(c)) for c in TABLE_COLUMNS) + " |")
+            lines.append(
+                f"| {method} (paper) | " + " | ".join(_fmt(metrics.get(c)) for c in TABLE_COLUMNS) + " |"
+            )
         lines.append("")
     return "\n".join(lines)
 
@@ -77,11 +91,12 @@ def plot_trajectories(episodes: dict[str, list[Episode]], path: Path, n_examples
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
     from crowdsim.render import plot_trajectory
 
     methods = list(episodes)
-    fig, axes = plt.subplots(len(methods), n_examples, figsize=(3.2 * n_examples, 3.2 * len(methods)), squeeze=False)
+    fig, axes = plt.subplots(
+        len(methods), n_examples, figsize=(3.2 * n_examples, 3.2 * len(methods)), squeeze=False
+    )
     for row, method in enumerate(methods):
         for col, episode in enumerate(episodes[method][:n_examples]):
             ax = axes[row, col]
@@ -108,7 +123,9 @@ def run(out: str | Path, preset: str = "paper", progress: bool = True) -> dict:
     (out / "figures").mkdir(parents=True, exist_ok=True)
     settings = load_preset(preset)
     timings: dict[str, float] = {}
-    print(f"[reproduce] preset {preset!r}: {settings['n_cases']} cases x {len(settings['scenarios'])} scenarios")
+    print(
+        f"[reproduce] preset {preset!r}: {settings['n_cases']} cases x {len(settings['scenarios'])} scenarios"
+    )
 
     start = time.perf_counter()
     results, episodes = evaluate_baselines(settings, progress=progress)

@@ -51,7 +51,9 @@ def test_same_arguments_same_dataset():
 
 
 def test_mixture_picks_one_policy_per_episode():
-    dataset = collect(ENV_ID, 12, behavior={"weights": {"orca": 0.5, "linear": 0.5}}, dataset_id="test/mix-v0")
+    dataset = collect(
+        ENV_ID, 12, behavior={"weights": {"orca": 0.5, "linear": 0.5}}, dataset_id="test/mix-v0"
+    )
     kinds = []
     for episode in dataset.iterate_episodes():
         straight = np.allclose(episode.actions, [1.0, 0.0])

@@ -29,13 +29,16 @@ For each agent A (position p, velocity v, radius r, preferred velocity v_pref, m
    ``_linear_program3`` minimises the maximum penetration of the agent lines from k on, keeping obstacle
    lines hard, exactly like RVO2 (``RVO_EPSILON = 1e-5``).
 
-Vectorisation. Lines of all rows are padded to ``(M, L)`` arrays with a validity mask (obstacle slots
-first, then agent slots). Within one LP2, every LP1 sub-problem "line i against the lines before it" only
-depends on the lines and on the optimisation target, not on the current result, so all of them are solved
-at once (``_linear_program1``) and LP2 becomes a short sequential scan over the line index that picks which
-candidate is taken (or where it fails). LP3 runs on the compressed subset of failed rows, again line by
-line. Pairwise reductions are min/max/any only, so results do not depend on the padding and a batch gives
-bit-identical results to per-environment calls.
+Vectorisation. The updated agents form a flat set of M rows; their lines are padded to ``(L, M)``
+component arrays (line index first) with a validity mask, obstacle slots first, then agent slots. Within
+one LP2, every LP1 sub-problem "line i against the lines before it" depends only on the lines and on the
+optimisation target, not on the current result, so all of them are solved at once
+(``_linear_program1``) and LP2 becomes a short sequential scan over the line index that takes LP1's
+candidate where line i is violated, or records the first failing line (rows whose start point violates no
+line skip all this). ``_linear_program3`` works on the compressed subset of failed rows; for the same
+reason it solves the direction-mode LP2 of every candidate (line, row) at once, then replays RVO2's loop
+over the lines. Reductions over line slots are min/max/any only, so results do not depend on the padding:
+a batch gives bit-identical results to per-environment calls.
 
 Obstacles. :class:`Obstacles` replicates RVO2's obstacle structure, including the edge splits made by
 ``KdTree::buildObstacleTreeRecursive`` (same choice of split edges, same split vertices, same order), and
@@ -48,8 +51,13 @@ max speed and on everyone's positions, velocities and radii, so CrowdNav's per-a
 (self + observed others with preferred velocity 0) equal one centralised step, which is what :func:`solve`
 computes. ``visible`` lets agents ignore an invisible robot (which still avoids them), and ``update``
 restricts the work to the agents whose velocity is wanted. CrowdNav's +0.01 m radius padding of its ORCA
-policy is the caller's business: radii are used as given. RVO2 computes in float32; this module in
-float64, so results agree with RVO2 to about 1e-5 when RVO2 is given float32-representable inputs.
+policy is the caller's business: radii are used as given.
+
+Precision. RVO2 computes in float32, this module in float64: given float32-representable inputs the lines
+agree to ~1e-6 and velocities to ~1e-5, except for rare (~0.1 % in random dense crowds) LP3 solves whose
+result is not determined by float32 arithmetic (RVO2's own LP, run in float64, moves by > 1e-4 as well).
+Equally distant agent neighbours are ordered by agent index (RVO2: by its agent kd-tree), which only
+matters for exact ties.
 
 Deliberate additions (RVO2 would produce NaN): a zero-length relative vector in the collision branch
 (exactly coincident agents with equal velocities, or ``v_rel == p_rel / dt``) falls back to pushing the
@@ -101,7 +109,10 @@ class Obstacles:
     same order of vertex ids as ``RVOSimulator::processObstacles``).
 
     ``edges`` and ``len()`` describe the input geometry (one edge per segment, K edges per polygon, no
-    split pieces): use them for rendering and observations.
+    split pieces): use them for rendering and observations. RVO2's arrays, split vertices included, are
+    ``vertices``, ``next_vertex``, ``prev_vertex``, ``unit_dirs`` and ``is_convex`` (vertex i starts the
+    edge i -> next_vertex[i]). Building costs O(V^2) per tree level (V vertices): fine for walls and
+    pillars, slow for polygons with thousands of vertices.
     """
 
     def __init__(self, polygons: Iterable[ArrayLike]) -> None:
@@ -144,7 +155,9 @@ class Obstacles:
         self._pts, self._next, self._prev, self._dirs, self._convex = pts, nxt_l, prv_l, dirs, convex
         self._left: list[int] = [-1] * len(pts)
         self._right: list[int] = [-1] * len(pts)
+        self._pending: list[tuple[list[int], list[int]]] = []
         self._root = self._build_tree(list(range(len(pts))))
+        del self._pending
 
         v = len(pts)
         self.vertices: FloatArray = np.array(pts, dtype=np.float64).reshape(v, 2)
@@ -206,10 +219,31 @@ class Obstacles:
 
     # -- RVO2 obstacle kd-tree ------------------------------------------------------------------------------
     def _build_tree(self, ids: list[int]) -> int:
-        """KdTree::buildObstacleTreeRecursive; returns the root vertex id of the subtree (-1 if empty)."""
-        if not ids:
-            return -1
+        """KdTree::buildObstacleTreeRecursive, iteratively; returns the root vertex id (-1 if empty).
+
+        A depth-first stack that builds a node's left subtree before its right one, so that split vertices
+        get the same ids (creation order) as in RVO2's recursion."""
         pts, nxt = self._pts, self._next
+        root = -1
+        stack: list[tuple[list[int], int, bool]] = [(ids, -1, False)]  # (edges, parent, is right child)
+        while stack:
+            ids, parent, is_right = stack.pop()
+            if not ids:
+                continue
+            node = self._split_node(ids, pts, nxt)
+            if parent < 0:
+                root = node
+            elif is_right:
+                self._right[parent] = node
+            else:
+                self._left[parent] = node
+            left_ids, right_ids = self._pending.pop()
+            stack.append((right_ids, node, True))
+            stack.append((left_ids, node, False))
+        return root
+
+    def _split_node(self, ids: list[int], pts: list[tuple[float, float]], nxt: list[int]) -> int:
+        """One tree node: choose the splitting edge like RVO2 and partition (and split) the others."""
         n = len(ids)
         a = np.array([pts[i] for i in ids], dtype=np.float64)
         b = np.array([pts[nxt[i]] for i in ids], dtype=np.float64)
@@ -219,11 +253,11 @@ class Obstacles:
         j2 = (a[:, None, 0] - b[None, :, 0]) * ey[:, None] - (a[:, None, 1] - b[None, :, 1]) * ex[:, None]
         left = (j1 >= -RVO_EPSILON) & (j2 >= -RVO_EPSILON)
         right = ~left & (j1 <= RVO_EPSILON) & (j2 <= RVO_EPSILON)
+        both = ~left & ~right & ~np.eye(n, dtype=bool)
         np.fill_diagonal(left, False)
         np.fill_diagonal(right, False)
-        off = ~np.eye(n, dtype=bool)
-        n_left = (left | (~left & ~right & off)).sum(1)
-        n_right = (right | (~left & ~right & off)).sum(1)
+        n_left = (left | both).sum(1)
+        n_right = (right | both).sum(1)
         # RVO2 keeps the first i minimising (max(left, right), min(left, right)); lexsort is stable.
         best = int(np.lexsort((np.minimum(n_left, n_right), np.maximum(n_left, n_right)))[0])
 
@@ -263,8 +297,7 @@ class Obstacles:
                 else:
                     right_ids.append(j)
                     left_ids.append(new)
-        self._left[i1] = self._build_tree(left_ids)
-        self._right[i1] = self._build_tree(right_ids)
+        self._pending.append((left_ids, right_ids))
         return i1
 
     def _finish_tree(self) -> None:
@@ -275,18 +308,20 @@ class Obstacles:
         size_r = np.zeros(v)
         in_left = np.zeros((v, v))
         in_right = np.zeros((v, v))
-
-        def visit(node: int) -> list[int]:
-            if node < 0:
-                return []
-            sub_l = visit(self._left[node])
-            sub_r = visit(self._right[node])
+        # post-order without recursion: members[node] = the vertices of node's subtree
+        members: dict[int, list[int]] = {-1: []}
+        order: list[int] = []
+        stack = [self._root] if self._root >= 0 else []
+        while stack:
+            node = stack.pop()
+            order.append(node)
+            stack.extend(c for c in (self._left[node], self._right[node]) if c >= 0)
+        for node in reversed(order):  # children before parents
+            sub_l, sub_r = members[self._left[node]], members[self._right[node]]
             size_l[node], size_r[node] = len(sub_l), len(sub_r)
             in_left[node, sub_l] = 1.0
             in_right[node, sub_r] = 1.0
-            return [node, *sub_l, *sub_r]
-
-        visit(self._root)
+            members[node] = [node, *sub_l, *sub_r]
         self._size_l, self._size_r, self._in_left, self._in_right = size_l, size_r, in_left, in_right
 
     def _edge_rank(self, side_left: BoolArray) -> FloatArray:
@@ -325,19 +360,6 @@ def _unit(x: FloatArray, y: FloatArray) -> tuple[FloatArray, FloatArray]:
 # Linear programs (RVO2 linearProgram1/2/3). Lines are (L, R) component arrays: line index first, rows last.
 # --------------------------------------------------------------------------------------------------------
 
-_PAIR_CACHE: dict[int, tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.intp]]] = {}
-
-
-def _pairs(n: int) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.intp]]:
-    """Pairs (i, j), j < i < n, grouped by i, and the start of each group i = 1..n-1 (for reduceat)."""
-    tab = _PAIR_CACHE.get(n)
-    if tab is None:
-        ii = np.concatenate([np.full(i, i, dtype=np.intp) for i in range(1, n)])
-        jj = np.concatenate([np.arange(i, dtype=np.intp) for i in range(1, n)])
-        starts = np.array([i * (i - 1) // 2 for i in range(1, n)], dtype=np.intp)
-        tab = _PAIR_CACHE[n] = (ii, jj, starts)
-    return tab
-
 
 def _linear_program1(
     dx: FloatArray,
@@ -345,47 +367,46 @@ def _linear_program1(
     px: FloatArray,
     py: FloatArray,
     valid: BoolArray,
+    line: int,
     radius: FloatArray,
     optx: FloatArray,
     opty: FloatArray,
     direction_opt: bool,
 ) -> tuple[BoolArray, FloatArray, FloatArray]:
-    """RVO2 ``linearProgram1`` for every line i of every row at once, against the valid lines j < i.
+    """RVO2 ``linearProgram1``: optimise on line ``line`` inside the speed disk, subject to the valid lines
+    before it. Lines are ``(>= line + 1, S)`` arrays of the S rows concerned; ``radius``/``opt`` ``(S,)``.
 
-    Lines are ``(L, R)``, ``radius``/``opt`` ``(R,)``. Returns ``(feasible, x, y)``, each ``(L, R)``: whether
-    the part of line i inside the speed disk survives the earlier lines, and LP1's result on it (the point
-    closest to ``opt`` or, in direction mode, the extreme along ``opt``). LP1 never reads the current LP2
-    result, which is why it can be evaluated for all i up front.
+    Returns ``(feasible, x, y)``: False where the disk misses the line or the earlier lines leave nothing
+    of it (``tLeft > tRight``, or a parallel line excluding it); otherwise the point closest to ``opt``
+    or, in direction mode, the extreme of the segment along ``opt``.
     """
-    dot = px * dx + py * dy
-    disc = dot * dot + radius * radius - (px * px + py * py)
+    dix, diy, pix, piy = dx[line], dy[line], px[line], py[line]
+    dot = pix * dix + piy * diy
+    disc = dot * dot + radius * radius - (pix * pix + piy * piy)
     sq = np.sqrt(np.maximum(disc, 0.0))
     t_left = -dot - sq
     t_right = -dot + sq
     feasible = disc >= 0.0
-    n = dx.shape[0]
-    if n > 1:
-        ii, jj, starts = _pairs(n)
-        dix, diy, djx, djy = dx[ii], dy[ii], dx[jj], dy[jj]
+    if line:
+        djx, djy, vj = dx[:line], dy[:line], valid[:line]
         denom = dix * djy - diy * djx  # det(d_i, d_j)
-        numer = djx * (py[ii] - py[jj]) - djy * (px[ii] - px[jj])  # det(d_j, p_i - p_j)
-        vj = valid[jj]
+        numer = djx * (piy - py[:line]) - djy * (pix - px[:line])  # det(d_j, p_i - p_j)
         parallel = np.abs(denom) <= RVO_EPSILON
         t = numer / np.where(parallel, 1.0, denom)
-        # Line j bounds line i on the right when det > 0, on the left when det < 0 (parallel: no bound).
-        bound_r = t + _OFF_R.take((vj & (denom > RVO_EPSILON)).view(np.uint8))
-        bound_l = t + _OFF_L.take((vj & (denom < -RVO_EPSILON)).view(np.uint8))
-        blocked = (vj & parallel & (numer < 0.0)).view(np.uint8)  # parallel and i outside j: infeasible
-        np.minimum(t_right[1:], np.minimum.reduceat(bound_r, starts, axis=0), out=t_right[1:])
-        np.maximum(t_left[1:], np.maximum.reduceat(bound_l, starts, axis=0), out=t_left[1:])
-        feasible[1:] &= np.maximum.reduceat(blocked, starts, axis=0) == 0
+        # Line j bounds line i on the right when det > 0, on the left when det < 0 (parallel: no bound);
+        # min/max are exact, so reducing over all j at once equals RVO2's early-exit loop.
+        np.minimum(
+            t_right, (t + _OFF_R.take((vj & (denom > RVO_EPSILON)).view(np.uint8))).min(0), out=t_right
+        )
+        np.maximum(t_left, (t + _OFF_L.take((vj & (denom < -RVO_EPSILON)).view(np.uint8))).max(0), out=t_left)
+        feasible &= ~(vj & parallel & (numer < 0.0)).any(0)  # parallel, and line i outside line j
     feasible &= t_left <= t_right
     if direction_opt:
-        t = np.where(optx * dx + opty * dy > 0.0, t_right, t_left)
+        t = np.where(optx * dix + opty * diy > 0.0, t_right, t_left)
     else:
         # Clamp of the projection (RVO2's if/else chain; identical whenever the line is feasible).
-        t = np.minimum(np.maximum(dx * (optx - px) + dy * (opty - py), t_left), t_right)
-    return feasible, px + t * dx, py + t * dy
+        t = np.minimum(np.maximum(dix * (optx - pix) + diy * (opty - piy), t_left), t_right)
+    return feasible, pix + t * dix, piy + t * diy
 
 
 def _linear_program2(
@@ -401,8 +422,9 @@ def _linear_program2(
 ) -> tuple[FloatArray, FloatArray, NDArray[np.intp]]:
     """RVO2 ``linearProgram2``: incremental 2-D LP over the lines ``(L, R)`` in order.
 
-    Returns ``(x, y, fail)``: the result and, per row, the index of the first line whose LP1 failed (the
-    result is then the last feasible one), or ``L`` on success.
+    Each line in turn: the rows whose current result violates it run LP1 on it (compressed to those
+    rows); a row whose LP1 fails stops there. Returns ``(x, y, fail)``: the result and, per row, the index
+    of the first failing line (the result is then the last feasible one), or ``L`` on success.
     """
     n, n_rows = dx.shape
     if direction_opt:
@@ -414,21 +436,29 @@ def _linear_program2(
         rx = np.where(out, optx / norm * radius, optx)
         ry = np.where(out, opty / norm * radius, opty)
     fail = np.full(n_rows, n, dtype=np.intp)
-    if n == 0:
-        return rx, ry, fail
-    feasible, cx, cy = _linear_program1(dx, dy, px, py, valid, radius, optx, opty, direction_opt)
-    alive = valid.copy()
+    alive = np.ones(n_rows, dtype=bool)
     for i in range(n):
         viol = dx[i] * (py[i] - ry) - dy[i] * (px[i] - rx) > 0.0
-        viol &= alive[i]
-        take = viol & feasible[i]
-        rx = np.where(take, cx[i], rx)
-        ry = np.where(take, cy[i], ry)
-        bad = viol > feasible[i]
-        if bad.any():
+        viol &= valid[i]
+        viol &= alive
+        rows = np.flatnonzero(viol)
+        if rows.size == 0:
+            continue
+        sub = slice(0, i + 1)
+        ok, cx, cy = _linear_program1(
+            dx[sub, rows], dy[sub, rows], px[sub, rows], py[sub, rows], valid[sub, rows], i,
+            radius[rows], optx[rows], opty[rows], direction_opt,
+        )  # fmt: skip
+        rx[rows] = np.where(ok, cx, rx[rows])
+        ry[rows] = np.where(ok, cy, ry[rows])
+        if not ok.all():
+            bad = rows[~ok]
             fail[bad] = i
-            alive[i + 1 :] &= ~bad
+            alive[bad] = False
     return rx, ry, fail
+
+
+_LP3_BLOCK = 1 << 21  # LP3 sub-problems per block x lines^2 (bounds the temporaries)
 
 
 def _linear_program3(
@@ -448,36 +478,58 @@ def _linear_program3(
     hard. Line i is handled when it is violated by more than the current distance: LP2 in direction mode
     on [obstacle lines, bisectors of lines n_obst..i-1 with line i], optimising along line i's inward
     normal; a failure of that LP2 (floating-point only) keeps the previous result."""
-    n = dx.shape[0]
-    dist = np.zeros(rx.shape[0])
-    rx, ry = rx.copy(), ry.copy()
-    for i in range(int(begin.min()), n):
-        act = (dx[i] * (py[i] - ry) - dy[i] * (px[i] - rx) > dist) & valid[i] & (i >= begin)
-        rows = np.flatnonzero(act)
-        if rows.size == 0:
-            continue
-        dix, diy, pix, piy = dx[i, rows], dy[i, rows], px[i, rows], py[i, rows]
-        ldx, ldy = dx[:n_obst, rows], dy[:n_obst, rows]
-        lpx, lpy, lv = px[:n_obst, rows], py[:n_obst, rows], valid[:n_obst, rows]
-        if i > n_obst:
-            djx, djy = dx[n_obst:i, rows], dy[n_obst:i, rows]
-            pjx, pjy = px[n_obst:i, rows], py[n_obst:i, rows]
+    # The LP2 of line i does not depend on the current result (it starts from the normal of line i), so the
+    # sub-problems of every candidate (line i, row) are solved at once; then a short scan over i applies
+    # them where line i is violated by more than the current distance, exactly as RVO2's loop does.
+    n, n_rows = dx.shape
+    i0 = int(begin.min())
+    cand = valid[i0:] & (np.arange(i0, n)[:, None] >= begin)
+    li, fr = np.nonzero(cand)
+    li += i0
+    n_bis = max(n - 1 - n_obst, 0)  # bisector slots for lines j = n_obst .. n - 2
+    n_proj = n_obst + n_bis
+    qx = np.empty(li.size)
+    qy = np.empty(li.size)
+    qok = np.empty(li.size, dtype=bool)
+    block = max(1, _LP3_BLOCK // max(1, n_proj * n_proj))
+    for s0 in range(0, li.size, block):
+        i, f = li[s0 : s0 + block], fr[s0 : s0 + block]
+        dix, diy, pix, piy = dx[i, f], dy[i, f], px[i, f], py[i, f]
+        ldx, ldy, lpx, lpy, lv = (
+            dx[:n_obst, f],
+            dy[:n_obst, f],
+            px[:n_obst, f],
+            py[:n_obst, f],
+            valid[:n_obst, f],
+        )
+        if n_bis:
+            j = slice(n_obst, n - 1)
+            djx, djy, pjx, pjy = dx[j, f], dy[j, f], px[j, f], py[j, f]
             det = dix * djy - diy * djx
             parallel = np.abs(det) <= RVO_EPSILON
             same = parallel & (dix * djx + diy * djy > 0.0)  # same direction: no bisector
-            s = (djx * (piy - pjy) - djy * (pix - pjx)) / np.where(parallel, 1.0, det)
-            bpx = np.where(parallel, 0.5 * (pix + pjx), pix + s * dix)
-            bpy = np.where(parallel, 0.5 * (piy + pjy), piy + s * diy)
+            t = (djx * (piy - pjy) - djy * (pix - pjx)) / np.where(parallel, 1.0, det)
+            bpx = np.where(parallel, 0.5 * (pix + pjx), pix + t * dix)
+            bpy = np.where(parallel, 0.5 * (piy + pjy), piy + t * diy)
             bdx, bdy = _unit(djx - dix, djy - diy)
+            bv = valid[j, f] & ~same & (np.arange(n_obst, n - 1)[:, None] < i)  # only lines j < i
             ldx, ldy = np.concatenate([ldx, bdx]), np.concatenate([ldy, bdy])
-            lpx, lpy = np.concatenate([lpx, bpx]), np.concatenate([lpy, bpy])
-            lv = np.concatenate([lv, valid[n_obst:i, rows] & ~same])
-        qx, qy, qfail = _linear_program2(ldx, ldy, lpx, lpy, lv, radius[rows], -diy, dix, True)
-        ok = qfail == ldx.shape[0]
-        nx = np.where(ok, qx, rx[rows])
-        ny = np.where(ok, qy, ry[rows])
-        rx[rows], ry[rows] = nx, ny
-        dist[rows] = dix * (piy - ny) - diy * (pix - nx)
+            lpx, lpy, lv = np.concatenate([lpx, bpx]), np.concatenate([lpy, bpy]), np.concatenate([lv, bv])
+        bx, by, bfail = _linear_program2(ldx, ldy, lpx, lpy, lv, radius[f], -diy, dix, True)
+        qx[s0 : s0 + block], qy[s0 : s0 + block], qok[s0 : s0 + block] = bx, by, bfail == n_proj
+    cx = np.zeros((n, n_rows))
+    cy = np.zeros((n, n_rows))
+    ok = np.zeros((n, n_rows), dtype=bool)
+    cx[li, fr], cy[li, fr], ok[li, fr] = qx, qy, qok
+    dist = np.zeros(n_rows)
+    for i in range(i0, n):
+        act = (dx[i] * (py[i] - ry) - dy[i] * (px[i] - rx) > dist) & cand[i - i0]
+        if not act.any():
+            continue
+        take = act & ok[i]  # a failed LP2 (floating-point only) keeps the previous result
+        rx = np.where(take, cx[i], rx)
+        ry = np.where(take, cy[i], ry)
+        dist = np.where(act, dx[i] * (py[i] - ry) - dy[i] * (px[i] - rx), dist)
     return rx, ry
 
 
@@ -502,21 +554,33 @@ def _agent_lines(
     inv_dt: float,
 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
     """Agent-agent ORCA lines (half responsibility); self arrays (R,), neighbour arrays (K, R)."""
+    # (in-place arithmetic where it is free: fewer large temporaries, same operations as RVO2)
     rpx, rpy = opx - px, opy - py  # p_B - p_A
     rvx, rvy = vx - ovx, vy - ovy  # v_A - v_B
-    dist_sq = rpx * rpx + rpy * rpy
+    dist_sq = rpx * rpx
+    dist_sq += rpy * rpy
     comb = r + orad
     comb_sq = comb * comb
     free = dist_sq > comb_sq
     # w: from the cut-off centre (p / tau, or p / dt when already overlapping) to the relative velocity.
     inv_t = np.where(free, inv_tau, inv_dt)
-    wx, wy = rvx - inv_t * rpx, rvy - inv_t * rpy
-    w_sq = wx * wx + wy * wy
-    dot1 = wx * rpx + wy * rpy
-    circ = (dot1 < 0.0) & (dot1 * dot1 > comb_sq * w_sq)
+    wx = np.subtract(rvx, inv_t * rpx)
+    wy = np.subtract(rvy, inv_t * rpy)
+    w_sq = wx * wx
+    w_sq += wy * wy
+    tmp = wx * rpx
+    tmp += wy * rpy  # dot(w, p)
+    circ = tmp < 0.0
+    tmp *= tmp
+    circ &= tmp > comb_sq * w_sq
     circ |= ~free  # the overlapping case always projects on the (dt) cut-off circle
-    w_len = np.sqrt(w_sq)
-    u_len = comb * inv_t - w_len
+    # Legs: left when det(p, w) > 0, else right (so an exactly head-on pair, det == 0, goes right).
+    np.multiply(rpx, wy, out=tmp)
+    tmp -= rpy * wx
+    left = tmp > 0.0
+    w_len = np.sqrt(w_sq, out=w_sq)
+    u_len = comb * inv_t
+    u_len -= w_len
     zero = w_len == 0.0
     if zero.any():
         # RVO2 divides by |w| = 0 here (coincident agents with equal velocities, or v_rel == p_rel / dt):
@@ -525,21 +589,46 @@ def _agent_lines(
         fx = np.where(dist_sq > 0.0, fx, np.where(other_after, -1.0, 1.0))
         wx, wy = np.where(zero, fx, wx), np.where(zero, fy, wy)
         w_len = np.where(zero, 1.0, w_len)
-    uwx, uwy = wx / w_len, wy / w_len
+    wx /= w_len  # unit w
+    wy /= w_len
 
-    # Legs: left when det(p, w) > 0, else right (so an exactly head-on pair, det == 0, goes right).
-    leg = np.sqrt(np.maximum(dist_sq - comb_sq, 0.0))
-    leg *= (rpx * wy - rpy * wx > 0.0) * 2.0 - 1.0  # signed leg length: + left, - right
+    leg = np.subtract(dist_sq, comb_sq, out=comb_sq)
+    np.maximum(leg, 0.0, out=leg)
+    np.sqrt(leg, out=leg)
+    leg *= left * 2.0 - 1.0  # signed leg length: + left, - right
     ds = np.where(free, dist_sq, 1.0)
-    lx = (rpx * leg - rpy * comb) / ds
-    ly = (rpx * comb + rpy * leg) / ds
-    dot2 = rvx * lx + rvy * ly
+    lx = rpx * leg
+    lx -= rpy * comb
+    lx /= ds
+    ly = rpx * comb
+    ly += rpy * leg
+    ly /= ds
+    dot2 = rvx * lx
+    dot2 += rvy * ly
 
-    dirx = np.where(circ, uwy, lx)
-    diry = np.where(circ, -uwx, ly)
-    ux = np.where(circ, u_len * uwx, dot2 * lx - rvx)
-    uy = np.where(circ, u_len * uwy, dot2 * ly - rvy)
-    return dirx, diry, vx + 0.5 * ux, vy + 0.5 * uy
+    # Branch selection by exact 0/1 blends (all values are finite): much faster than np.where on
+    # unpredictable masks.
+    on = circ.astype(np.float64)
+    off = 1.0 - on
+    dirx = wy * on
+    dirx += lx * off
+    diry = wx * on
+    np.negative(diry, out=diry)
+    diry += ly * off
+    # u: circle u_len * unit(w); leg (v_rel . d) d - v_rel. Line point = v + u / 2.
+    ux = np.multiply(dot2, lx, out=lx)
+    ux -= rvx
+    ux *= off
+    ux += (u_len * wx) * on
+    uy = np.multiply(dot2, ly, out=ly)
+    uy -= rvy
+    uy *= off
+    uy += (u_len * wy) * on
+    ux *= 0.5
+    ux += vx
+    uy *= 0.5
+    uy += vy
+    return dirx, diry, ux, uy
 
 
 def _obstacle_lines(

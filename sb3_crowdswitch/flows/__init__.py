@@ -1,0 +1,18 @@
+"""Graph normalizing flow (GATv2 affine couplings) and the switching administrator built on it."""
+
+from sb3_crowdswitch.flows.administrator import SETTINGS, FlowAdministrator
+from sb3_crowdswitch.flows.coupling import GATv2AffineCoupling, GATv2Conditioner
+from sb3_crowdswitch.flows.data import HUMAN_FEATURES
+from sb3_crowdswitch.flows.flow import GraphFlow, block_masks
+from sb3_crowdswitch.flows.graph import crowd_graph
+
+__all__ = [
+    "HUMAN_FEATURES",
+    "SETTINGS",
+    "FlowAdministrator",
+    "GATv2AffineCoupling",
+    "GATv2Conditioner",
+    "GraphFlow",
+    "block_masks",
+    "crowd_graph",
+]

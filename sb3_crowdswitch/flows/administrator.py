@@ -1,0 +1,534 @@
+"""FlowAdministrator: the paper's switching administrator, a graph normalizing flow scoring crowd familiarity."""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from sb3_crowdswitch.flows.data import HUMAN_FEATURES, crowd_arrays, dataset_states, feature_indices
+from sb3_crowdswitch.flows.flow import GraphFlow
+from sb3_crowdswitch.flows.graph import crowd_graph
+
+FILE_FORMAT = "sb3_crowdswitch.FlowAdministrator"
+FILE_VERSION = 1
+SCORE_MODES = ("latent", "nll")
+NORMALIZATIONS = ("sum", "node", "zstat")
+THRESHOLD_MODES = ("mean", "quantile")
+
+#: the decision settings of each named setting (the network and training options are shared)
+SETTINGS: dict[str, dict[str, Any]] = {
+    # eq. 10 summed over pedestrians, threshold = mean training score, memoryless switch (eq. 9)
+    "paper": {
+        "score_mode": "latent",
+        "normalize": "sum",
+        "threshold_mode": "mean",
+        "false_alarm": 0.05,
+        "exit_false_alarm": None,
+        "min_dwell": 1,
+    },
+    # same score made comparable across crowd sizes, a held-out quantile for a 5 % false-alarm rate,
+    # hysteresis (leave the fallback below the 80th percentile) and a 1 s minimum stay on the fallback
+    "calibrated": {
+        "score_mode": "latent",
+        "normalize": "zstat",
+        "threshold_mode": "quantile",
+        "false_alarm": 0.05,
+        "exit_false_alarm": 0.2,
+        "min_dwell": 4,
+    },
+}
+DECISION_KEYS = tuple(SETTINGS["paper"]) + ("empty_score",)
+_PRESET: Any = object()  # "take the setting's value" (None is a meaningful exit_false_alarm: no hysteresis)
+
+
+class FlowAdministrator:
+    """
+    Switching administrator of Matsumoto et al. (Sec. IV.B-C): a graph normalizing flow over the pedestrians
+    of a crowd state; the higher :meth:`score`, the less familiar the state, and a shield hands control to the
+    rule-based fallback when it exceeds :attr:`threshold`.
+
+    Nodes are the valid pedestrian rows of the observation (``mask`` 1) of a fully connected graph, with the
+    robot-centric features ``features`` standardised by the training data's statistics -- no learned encoder,
+    because an encoder trained jointly with the flow can shrink its features for free and collapse the
+    likelihood (``docs``/``flows_shields.md`` section 2).  The flow is ``depth`` blocks of RealNVP affine
+    couplings (mask ``b`` on the features, then ``1 - b``; eqs. 7-8) whose scale and shift are GATv2 nets
+    over the pedestrian graph, with bounded log-scales and a standard normal prior per node.  The score is
+    invariant to the order of pedestrians and ignores padded rows.
+
+    Scores (``score_mode``): ``"latent"`` is eq. 10, ``-log p_Z(f(s))``; ``"nll"`` is the full
+    ``-log p_X(s)`` (eq. 10 plus the flow's and the standardisation's log-determinants).  Both are sums over
+    pedestrians, so they grow with the crowd; ``normalize`` makes them comparable across crowd sizes:
+    ``"sum"`` (the paper), ``"node"`` (mean per pedestrian) or ``"zstat"`` (``(tau - N m) / (sqrt(N) s)``
+    with the per-pedestrian mean ``m`` and spread ``s`` of the training scores, which equalises the mean and
+    the spread across N -- for the latent score under the model it is the chi-square z-statistic).
+    An empty crowd has no density to speak of; it scores ``empty_score`` (default ``-inf``: always
+    familiar, so the learned policy keeps control when nobody is around; pass ``+inf`` to hand empty scenes
+    to the fallback instead).  A state with a non-finite pedestrian feature scores NaN (shields fail safe).
+
+    Thresholds (``threshold_mode``), set by :meth:`fit`: ``"mean"`` of the training scores (the paper; it
+    flags about half of familiar states) or ``"quantile"``: the split-conformal ``1 - false_alarm`` quantile
+    of the held-out scores, so about ``false_alarm`` of familiar states are flagged.  ``exit_threshold`` (the
+    ``1 - exit_false_alarm`` quantile; equal to ``threshold`` when ``exit_false_alarm`` is None) and
+    ``min_dwell`` are the hysteresis defaults shields take from the administrator.
+
+    ``setting`` picks the decision options: ``"paper"`` (latent score summed over pedestrians, mean
+    threshold, memoryless switch) or ``"calibrated"`` (latent z-statistic, 5 % held-out quantile, exit at
+    the 80th percentile, 4-step dwell); explicit arguments override it.
+
+    :param setting: ``"calibrated"`` (default) or ``"paper"``.
+    :param score_mode: ``"latent"`` (eq. 10) or ``"nll"``.
+    :param normalize: ``"sum"``, ``"node"`` or ``"zstat"``.
+    :param threshold_mode: ``"mean"`` or ``"quantile"``.
+    :param false_alarm: target share of familiar states above ``threshold`` (quantile mode).
+    :param exit_false_alarm: share of familiar states above ``exit_threshold`` (>= ``false_alarm``); None
+        for no hysteresis.
+    :param min_dwell: steps a shield stays on the fallback once it takes over (1 = memoryless).
+    :param empty_score: score of a crowd without pedestrians.
+    :param features: human-row columns used as node features (indices or names of ``HUMAN_FEATURES``);
+        default position and velocity. Constant columns (radius) and functions of others (dist) would make
+        the density degenerate.
+    :param depth: number of coupling blocks (2 couplings each).
+    :param hidden: width of the GATv2 conditioners.
+    :param heads: attention heads per GATv2 layer.
+    :param conv_layers: GATv2 layers per conditioner.
+    :param scale_clamp: bound on each coupling's log-scale (``c * tanh(s / c)``).
+    :param share_conditioner: one GATv2 net for scale and shift per coupling; False = the paper's two nets.
+    :param noise_std: Gaussian noise added to the standardised features while training (a dequantisation:
+        most pedestrians walk at exactly v_pref, a circle the density could otherwise spike on).
+    :param learning_rate: Adam learning rate.
+    :param weight_decay: Adam weight decay.
+    :param batch_size: crowd states per gradient step.
+    :param max_epochs: upper bound on training epochs.
+    :param patience: epochs without a better held-out loss before training stops (best weights are kept).
+    :param val_fraction: share of the data held out (whole episodes for Minari data) for early stopping and
+        the quantile threshold.
+    :param max_grad_norm: gradient-norm clip.
+    :param seed: seed of the initialisation, the split, the shuffling and the noise (the fit is deterministic
+        for a given seed and thread count).
+    :param device: torch device.
+    """
+
+    def __init__(
+        self,
+        setting: str = "calibrated",
+        *,
+        score_mode: str | None = None,
+        normalize: str | None = None,
+        threshold_mode: str | None = None,
+        false_alarm: float | None = None,
+        exit_false_alarm: float | None = _PRESET,
+        min_dwell: int | None = None,
+        empty_score: float = float("-inf"),
+        features: tuple[int | str, ...] = ("px", "py", "vx", "vy"),
+        depth: int = 3,
+        hidden: int = 64,
+        heads: int = 4,
+        conv_layers: int = 1,
+        scale_clamp: float = 2.0,
+        share_conditioner: bool = True,
+        noise_std: float = 0.02,
+        learning_rate: float = 2e-3,
+        weight_decay: float = 0.0,
+        batch_size: int = 128,
+        max_epochs: int = 60,
+        patience: int = 8,
+        val_fraction: float = 0.15,
+        max_grad_norm: float = 10.0,
+        seed: int = 0,
+        device: str = "cpu",
+    ) -> None:
+        if setting not in SETTINGS:
+            raise ValueError(f"unknown setting {setting!r}; known: {sorted(SETTINGS)}")
+        preset = SETTINGS[setting]
+        self.setting = setting
+        self.score_mode = preset["score_mode"] if score_mode is None else score_mode
+        self.normalize = preset["normalize"] if normalize is None else normalize
+        self.threshold_mode = preset["threshold_mode"] if threshold_mode is None else threshold_mode
+        self.false_alarm = preset["false_alarm"] if false_alarm is None else float(false_alarm)
+        self.exit_false_alarm = preset["exit_false_alarm"] if exit_false_alarm is _PRESET else exit_false_alarm
+        self.min_dwell = preset["min_dwell"] if min_dwell is None else int(min_dwell)
+        self.empty_score = float(empty_score)
+        self.features = tuple(HUMAN_FEATURES[i] for i in feature_indices(features))
+        self.depth, self.hidden, self.heads, self.conv_layers = int(depth), int(hidden), int(heads), int(conv_layers)
+        self.scale_clamp, self.share_conditioner = float(scale_clamp), bool(share_conditioner)
+        self.noise_std, self.learning_rate, self.weight_decay = float(noise_std), float(learning_rate), float(weight_decay)
+        self.batch_size, self.max_epochs, self.patience = int(batch_size), int(max_epochs), int(patience)
+        self.val_fraction, self.max_grad_norm, self.seed = float(val_fraction), float(max_grad_norm), int(seed)
+        self.device = torch.device(device)
+        self._check_decision()
+        if self.noise_std < 0 or self.batch_size < 1 or self.max_epochs < 1 or self.patience < 1:
+            raise ValueError("noise_std must be >= 0 and batch_size, max_epochs, patience >= 1")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
+        self.flow = self._build()
+        self.mean_ = np.zeros(len(self.features), dtype=np.float32)
+        self.std_ = np.ones(len(self.features), dtype=np.float32)
+        self.node_stats_: dict[str, tuple[float, float]] = {m: (0.0, 1.0) for m in SCORE_MODES}
+        # per-graph score sums and node counts of the training and held-out states (for thresholds)
+        self.calibration_: dict[str, dict[str, np.ndarray]] = {}
+        self.threshold = float("nan")
+        self.exit_threshold = float("nan")
+        self.fit_info_: dict[str, Any] = {}
+        self._setup_tensors()
+
+    @classmethod
+    def paper(cls, **kwargs: Any) -> FlowAdministrator:
+        """The paper's setting: eq. 10 summed over pedestrians, mean training threshold, memoryless switch."""
+        return cls(setting="paper", **kwargs)
+
+    # ------------------------------------------------------------------------------------------ set-up
+    def _check_decision(self) -> None:
+        if self.score_mode not in SCORE_MODES:
+            raise ValueError(f"score_mode must be one of {SCORE_MODES}, got {self.score_mode!r}")
+        if self.normalize not in NORMALIZATIONS:
+            raise ValueError(f"normalize must be one of {NORMALIZATIONS}, got {self.normalize!r}")
+        if self.threshold_mode not in THRESHOLD_MODES:
+            raise ValueError(f"threshold_mode must be one of {THRESHOLD_MODES}, got {self.threshold_mode!r}")
+        if not 0.0 < self.false_alarm < 1.0:
+            raise ValueError(f"false_alarm must be in (0, 1), got {self.false_alarm}")
+        if self.exit_false_alarm is not None and not self.false_alarm <= self.exit_false_alarm < 1.0:
+            raise ValueError(f"exit_false_alarm must be in [false_alarm, 1) or None, got {self.exit_false_alarm}")
+        if self.min_dwell < 1:
+            raise ValueError(f"min_dwell must be >= 1, got {self.min_dwell}")
+        if math.isnan(self.empty_score):
+            raise ValueError("empty_score must not be NaN")
+
+    def _build(self) -> GraphFlow:
+        # the initialisation is seeded without touching the global RNG of the caller
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(self.seed)
+            flow = GraphFlow(
+                len(self.features),
+                depth=self.depth,
+                hidden=self.hidden,
+                heads=self.heads,
+                conv_layers=self.conv_layers,
+                scale_clamp=self.scale_clamp,
+                share_conditioner=self.share_conditioner,
+            )
+        return flow.to(self.device).eval()
+
+    def _setup_tensors(self) -> None:
+        self._columns = np.array(feature_indices(self.features))
+        self._mean_t = torch.as_tensor(self.mean_, device=self.device)
+        self._std_t = torch.as_tensor(self.std_, device=self.device)
+        # log-determinant of the standardisation per node: makes "nll" the density in observation units
+        self._log_std = float(np.log(self.std_).sum())
+
+    def get_hparams(self) -> dict[str, Any]:
+        """Constructor arguments that rebuild this administrator (saved with it)."""
+        keys = (
+            "setting score_mode normalize threshold_mode false_alarm exit_false_alarm min_dwell empty_score "
+            "depth hidden heads conv_layers scale_clamp share_conditioner noise_std learning_rate weight_decay "
+            "batch_size max_epochs patience val_fraction max_grad_norm seed"
+        ).split()
+        hparams = {k: getattr(self, k) for k in keys}
+        hparams["features"] = list(self.features)
+        return hparams
+
+    @property
+    def fitted(self) -> bool:
+        return bool(self.calibration_)
+
+    # -------------------------------------------------------------------------------------- features
+    def _node_features(self, humans: np.ndarray, mask: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
+        """Standardised (B, n, d) features, (B, n) validity and (B,) finiteness of each state."""
+        feats = humans[..., self._columns]
+        valid = mask > 0.5
+        finite = np.isfinite(feats).all(axis=2) | ~valid
+        ok = finite.all(axis=1)
+        # padded and broken rows are zeroed so nothing non-finite reaches the network (broken states score NaN)
+        feats = np.where((valid & ok[:, None])[..., None], feats, 0.0).astype(np.float32)
+        x = (torch.from_numpy(feats).to(self.device) - self._mean_t) / self._std_t
+        return x, torch.from_numpy(valid).to(self.device), ok
+
+    @torch.inference_mode()
+    def _graph_sums(self, x: torch.Tensor, valid: torch.Tensor, chunk: int = 4096) -> dict[str, np.ndarray]:
+        """Per-graph sums of the latent and nll node terms and the node counts."""
+        latent, nll = [], []
+        for start in range(0, len(x), chunk):
+            xs, vs = x[start : start + chunk], valid[start : start + chunk]
+            nodes, edge_index, batch = crowd_graph(xs, vs)
+            lat, full = self.flow.node_terms(nodes, edge_index)
+            graphs = len(xs)
+            latent.append(torch.zeros(graphs, device=x.device).index_add_(0, batch, lat))
+            nll.append(torch.zeros(graphs, device=x.device).index_add_(0, batch, full))
+        counts = valid.sum(dim=1).cpu().numpy()
+        lat_sum = torch.cat(latent).double().cpu().numpy() if latent else np.zeros(0)
+        nll_sum = torch.cat(nll).double().cpu().numpy() + counts * self._log_std if nll else np.zeros(0)
+        return {"latent": lat_sum, "nll": nll_sum, "count": counts.astype(np.float64)}
+
+    def _normalised(self, sums: dict[str, np.ndarray], score_mode: str, normalize: str) -> np.ndarray:
+        total, count = sums[score_mode], sums["count"]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            if normalize == "sum":
+                out = total.copy()
+            elif normalize == "node":
+                out = total / count
+            else:
+                m, s = self.node_stats_[score_mode]
+                out = (total - count * m) / (np.sqrt(count) * s)
+        return np.where(count > 0, out, self.empty_score)
+
+    # --------------------------------------------------------------------------------------- scoring
+    def score(self, observation, score_mode: str | None = None, normalize: str | None = None):
+        """Unfamiliarity of crowd states (higher = less familiar).
+
+        :param observation: one crowd observation (``humans`` (n, 7), ``mask`` (n,)), a batch of them with a
+            leading axis, or a list of observations; only ``humans`` and ``mask`` are read.
+        :param score_mode: override of :attr:`score_mode` for this call.
+        :param normalize: override of :attr:`normalize` for this call.
+        :return: a ``numpy.float64`` scalar (a ``float`` subclass) for one observation, a (B,) float64 array
+            for a batch; ``empty_score`` for a state without pedestrians and NaN for a non-finite one.
+        """
+        score_mode = score_mode or self.score_mode
+        normalize = normalize or self.normalize
+        if score_mode not in SCORE_MODES or normalize not in NORMALIZATIONS:
+            raise ValueError(f"bad score_mode {score_mode!r} or normalize {normalize!r}")
+        humans, mask, single = crowd_arrays(observation)
+        x, valid, ok = self._node_features(humans, mask)
+        scores = self._normalised(self._graph_sums(x, valid), score_mode, normalize)
+        scores = np.where(ok, scores, np.nan)
+        return np.float64(scores[0]) if single else scores
+
+    # --------------------------------------------------------------------------------------- fitting
+    def fit(self, data, progress_bar: bool = False) -> FlowAdministrator:
+        """Fit the flow by maximum likelihood, then set the normalisation statistics and the thresholds.
+
+        :param data: a Minari dataset of crowd observations, a stacked observation dict (leading batch axis)
+            or a list of observations. States without pedestrians carry no density and are skipped.
+        :param progress_bar: show a tqdm bar over epochs with the training and held-out losses.
+        :return: self
+        """
+        started = time.perf_counter()
+        humans, mask, groups = dataset_states(data)
+        nonempty = (mask > 0.5).any(axis=1)
+        feats = humans[..., self._columns]
+        finite = (np.isfinite(feats).all(axis=2) | (mask <= 0.5)).all(axis=1)
+        keep = nonempty & finite
+        if keep.sum() < 2:
+            raise ValueError("need at least 2 finite crowd states with pedestrians to fit the flow")
+        humans, mask = humans[keep], mask[keep]
+        groups = groups[keep] if groups is not None else None
+        train, val = self._split(len(humans), groups)
+
+        # standardisation from the training split's real pedestrians
+        rows = humans[train][mask[train] > 0.5][:, self._columns].astype(np.float64)
+        std = rows.std(axis=0)
+        constant = [self.features[k] for k in np.flatnonzero(std < 1e-6)]
+        if constant:
+            raise ValueError(f"feature(s) {constant} are constant in the training data; drop them from `features`")
+        self.mean_, self.std_ = rows.mean(axis=0).astype(np.float32), std.astype(np.float32)
+        self._setup_tensors()
+        x, valid, _ = self._node_features(humans, mask)
+
+        self.flow = self._build()
+        epochs, best_val = self._train(x[train], valid[train], x[val], valid[val], progress_bar)
+
+        train_sums = self._graph_sums(x[train], valid[train])
+        val_sums = self._graph_sums(x[val], valid[val]) if len(val) else train_sums
+        for mode in SCORE_MODES:
+            total, count = train_sums[mode], train_sums["count"]
+            m = float(total.sum() / count.sum())
+            s = float(np.sqrt(np.sum((total - count * m) ** 2) / count.sum()))
+            self.node_stats_[mode] = (m, max(s, 1e-12))
+        self.calibration_ = {"train": train_sums, "val": val_sums}
+        self._set_thresholds()
+        self.fit_info_ = {
+            "states": int(len(humans)),
+            "train_states": int(len(train)),
+            "val_states": int(len(val)),
+            "skipped_states": int((~keep).sum()),
+            "epochs": epochs,
+            "best_val_loss_per_node": best_val,
+            "seconds": time.perf_counter() - started,
+        }
+        return self
+
+    def _split(self, n: int, groups: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """Train / held-out indices; whole episodes are held out when they are known (states within an
+        episode are strongly correlated, so a state-level split would make the held-out loss optimistic)."""
+        rng = np.random.default_rng(self.seed)
+        if self.val_fraction == 0:
+            return np.arange(n), np.zeros(0, dtype=np.int64)
+        if groups is not None and len(np.unique(groups)) >= 2:
+            ids = rng.permutation(np.unique(groups))
+            n_val = min(len(ids) - 1, max(1, round(self.val_fraction * len(ids))))
+            is_val = np.isin(groups, ids[:n_val])
+            return np.flatnonzero(~is_val), np.flatnonzero(is_val)
+        order = rng.permutation(n)
+        n_val = min(n - 1, max(1, round(self.val_fraction * n)))
+        return np.sort(order[n_val:]), np.sort(order[:n_val])
+
+    def _loss(self, x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """Full negative log-likelihood per node (the flow's own training objective)."""
+        nodes, edge_index, _ = crowd_graph(x, valid)
+        _, nll = self.flow.node_terms(nodes, edge_index)
+        return nll.mean()
+
+    def _train(self, x_tr, v_tr, x_val, v_val, progress_bar: bool) -> tuple[int, float]:
+        generator = torch.Generator().manual_seed(self.seed)
+        optimizer = torch.optim.Adam(self.flow.parameters(), lr=self.learning_rate, weight_decay=self.weight_decay)
+        best, best_state, stale, epoch = math.inf, copy.deepcopy(self.flow.state_dict()), 0, 0
+        bar = None
+        if progress_bar:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=self.max_epochs, desc="flow epochs", leave=False)
+        has_val = len(x_val) > 0
+        for epoch in range(1, self.max_epochs + 1):
+            self.flow.train()
+            order = torch.randperm(len(x_tr), generator=generator)
+            losses = []
+            for start in range(0, len(order), self.batch_size):
+                idx = order[start : start + self.batch_size]
+                xb = x_tr[idx]
+                if self.noise_std > 0:
+                    xb = xb + self.noise_std * torch.randn(xb.shape, generator=generator).to(xb.device)
+                loss = self._loss(xb, v_tr[idx])
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(self.flow.parameters(), self.max_grad_norm)
+                optimizer.step()
+                losses.append(loss.item())
+            self.flow.eval()
+            with torch.inference_mode():
+                monitored = self._loss(x_val, v_val).item() if has_val else float(np.mean(losses))
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(train=f"{np.mean(losses):.3f}", val=f"{monitored:.3f}")
+            if monitored < best - 1e-4:
+                best, best_state, stale = monitored, copy.deepcopy(self.flow.state_dict()), 0
+            else:
+                stale += 1
+                if stale >= self.patience:
+                    break
+        if bar is not None:
+            bar.close()
+        self.flow.load_state_dict(best_state)
+        self.flow.eval()
+        return epoch, best
+
+    # ------------------------------------------------------------------------------------ thresholds
+    def _set_thresholds(self) -> None:
+        if not self.calibration_:
+            raise RuntimeError("the administrator is not fitted")
+        if self.threshold_mode == "mean":
+            train = self._normalised(self.calibration_["train"], self.score_mode, self.normalize)
+            self.threshold = float(np.mean(train[np.isfinite(train)]))
+            self.exit_threshold = self.threshold
+            return
+        val = self._normalised(self.calibration_["val"], self.score_mode, self.normalize)
+        val = val[np.isfinite(val)]
+        self.threshold = _conformal_quantile(val, self.false_alarm)
+        fa = self.exit_false_alarm
+        self.exit_threshold = self.threshold if fa is None else min(self.threshold, _conformal_quantile(val, fa))
+
+    def calibrate(self, data) -> FlowAdministrator:
+        """Recompute the quantile thresholds on another held-out set of familiar states (split conformal).
+
+        :param data: a Minari dataset, stacked observations or a list of observations of familiar states.
+        :return: self
+        """
+        humans, mask, _ = dataset_states(data)
+        x, valid, ok = self._node_features(humans, mask)
+        sums = self._graph_sums(x[ok], valid[ok])
+        self.calibration_ = {"train": self.calibration_.get("train", sums), "val": sums}
+        self._set_thresholds()
+        return self
+
+    def configure(self, **settings: Any) -> FlowAdministrator:
+        """A copy with other decision settings (``score_mode``, ``normalize``, ``threshold_mode``,
+        ``false_alarm``, ``exit_false_alarm``, ``min_dwell``, ``empty_score``), its thresholds recomputed from
+        the fit's stored scores. The copy shares the fitted flow (no refit, no extra memory)."""
+        unknown = set(settings) - set(DECISION_KEYS)
+        if unknown:
+            raise ValueError(f"configure() takes decision settings {DECISION_KEYS}, got {sorted(unknown)}")
+        new = copy.copy(self)
+        for key, value in settings.items():
+            setattr(new, key, value)
+        new._check_decision()
+        if new.fitted:
+            new._set_thresholds()
+        return new
+
+    # ------------------------------------------------------------------------------------ persistence
+    def save(self, path: str | Path) -> None:
+        """Write weights, hyperparameters, normalisation statistics, calibration scores and thresholds to one
+        file (``torch.save``; reload with :meth:`load`, which reads it with ``weights_only=True``)."""
+        if not self.fitted:
+            raise RuntimeError("fit the administrator before saving it")
+        blob = {
+            "format": FILE_FORMAT,
+            "version": FILE_VERSION,
+            "hparams": self.get_hparams(),
+            "state_dict": {k: v.cpu() for k, v in self.flow.state_dict().items()},
+            "mean": self.mean_.tolist(),
+            "std": self.std_.tolist(),
+            "node_stats": {k: list(v) for k, v in self.node_stats_.items()},
+            "calibration": {
+                split: {k: torch.from_numpy(np.asarray(v, dtype=np.float64)) for k, v in sums.items()}
+                for split, sums in self.calibration_.items()
+            },
+            "threshold": self.threshold,
+            "exit_threshold": self.exit_threshold,
+            "fit_info": {k: v for k, v in self.fit_info_.items() if isinstance(v, (int, float, str))},
+        }
+        torch.save(blob, Path(path))
+
+    @classmethod
+    def load(cls, path: str | Path, device: str = "cpu") -> FlowAdministrator:
+        """Load an administrator written by :meth:`save`.
+
+        :raises FileNotFoundError: no file at ``path``.
+        :raises ValueError: the file is corrupted or is not a FlowAdministrator file.
+        """
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"no FlowAdministrator file at {str(path)!r}")
+        try:
+            blob = torch.load(path, map_location=device, weights_only=True)
+        except Exception as err:  # torch raises several types for truncated or foreign files
+            raise ValueError(f"{str(path)!r} is not a readable FlowAdministrator file: {err}") from err
+        if not isinstance(blob, dict) or blob.get("format") != FILE_FORMAT:
+            raise ValueError(f"{str(path)!r} is not a FlowAdministrator file")
+        if blob.get("version") != FILE_VERSION:
+            raise ValueError(f"{str(path)!r} has file version {blob.get('version')}, this code reads {FILE_VERSION}")
+        try:
+            adm = cls(**blob["hparams"], device=device)
+            adm.flow.load_state_dict(blob["state_dict"])
+            adm.mean_ = np.asarray(blob["mean"], dtype=np.float32)
+            adm.std_ = np.asarray(blob["std"], dtype=np.float32)
+            adm.node_stats_ = {k: (float(v[0]), float(v[1])) for k, v in blob["node_stats"].items()}
+            adm.calibration_ = {
+                split: {k: v.numpy() for k, v in sums.items()} for split, sums in blob["calibration"].items()
+            }
+            adm.threshold, adm.exit_threshold = float(blob["threshold"]), float(blob["exit_threshold"])
+            adm.fit_info_ = dict(blob.get("fit_info", {}))
+        except (KeyError, TypeError, RuntimeError, ValueError) as err:
+            raise ValueError(f"{str(path)!r} is a damaged FlowAdministrator file: {err}") from err
+        adm._setup_tensors()
+        adm.flow.eval()
+        return adm
+
+    def __repr__(self) -> str:
+        state = f"threshold={self.threshold:.4g}" if self.fitted else "unfitted"
+        return (
+            f"FlowAdministrator(setting={self.setting!r}, score_mode={self.score_mode!r}, "
+            f"normalize={self.normalize!r}, threshold_mode={self.threshold_mode!r}, {state})"
+        )
+
+
+def _conformal_quantile(scores: np.ndarray, alpha: float) -> float:
+    """Split-conformal threshold: a fresh familiar score exceeds it with probability <= alpha."""
+    n = len(scores)
+    if n == 0:
+        raise ValueError("no finite held-out scores to calibrate a quantile threshold on")
+    rank = math.ceil((n + 1) * (1.0 - alpha))
+    return float(np.sort(scores)[min(rank, n) - 1])

@@ -1,0 +1,96 @@
+"""Graph normalizing flow: blocks of two GATv2 affine couplings (mask b, then its complement), N(0, I) prior."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import torch
+from torch import nn
+
+from sb3_crowdswitch.flows.coupling import GATv2AffineCoupling
+
+LOG_2PI = math.log(2.0 * math.pi)
+
+
+def block_masks(dim: int, depth: int) -> list[torch.Tensor]:
+    """One balanced feature mask per block: first half, then even/odd, then the other splits in turn.
+
+    Different splits across blocks let every feature condition every other one (for d = 4, px/py vs vx/vy,
+    then px/vx vs py/vy, then px/vy vs py/vx); the complement b-bar is applied inside each block.
+    """
+    if dim < 2:
+        raise ValueError(f"a coupling flow needs at least 2 features, got {dim}")
+    half = dim // 2
+    # every split containing feature 0 once (a split and its complement make the same block)
+    splits = [tuple(range(half)), tuple(range(0, dim, 2)), *itertools.combinations(range(dim), half)]
+    unique: list[tuple[int, ...]] = []
+    for split in splits:
+        if 0 in split and split not in unique:
+            unique.append(split)
+    masks = []
+    for k in range(depth):
+        mask = torch.zeros(dim, dtype=torch.bool)
+        mask[list(unique[k % len(unique)])] = True
+        masks.append(mask)
+    return masks
+
+
+class GraphFlow(nn.Module):
+    """A RealNVP-style flow over node features of batched pedestrian graphs.
+
+    Block ``k`` applies eq. 7 with mask ``b_k`` and then eq. 8 with ``1 - b_k``.
+
+    :param dim: features per node.
+    :param depth: number of blocks (2 couplings each).
+    :param hidden: conditioner width.
+    :param heads: conditioner attention heads.
+    :param conv_layers: GATv2 layers per conditioner.
+    :param scale_clamp: bound on each coupling's log-scale.
+    :param share_conditioner: one GATv2 net for s and t per coupling (False: separate nets, as the paper).
+    """
+
+    def __init__(
+        self,
+        dim: int,
+        depth: int = 3,
+        hidden: int = 64,
+        heads: int = 4,
+        conv_layers: int = 1,
+        scale_clamp: float = 2.0,
+        share_conditioner: bool = True,
+    ) -> None:
+        super().__init__()
+        if depth < 1:
+            raise ValueError(f"depth must be >= 1, got {depth}")
+        self.dim = dim
+        couplings = []
+        for mask in block_masks(dim, depth):
+            for b in (mask, ~mask):
+                couplings.append(GATv2AffineCoupling(b, hidden, heads, conv_layers, scale_clamp, share_conditioner))
+        self.couplings = nn.ModuleList(couplings)
+
+    def forward(self, x: torch.Tensor, edge_index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Data -> latent: ``(z, log_det)`` with the log-determinant per node, (M,)."""
+        log_det = x.new_zeros(x.shape[0])
+        for coupling in self.couplings:
+            x, ld = coupling(x, edge_index)
+            log_det = log_det + ld
+        return x, log_det
+
+    def inverse(self, z: torch.Tensor, edge_index: torch.Tensor) -> torch.Tensor:
+        """Latent -> data."""
+        for coupling in reversed(self.couplings):
+            z, _ = coupling.inverse(z, edge_index)
+        return z
+
+    @staticmethod
+    def prior_nll(z: torch.Tensor) -> torch.Tensor:
+        """``-log N(z; 0, I)`` per node, (M,) -- the per-node term of eq. 10."""
+        return 0.5 * (z.pow(2).sum(dim=-1) + z.shape[-1] * LOG_2PI)
+
+    def node_terms(self, x: torch.Tensor, edge_index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-node ``-log p_Z(f(x))`` and ``-log p_X(x)`` (the latter sums to the graph's exact NLL)."""
+        z, log_det = self(x, edge_index)
+        latent = self.prior_nll(z)
+        return latent, latent - log_det
