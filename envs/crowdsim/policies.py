@@ -144,16 +144,61 @@ class ORCAPolicy:
         args = (positions, velocities, radii, pref, max_speeds)
         if "obstacles" not in obs or not (obs["obstacle_mask"] > 0.5).any():
             return orca.solve(*args, mask=mask, update=update, **kwargs)[:, 0]
-        # obstacles differ per row (each robot frame has its own), so solve row by row
-        out = np.zeros((batch, 2))
-        for b in range(batch):
-            edges = obs["obstacles"][b][obs["obstacle_mask"][b] > 0.5].reshape(-1, 2, 2)
-            obstacles = orca.Obstacles.from_segments(edges) if len(edges) else None
-            row = tuple(a[b : b + 1] for a in args)
-            out[b] = orca.solve(
-                *row, mask=mask[b : b + 1], update=update[b : b + 1], obstacles=obstacles, **kwargs
-            )[0, 0]
+        return self._plan_with_obstacles(obs, args, mask, update, kwargs)
+
+    def _plan_with_obstacles(self, obs, args, mask, update, kwargs) -> np.ndarray:
+        """Rows see the same static map from different robot frames: move each row into the frame of a
+        reference row with the same map (a rigid motion, which ORCA is invariant to), solve every such
+        group with one call and rotate the velocities back."""
+        positions, velocities, radii, pref, max_speeds = args
+        edges = obs["obstacles"].reshape(len(positions), -1, 2, 2)
+        valid = obs["obstacle_mask"] > 0.5
+        out = np.zeros((len(positions), 2))
+        pending = np.ones(len(positions), dtype=bool)
+        while pending.any():
+            ref = int(np.flatnonzero(pending)[0])
+            ref_edges = edges[ref][valid[ref]]
+            rotation, offset, group = _rigid_matches(edges, valid, ref_edges, pending)
+            obstacles = orca.Obstacles.from_segments(ref_edges) if len(ref_edges) else None
+            moved_pos = np.einsum("bij,bnj->bni", rotation, positions[group]) + offset[:, None]
+            moved = [np.einsum("bij,bnj->bni", rotation, a[group]) for a in (velocities, pref)]
+            result = orca.solve(
+                moved_pos,
+                moved[0],
+                radii[group],
+                moved[1],
+                max_speeds[group],
+                mask=mask[group],
+                update=update[group],
+                obstacles=obstacles,
+                **kwargs,
+            )[:, 0]
+            out[group] = np.einsum("bji,bj->bi", rotation, result)  # back with the transpose
+            pending[group] = False
         return out
+
+
+def _rigid_matches(edges, valid, ref_edges, candidates, tol: float = 1e-6):
+    """Rows (among ``candidates``) whose valid edges are a rigid motion of ``ref_edges``.
+
+    Returns per matching row the rotation Q (2, 2) and offset c with ``Q x_row + c = x_ref``, and the
+    row indices.  The first edge fixes the motion; all edges must then agree within ``tol``.
+    """
+    count = len(ref_edges)
+    rows = np.flatnonzero(candidates & (valid.sum(axis=1) == count))
+    rows_edges = np.stack([edges[r][valid[r]] for r in rows]) if count else np.zeros((len(rows), 0, 2, 2))
+    if count == 0:
+        eye = np.broadcast_to(np.eye(2), (len(rows), 2, 2)).copy()
+        return eye, np.zeros((len(rows), 2)), rows
+    d_ref = ref_edges[0, 1] - ref_edges[0, 0]
+    d_row = rows_edges[:, 0, 1] - rows_edges[:, 0, 0]
+    angle = np.arctan2(d_ref[1], d_ref[0]) - np.arctan2(d_row[:, 1], d_row[:, 0])
+    cos, sin = np.cos(angle), np.sin(angle)
+    rotation = np.stack([np.stack([cos, -sin], -1), np.stack([sin, cos], -1)], -2)
+    offset = ref_edges[0, 0] - np.einsum("bij,bj->bi", rotation, rows_edges[:, 0, 0])
+    moved = np.einsum("bij,bekj->beki", rotation, rows_edges) + offset[:, None, None]
+    match = np.abs(moved - ref_edges[None]).max(axis=(1, 2, 3)) < tol
+    return rotation[match], offset[match], rows[match]
 
 
 def _row_mask(ok: np.ndarray, value: np.ndarray) -> np.ndarray:
