@@ -295,6 +295,11 @@ def test_update_subset():
     got = _solve(scene, update=update)
     np.testing.assert_array_equal(got[update], full[update])
     np.testing.assert_array_equal(got[~update], scene["velocities"][~update])
+    # each agent alone (per-neighbour lines) == all at once (lines computed once per pair): bit-identical
+    for i in range(6):
+        one = np.zeros(6, dtype=bool)
+        one[i] = True
+        np.testing.assert_array_equal(_solve(scene, update=one)[i], full[i])
     # update of an absent agent: still absent (0)
     mask = np.array([False, True, True, True, True, True])
     got = _solve(scene, mask=mask, update=np.ones(6, bool))
@@ -346,7 +351,7 @@ _DEGENERATE_OBSTACLES = Obstacles(
 )
 
 
-@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=200, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
 @given(_degenerate_scene())
 def test_no_nan_on_degenerate_scenes(scene):
     with np.errstate(divide="raise", invalid="raise"):  # not even a warning
@@ -367,7 +372,7 @@ def test_no_nan_on_degenerate_scenes(scene):
     assert (np.hypot(v[:, 0], v[:, 1]) <= scene["max_speeds"] + 1e-9).all()
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=60, deadline=None, database=None)
 @given(st.integers(0, 2**32 - 1), st.integers(1, 40))
 def test_no_nan_on_random_batches(seed, n):
     rng = np.random.default_rng(seed)

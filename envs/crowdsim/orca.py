@@ -366,7 +366,7 @@ def _linear_program1(
     dy: FloatArray,
     px: FloatArray,
     py: FloatArray,
-    valid: BoolArray,
+    valid: BoolArray | None,
     line: int,
     radius: FloatArray,
     optx: FloatArray,
@@ -374,7 +374,8 @@ def _linear_program1(
     direction_opt: bool,
 ) -> tuple[BoolArray, FloatArray, FloatArray]:
     """RVO2 ``linearProgram1``: optimise on line ``line`` inside the speed disk, subject to the valid lines
-    before it. Lines are ``(>= line + 1, S)`` arrays of the S rows concerned; ``radius``/``opt`` ``(S,)``.
+    before it. Lines are ``(>= line + 1, S)`` arrays of the S rows concerned (``valid`` None: all valid);
+    ``radius``/``opt`` ``(S,)``.
 
     Returns ``(feasible, x, y)``: False where the disk misses the line or the earlier lines leave nothing
     of it (``tLeft > tRight``, or a parallel line excluding it); otherwise the point closest to ``opt``
@@ -388,18 +389,22 @@ def _linear_program1(
     t_right = -dot + sq
     feasible = disc >= 0.0
     if line:
-        djx, djy, vj = dx[:line], dy[:line], valid[:line]
+        djx, djy = dx[:line], dy[:line]
         denom = dix * djy - diy * djx  # det(d_i, d_j)
         numer = djx * (piy - py[:line]) - djy * (pix - px[:line])  # det(d_j, p_i - p_j)
         parallel = np.abs(denom) <= RVO_EPSILON
         t = numer / np.where(parallel, 1.0, denom)
         # Line j bounds line i on the right when det > 0, on the left when det < 0 (parallel: no bound);
         # min/max are exact, so reducing over all j at once equals RVO2's early-exit loop.
-        np.minimum(
-            t_right, (t + _OFF_R.take((vj & (denom > RVO_EPSILON)).view(np.uint8))).min(0), out=t_right
-        )
-        np.maximum(t_left, (t + _OFF_L.take((vj & (denom < -RVO_EPSILON)).view(np.uint8))).max(0), out=t_left)
-        feasible &= ~(vj & parallel & (numer < 0.0)).any(0)  # parallel, and line i outside line j
+        bound_r, bound_l, excl = denom > RVO_EPSILON, denom < -RVO_EPSILON, parallel & (numer < 0.0)
+        if valid is not None:
+            vj = valid[:line]
+            bound_r &= vj
+            bound_l &= vj
+            excl &= vj
+        np.minimum(t_right, (t + _OFF_R.take(bound_r.view(np.uint8))).min(0), out=t_right)
+        np.maximum(t_left, (t + _OFF_L.take(bound_l.view(np.uint8))).max(0), out=t_left)
+        feasible &= ~excl.any(0)  # parallel, and line i outside line j
     feasible &= t_left <= t_right
     if direction_opt:
         t = np.where(optx * dix + opty * diy > 0.0, t_right, t_left)
@@ -436,24 +441,30 @@ def _linear_program2(
         rx = np.where(out, optx / norm * radius, optx)
         ry = np.where(out, opty / norm * radius, opty)
     fail = np.full(n_rows, n, dtype=np.intp)
-    alive = np.ones(n_rows, dtype=bool)
+    alive = None  # rows not failed yet (None: all)
+    all_valid = bool(valid.all())
     for i in range(n):
         viol = dx[i] * (py[i] - ry) - dy[i] * (px[i] - rx) > 0.0
-        viol &= valid[i]
-        viol &= alive
+        if not all_valid:
+            viol &= valid[i]
+        if alive is not None:
+            viol &= alive
         rows = np.flatnonzero(viol)
         if rows.size == 0:
             continue
         sub = slice(0, i + 1)
         ok, cx, cy = _linear_program1(
-            dx[sub, rows], dy[sub, rows], px[sub, rows], py[sub, rows], valid[sub, rows], i,
-            radius[rows], optx[rows], opty[rows], direction_opt,
+            dx[sub, rows], dy[sub, rows], px[sub, rows], py[sub, rows], None if all_valid else valid[sub, rows],
+            i, radius[rows], optx[rows], opty[rows], direction_opt,
         )  # fmt: skip
-        rx[rows] = np.where(ok, cx, rx[rows])
-        ry[rows] = np.where(ok, cy, ry[rows])
-        if not ok.all():
+        if ok.all():
+            rx[rows], ry[rows] = cx, cy
+        else:
+            rx[rows[ok]], ry[rows[ok]] = cx[ok], cy[ok]
             bad = rows[~ok]
             fail[bad] = i
+            if alive is None:
+                alive = np.ones(n_rows, dtype=bool)
             alive[bad] = False
     return rx, ry, fail
 
@@ -553,7 +564,12 @@ def _agent_lines(
     inv_tau: float,
     inv_dt: float,
 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-    """Agent-agent ORCA lines (half responsibility); self arrays (R,), neighbour arrays (K, R)."""
+    """Agent-agent ORCA lines of "self" against "other": (direction x, y, u x, y) where u is the smallest
+    change of relative velocity leaving the velocity obstacle; the line point is ``v_self + u / 2`` (half
+    responsibility). Arrays broadcast (self (R,) against others (K, R), or pairs (B, P)).
+
+    Swapping self and other negates every output exactly (IEEE negation is exact and every formula is odd
+    or even in (p_rel, v_rel)), which lets a batch compute each pair of agents once."""
     # (in-place arithmetic where it is free: fewer large temporaries, same operations as RVO2)
     rpx, rpy = opx - px, opy - py  # p_B - p_A
     rvx, rvy = vx - ovx, vy - ovy  # v_A - v_B
@@ -615,7 +631,7 @@ def _agent_lines(
     diry = wx * on
     np.negative(diry, out=diry)
     diry += ly * off
-    # u: circle u_len * unit(w); leg (v_rel . d) d - v_rel. Line point = v + u / 2.
+    # u: circle u_len * unit(w); leg (v_rel . d) d - v_rel. (Line point = v + u / 2, by the caller.)
     ux = np.multiply(dot2, lx, out=lx)
     ux -= rvx
     ux *= off
@@ -624,10 +640,6 @@ def _agent_lines(
     uy -= rvy
     uy *= off
     uy += (u_len * wy) * on
-    ux *= 0.5
-    ux += vx
-    uy *= 0.5
-    uy += vy
     return dirx, diry, ux, uy
 
 
@@ -680,7 +692,7 @@ def _obstacle_lines(
 
     d_sq1 = r1x * r1x + r1y * r1y
     d_sq2 = r2x * r2x + r2y * r2y
-    ovx, ovy = r2x - r1x, r2y - r1y
+    ovx, ovy = verts[v2, 0] - verts[v1, 0], verts[v2, 1] - verts[v1, 1]  # edge vector
     s = -(r1x * ovx + r1y * ovy) / (ovx * ovx + ovy * ovy)
     lnx, lny = -r1x - s * ovx, -r1y - s * ovy
     d_sq_line = lnx * lnx + lny * lny
@@ -867,7 +879,12 @@ def _prepare(
     tau = _positive_scalar("time_horizon", time_horizon)
     tau_o = tau if time_horizon_obst is None else _positive_scalar("time_horizon_obst", time_horizon_obst)
     nd = _positive_scalar("neighbor_dist", neighbor_dist, allow_zero=True, allow_inf=True)
-    if isinstance(max_neighbors, bool) or int(max_neighbors) != max_neighbors or max_neighbors < 0:
+    try:
+        mn = int(max_neighbors)
+        bad = isinstance(max_neighbors, bool) or mn != max_neighbors or mn < 0
+    except (TypeError, ValueError, OverflowError):
+        bad = True
+    if bad:
         raise ValueError(f"max_neighbors must be a non-negative integer, got {max_neighbors!r}")
     if obstacles is not None and not isinstance(obstacles, Obstacles):
         raise TypeError(f"obstacles must be None or an Obstacles instance, got {type(obstacles).__name__}")
@@ -890,7 +907,7 @@ def _prepare(
         tau=tau,
         tau_obst=tau_o,
         neighbor_dist=nd,
-        max_neighbors=int(max_neighbors),
+        max_neighbors=mn,
         obstacles=obstacles if obstacles is not None and obstacles.num_vertices > 0 else None,
         unbatched=unbatched,
     )
@@ -933,6 +950,22 @@ def _neighbours(p: dict[str, Any], rows: NDArray[np.intp], px: FloatArray, py: F
     return np.ascontiguousarray(order.T), ok
 
 
+_PAIR_TABLES: dict[int, tuple[NDArray[np.intp], FloatArray]] = {}
+
+
+def _pair_tables(n: int) -> tuple[NDArray[np.intp], FloatArray]:
+    """For n agents: index of the unordered pair {i, j} in ``np.triu_indices(n, 1)`` order, and the sign
+    (+1 when i < j, -1 when i > j) of agent i's line relative to that pair's."""
+    tab = _PAIR_TABLES.get(n)
+    if tab is None:
+        iu, ju = np.triu_indices(n, 1)
+        pair_id = np.zeros((n, n), dtype=np.intp)
+        pair_id[iu, ju] = pair_id[ju, iu] = np.arange(iu.size)
+        sign = np.where(np.arange(n)[:, None] < np.arange(n)[None, :], 1.0, -1.0)
+        tab = _PAIR_TABLES[n] = (pair_id, sign)
+    return tab
+
+
 def _build_lines(p: dict[str, Any]) -> dict[str, Any]:
     """All ORCA lines of the rows to update, padded, as (L, R) arrays: O obstacle then K agent slots."""
     pos, vel, rad, vmax = p["pos"], p["vel"], p["rad"], p["vmax"]
@@ -956,19 +989,31 @@ def _build_lines(p: dict[str, Any]) -> dict[str, Any]:
         parts.append(o)
     order, ok = _neighbours(p, rows, px, py)
     if order is not None:
-        flat = order + (rows - rows % n)  # flat index of each neighbour
-        a = _agent_lines(
-            px, py, vx, vy, r,
-            fpx.take(flat), fpy.take(flat), fvx.take(flat), fvy.take(flat), frad.take(flat),
-            order > rows % n, 1.0 / p["tau"], 1.0 / p["dt"],
-        )  # fmt: skip
-        if not ok.all():
-            a = (
-                np.where(ok, a[0], 1.0),
-                np.where(ok, a[1], 0.0),
-                np.where(ok, a[2], 0.0),
-                np.where(ok, a[3], 0.0),
-            )
+        me = rows % n
+        n_env, n_pairs = pos.shape[0], n * (n - 1) // 2
+        inv_tau, inv_dt = 1.0 / p["tau"], 1.0 / p["dt"]
+        if order.size > 1.5 * n_env * n_pairs:
+            # Most pairs are used from both sides: compute each unordered pair (i < j) once.
+            iu, ju = np.triu_indices(n, 1)
+            pair = _agent_lines(
+                pos[:, iu, 0], pos[:, iu, 1], vel[:, iu, 0], vel[:, iu, 1], rad[:, iu],
+                pos[:, ju, 0], pos[:, ju, 1], vel[:, ju, 0], vel[:, ju, 1], rad[:, ju],
+                np.ones(1, dtype=bool), inv_tau, inv_dt,
+            )  # fmt: skip
+            pair_id, sign = _pair_tables(n)
+            flat = (rows - me) // n * n_pairs + pair_id[me, order]
+            sgn = sign[me, order]
+            a = tuple(c.ravel().take(flat) * sgn for c in pair)
+        else:
+            flat = order + (rows - me)  # flat index of each neighbour
+            a = _agent_lines(
+                px, py, vx, vy, r,
+                fpx.take(flat), fpy.take(flat), fvx.take(flat), fvy.take(flat), frad.take(flat),
+                order > me, inv_tau, inv_dt,
+            )  # fmt: skip
+        a = (a[0], a[1], vx + 0.5 * a[2], vy + 0.5 * a[3])
+        if not ok.all():  # empty slots: harmless finite lines (never read, but keep the arrays NaN-free)
+            a = tuple(np.where(ok, c, fill) for c, fill in zip(a, (1.0, 0.0, 0.0, 0.0), strict=True))
         parts.append((*a, ok))
     if len(parts) == 1:
         dx, dy, lx, ly, valid = parts[0]
