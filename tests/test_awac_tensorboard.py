@@ -1,0 +1,26 @@
+"""AWAC writes SB3's TensorBoard logs in offline mode."""
+
+import gymnasium as gym
+import pytest
+import torch
+
+from sb3_crowdswitch import AWAC
+from sb3_crowdswitch.datasets import collect
+
+
+def test_offline_training_writes_tensorboard_events(tmp_path, monkeypatch):
+    pytest.importorskip("tensorboard")
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "datasets"))
+    torch.set_num_threads(1)
+    dataset = collect("crowdsim/SquareCrossing-v0", 3, dataset_id="test/tb-v0")
+    model = AWAC(
+        "MultiInputPolicy",
+        gym.make("crowdsim/SquareCrossing-v0"),
+        dataset=dataset,
+        batch_size=16,
+        tensorboard_log=str(tmp_path / "tb"),
+        seed=0,
+    )
+    model.learn(6, log_interval=2)
+    events = list((tmp_path / "tb").rglob("events.out.tfevents.*"))
+    assert events and events[0].stat().st_size > 0
