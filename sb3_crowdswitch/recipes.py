@@ -43,4 +43,5 @@ def preset(name: str) -> dict:
         raise ValueError(f"preset {name!r} names undefined scenario(s) {unknown}")
     chosen["scenario_options"] = {s: recipe["scenarios"][s] for s in chosen["scenarios"]}
     chosen["paper_results"] = recipe.get("paper_results", {})
+    chosen["paper_outcome_changes"] = recipe.get("paper_outcome_changes", {})
     return chosen

@@ -1,22 +1,38 @@
-"""``crowdswitch reproduce``: the paper's simulation study, stage by stage.
+"""``crowdswitch reproduce``: the paper's simulation study (Section V), stage by stage.
 
-Stages so far: the rule-based baselines (ORCA, straight line) over the test cases of every scenario of the
-preset.  Each stage prints its wall time; results land in ``DIR/results.json``, ``DIR/tables.md`` and
-``DIR/figures/``.
+Stages: collect the 200-episode square-crossing dataset -> train AWAC -> fit the flow administrators
+(paper setting and calibrated setting) -> evaluate every method over the test cases of every scenario
+(ORCA, straight line, learning-only, random switching at the proposed method's measured rate, the proposed
+method in both settings) -> figures.  Every stage's product is cached under ``DIR/cache`` by a hash of its
+inputs, so a rerun skips what is done; each stage prints its wall time.  All numbers come from the preset in
+``zoo/experiments/reproduce.yml`` and the recipes in ``zoo/hyperparams``.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
+import os
+import pickle
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
+import crowdsim
 import numpy as np
 from crowdsim import LinearPolicy, ORCAPolicy
-from crowdsim.rollout import Episode, case_seeds, rollout, summarize
+from crowdsim.rollout import Episode, case_seeds
 
+from sb3_crowdswitch import plots
+from sb3_crowdswitch.awac import AWAC
+from sb3_crowdswitch.evaluation import metrics, outcome_changes, random_switching, run_method
+from sb3_crowdswitch.flows import FlowAdministrator
+from sb3_crowdswitch.recipes import load_recipe
 from sb3_crowdswitch.recipes import preset as load_preset
+from sb3_crowdswitch.shield import SwitchingPolicy
+from sb3_crowdswitch.training import algo_recipe, recipe_dataset, train
 
 TABLE_COLUMNS = (
     "success",
@@ -24,37 +40,183 @@ TABLE_COLUMNS = (
     "timeout",
     "nav_time_mean",
     "nav_time_std",
+    "switching_rate",
     "path_length",
-    "min_dist",
 )
+EXTRA_COLUMNS = ("min_dist", "personal_space_share", "jerk")
+SWITCHING_METHODS = ("proposed (paper)", "proposed (calibrated)")
 
 
-def evaluate_baselines(
-    settings: dict, progress: bool = True
-) -> tuple[dict, dict[str, dict[str, list[Episode]]]]:
-    """ORCA and straight-line policies on every scenario of the preset."""
+class Cache:
+    """Files keyed by a hash of the inputs that produced them."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = root
+        root.mkdir(parents=True, exist_ok=True)
+
+    @staticmethod
+    def key(*parts: Any) -> str:
+        text = json.dumps(parts, sort_keys=True, default=str)
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+    def path(self, stage: str, key: str, suffix: str) -> Path:
+        return self.root / f"{stage}-{key}{suffix}"
+
+    def pickled(self, stage: str, key: str, compute: Callable[[], Any]) -> Any:
+        path = self.path(stage, key, ".pkl")
+        if path.is_file():
+            with path.open("rb") as handle:
+                return pickle.load(handle)
+        value = compute()
+        tmp = path.with_suffix(".tmp")
+        with tmp.open("wb") as handle:
+            pickle.dump(value, handle)
+        tmp.replace(path)  # atomic: an interrupted run never leaves a half-written cache entry
+        return value
+
+
+class Stages:
+    """Wall-time bookkeeping of the stages."""
+
+    def __init__(self) -> None:
+        self.timings: dict[str, float] = {}
+
+    def run(self, name: str, fn: Callable[[], Any]) -> Any:
+        start = time.perf_counter()
+        print(f"[reproduce] stage {name} ...", flush=True)
+        value = fn()
+        self.timings[name] = time.perf_counter() - start
+        print(f"[reproduce] stage {name}: {self.timings[name]:.1f} s", flush=True)
+        return value
+
+
+def _train_model(settings: dict, cache: Cache, progress: bool) -> tuple[AWAC, str, dict]:
+    env_id = settings["train_env"]
+    hyper = algo_recipe("awac", env_id)
+    steps = settings["n_timesteps"] or hyper["n_timesteps"]
+    key = Cache.key("awac", hyper, steps, settings["train_seed"], crowdsim.__version__)
+    path = cache.path("awac", key, ".zip")
+    report_path = path.with_suffix(".json")
+    if path.is_file() and report_path.is_file():
+        return AWAC.load(path, device="cpu"), key, json.loads(report_path.read_text())
+    model, report = train(
+        env_id, "awac", seed=settings["train_seed"], n_timesteps=steps, progress_bar=progress
+    )
+    model.save(path)
+    report_path.write_text(json.dumps(_jsonable(report)))
+    return model, key, report
+
+
+def _fit_flows(settings: dict, cache: Cache, progress: bool) -> dict[str, tuple[FlowAdministrator, str]]:
+    env_id = settings["train_env"]
+    recipe = load_recipe("hyperparams/flow.yml")
+    if env_id not in recipe:
+        raise ValueError(f"zoo/hyperparams/flow.yml has no entry for {env_id!r}")
+    entry = recipe[env_id]
+    dataset = recipe_dataset(env_id, entry["dataset"])
+    flows = {}
+    for name, setting in entry["settings"].items():
+        hparams = {**entry.get("network", {}), **settings.get("flow_overrides", {}), **setting}
+        key = Cache.key("flow", hparams, dataset.spec.dataset_id, crowdsim.__version__)
+        path = cache.path(f"flow-{name}", key, ".pt")
+        if path.is_file():
+            admin = FlowAdministrator.load(path)
+        else:
+            admin = FlowAdministrator(**hparams).fit(dataset, progress_bar=progress)
+            admin.save(path)
+        flows[name] = (admin, key)
+        print(f"  flow {name}: threshold {admin.threshold:.3f}", flush=True)
+    return flows
+
+
+def _evaluate_scenario(
+    scenario, options, settings, model, model_key, flows, cache
+) -> tuple[dict, dict, dict]:
     seeds = case_seeds(settings["n_cases"])
-    methods = {"ORCA": ORCAPolicy(), "Linear": LinearPolicy()}
-    results: dict[str, dict[str, dict]] = {}
-    episodes: dict[str, dict[str, list[Episode]]] = {}
-    for scenario, options in settings["scenario_options"].items():
-        results[scenario], episodes[scenario] = {}, {}
-        for name, policy in methods.items():
-            start = time.perf_counter()
-            runs = rollout(
-                policy, seeds, env_kwargs=options, batch_size=settings["batch_size"], progress=progress
+    batch = settings["batch_size"]
+    methods: dict[str, tuple[Any, str]] = {
+        "ORCA": (ORCAPolicy(), "orca"),
+        "Linear": (LinearPolicy(), "linear"),
+        "learning": (model, model_key),
+    }
+    for name, (admin, key) in flows.items():
+        methods[f"proposed ({name})"] = (SwitchingPolicy(model, admin), f"{model_key}+{key}")
+    results, episodes = {}, {}
+    for name, (policy, key) in methods.items():
+        start = time.perf_counter()
+        runs = cache.pickled(
+            "eval",
+            Cache.key(scenario, options, settings["n_cases"], name, key),
+            lambda policy=policy: run_method(policy, seeds, options, batch),
+        )
+        results[name], episodes[name] = metrics(runs), runs
+        _report(scenario, name, results[name], time.perf_counter() - start)
+    changes = {
+        name: outcome_changes(episodes["learning"], episodes[name])
+        for name in SWITCHING_METHODS
+        if name in episodes
+    }
+    rate = results["proposed (paper)"]["switching_rate"]
+    n_seeds = settings["random_switch_seeds"].get(scenario, settings["random_switch_seeds"]["default"])
+    start = time.perf_counter()
+    summary, mean_changes, first = cache.pickled(
+        "random",
+        Cache.key(scenario, options, settings["n_cases"], model_key, rate, n_seeds),
+        lambda: random_switching(model, rate, n_seeds, seeds, options, episodes["learning"], batch),
+    )
+    results["random switching"], episodes["random switching"] = summary, first
+    changes["random switching"] = mean_changes
+    _report(scenario, f"random x{n_seeds}", summary, time.perf_counter() - start)
+    return results, changes, episodes
+
+
+def _report(scenario: str, method: str, m: dict, seconds: float) -> None:
+    rate = (
+        "" if math.isnan(m.get("switching_rate", float("nan"))) else f"  fallback {m['switching_rate']:.3f}"
+    )
+    print(
+        f"  {scenario:>22s} {method:<22s} success {m['success']:.3f}  nav time "
+        f"{m['nav_time_mean']:.2f} +- {m['nav_time_std']:.2f} s{rate}  ({seconds:.1f} s)",
+        flush=True,
+    )
+
+
+def _figures(out: Path, settings: dict, episodes: dict, flows: dict) -> list[str]:
+    figures = out / "figures"
+    figures.mkdir(parents=True, exist_ok=True)
+    n = settings["trajectory_examples"]
+    written = [
+        plots.scenario_examples(
+            {s: e["ORCA"][0] for s, e in episodes.items()}, figures / "fig5_scenarios.png"
+        )
+    ]
+    for scenario, per_method in episodes.items():
+        written.append(
+            plots.trajectories(per_method, figures / f"fig6_trajectories_{scenario}.png", n, scenario)
+        )
+    main = "circle_crossing" if "circle_crossing" in episodes else next(iter(episodes))
+    for setting in flows:
+        method = f"proposed ({setting})"
+        runs = episodes[main][method]
+        example = next((e for e in runs if e.success and e.extras["active"].any()), runs[0])
+        title = f"{main}, {method}: case {example.case_seed - 1000}"
+        written.append(plots.switching_points(example, figures / f"fig7_switching_{setting}.png", title))
+        written.append(
+            plots.switching_heatmap(
+                runs, figures / f"fig8_heatmap_{setting}.png", f"{main}, {method}: fallback share"
             )
-            metrics = summarize(runs)
-            metrics["wall_time_s"] = time.perf_counter() - start
-            results[scenario][name] = metrics
-            episodes[scenario][name] = runs
-            print(
-                f"  {scenario:>22s} {name:<8s} success {metrics['success']:.3f}  "
-                f"nav time {metrics['nav_time_mean']:.2f} +- {metrics['nav_time_std']:.2f} s  "
-                f"({metrics['wall_time_s']:.1f} s)",
-                flush=True,
+        )
+        scores = {s: np.concatenate([e.extras["score"] for e in eps[method]]) for s, eps in episodes.items()}
+        admin = flows[setting][0]
+        lines = {"threshold": admin.threshold}
+        if admin.exit_threshold != admin.threshold and np.isfinite(admin.exit_threshold):
+            lines["exit threshold"] = admin.exit_threshold
+        written.append(
+            plots.score_histograms(
+                scores, lines, figures / f"scores_{setting}.png", f"administrator scores ({setting})"
             )
-    return results, episodes
+        )
+    return [str(p.relative_to(out)) for p in written]
 
 
 def _fmt(value) -> str:
@@ -63,88 +225,122 @@ def _fmt(value) -> str:
     return f"{value:.3f}" if isinstance(value, float) else str(value)
 
 
-def render_tables(results: dict, paper: dict, settings: dict) -> str:
-    """Markdown tables, one per scenario, with the paper's numbers beside ours where it has them."""
+def render_tables(results: dict, changes: dict, settings: dict, meta: dict) -> str:
+    """Markdown: Tables I-III with the paper's numbers beside ours, then the other scenarios."""
+    n = settings["n_cases"]
     lines = [
         "# Results",
         "",
-        f"{settings['n_cases']} test cases per scenario (seeds 1000 .. {999 + settings['n_cases']}). "
-        "`paper` rows are the published numbers (Tables I and II).",
+        f"{n} test cases per scenario (seeds 1000 .. {999 + n}); preset `{meta['preset']}`. "
+        "Rows marked *(paper)* are the published numbers. Random switching is averaged over the switch seeds "
+        "given in its row; its rate is the proposed (paper) method's measured rate in that scenario.",
         "",
     ]
-    for scenario, methods in results.items():
-        lines += [f"## {scenario}", "", "| method | " + " | ".join(TABLE_COLUMNS) + " |"]
-        lines.append("|" + "---|" * (len(TABLE_COLUMNS) + 1))
-        for method, metrics in methods.items():
-            lines.append(f"| {method} | " + " | ".join(_fmt(metrics.get(c)) for c in TABLE_COLUMNS) + " |")
-        for method, metrics in paper.get(scenario, {}).items():
-            lines.append(
-                f"| {method} (paper) | " + " | ".join(_fmt(metrics.get(c)) for c in TABLE_COLUMNS) + " |"
-            )
+    titles = {"square_crossing": "Table I: square crossing", "circle_crossing": "Table II: circle crossing"}
+    order = [s for s in ("square_crossing", "circle_crossing") if s in results] + [
+        s for s in results if s not in titles
+    ]
+    paper = settings["paper_results"]
+    columns = TABLE_COLUMNS + EXTRA_COLUMNS
+    for scenario in order:
+        lines += [f"## {titles.get(scenario, scenario)}", "", "| method | " + " | ".join(columns) + " |"]
+        lines.append("|" + "---|" * (len(columns) + 1))
+        for method, m in results[scenario].items():
+            label = method + (f" ({m['n_switch_seeds']} seeds)" if "n_switch_seeds" in m else "")
+            lines.append(f"| {label} | " + " | ".join(_fmt(m.get(c)) for c in columns) + " |")
+        for method, m in paper.get(scenario, {}).items():
+            lines.append(f"| {method} *(paper)* | " + " | ".join(_fmt(m.get(c)) for c in columns) + " |")
         lines.append("")
-    return "\n".join(lines)
-
-
-def plot_trajectories(episodes: dict[str, list[Episode]], path: Path, n_examples: int, title: str) -> None:
-    """Figure 6 style: the first ``n_examples`` episodes of each method, one row per method."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from crowdsim.render import plot_trajectory
-
-    methods = list(episodes)
-    fig, axes = plt.subplots(
-        len(methods), n_examples, figsize=(3.2 * n_examples, 3.2 * len(methods)), squeeze=False
-    )
-    for row, method in enumerate(methods):
-        for col, episode in enumerate(episodes[method][:n_examples]):
-            ax = axes[row, col]
-            plot_trajectory(ax, episode.trajectory(), title=f"{method}: case {episode.case_seed - 1000}")
-            ax.text(0.02, 0.02, f"{episode.outcome} {episode.time:.2f} s", transform=ax.transAxes, fontsize=8)
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    lines += [
+        "## Table III: outcome changes against learning-only",
+        "",
+        "S-F: learning-only succeeded, the method failed; F-S: the reverse (counts over the test cases).",
+        "",
+        "| scenario | method | S-S | S-F | F-S | F-F |",
+        "|---|---|---|---|---|---|",
+    ]
+    for scenario in order:
+        for method, c in changes.get(scenario, {}).items():
+            lines.append(
+                f"| {scenario} | {method} | "
+                + " | ".join(_fmt(c[k]) for k in ("S-S", "S-F", "F-S", "F-F"))
+                + " |"
+            )
+        for method, c in settings["paper_outcome_changes"].get(scenario, {}).items():
+            row = " | ".join(str(c[k]) for k in ("S-S", "S-F", "F-S", "F-F"))
+            lines.append(f"| {scenario} | {method} *(paper)* | {row} |")
+    lines += ["", "## Stage timings (s)", ""]
+    lines += [f"- {stage}: {seconds:.1f}" for stage, seconds in meta["timings_s"].items()]
+    return "\n".join(lines) + "\n"
 
 
 def _jsonable(value):
     if isinstance(value, dict):
-        return {k: _jsonable(v) for k, v in value.items()}
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
     if isinstance(value, float | np.floating):
         value = float(value)
         return None if math.isnan(value) or math.isinf(value) else value
+    if isinstance(value, np.integer):
+        return int(value)
     return value
 
 
 def run(out: str | Path, preset: str = "paper", progress: bool = True) -> dict:
-    """Run the reproduction with a preset of ``zoo/experiments/reproduce.yml``; returns the results."""
+    """Run the reproduction with a preset of ``zoo/experiments/reproduce.yml``; returns ``results.json``'s dict."""
     out = Path(out)
-    (out / "figures").mkdir(parents=True, exist_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
+    # a self-contained run: its datasets live next to its results unless the user chose a Minari folder
+    os.environ.setdefault("MINARI_DATASETS_PATH", str((out / "datasets").resolve()))
     settings = load_preset(preset)
-    timings: dict[str, float] = {}
+    cache = Cache(out / "cache")
+    stages = Stages()
     print(
         f"[reproduce] preset {preset!r}: {settings['n_cases']} cases x {len(settings['scenarios'])} scenarios"
     )
+    awac_recipe = algo_recipe("awac", settings["train_env"])
+    dataset = stages.run(
+        "dataset", lambda: recipe_dataset(settings["train_env"], awac_recipe["dataset"], progress)
+    )
+    model, model_key, train_report = stages.run("train", lambda: _train_model(settings, cache, progress))
+    flows = stages.run("flow", lambda: _fit_flows(settings, cache, progress))
 
-    start = time.perf_counter()
-    results, episodes = evaluate_baselines(settings, progress=progress)
-    timings["baselines"] = time.perf_counter() - start
-    print(f"[reproduce] stage baselines: {timings['baselines']:.1f} s")
+    results: dict[str, dict] = {}
+    changes: dict[str, dict] = {}
+    episodes: dict[str, dict[str, list[Episode]]] = {}
 
-    start = time.perf_counter()
-    for scenario, per_method in episodes.items():
-        plot_trajectories(
-            per_method,
-            out / "figures" / f"trajectories_{scenario}.png",
-            settings["trajectory_examples"],
-            f"{scenario}: rule-based baselines",
-        )
-    timings["figures"] = time.perf_counter() - start
-    print(f"[reproduce] stage figures: {timings['figures']:.1f} s")
+    def evaluate_all():
+        for scenario, options in settings["scenario_options"].items():
+            results[scenario], changes[scenario], episodes[scenario] = _evaluate_scenario(
+                scenario, options, settings, model, model_key, flows, cache
+            )
 
-    document = {"preset": preset, "n_cases": settings["n_cases"], "results": results, "timings_s": timings}
+    stages.run("evaluate", evaluate_all)
+    figures = stages.run("figures", lambda: _figures(out, settings, episodes, flows))
+    meta = {
+        "preset": preset,
+        "n_cases": settings["n_cases"],
+        "case_seeds": f"1000..{999 + settings['n_cases']}",
+        "dataset_id": dataset.spec.dataset_id,
+        "training": {k: v for k, v in train_report.items() if k != "hyperparams"},
+        "administrators": {
+            name: {
+                "threshold": admin.threshold,
+                "exit_threshold": admin.exit_threshold,
+                **admin.get_hparams(),
+            }
+            for name, (admin, _) in flows.items()
+        },
+        "figures": figures,
+        "timings_s": stages.timings,
+        "version": crowdsim.__version__,
+    }
+    document = {**results, "outcome_changes": changes, "meta": meta}
     (out / "results.json").write_text(json.dumps(_jsonable(document), indent=2))
-    (out / "tables.md").write_text(render_tables(results, settings["paper_results"], settings))
-    print(f"[reproduce] wrote {out / 'results.json'}, {out / 'tables.md'} and {out / 'figures'}/")
+    (out / "tables.md").write_text(render_tables(results, changes, settings, meta))
+    total = sum(stages.timings.values())
+    print(
+        f"[reproduce] total {total:.1f} s; wrote {out / 'results.json'}, {out / 'tables.md'}, {out / 'figures'}/"
+    )
     return document

@@ -14,9 +14,8 @@ from typing import Any, Protocol
 
 import gymnasium as gym
 import numpy as np
-from gymnasium import spaces
-
 from crowdsim.policies import ORCAPolicy
+from gymnasium import spaces
 
 
 class Administrator(Protocol):
@@ -54,7 +53,9 @@ class HysteresisSwitch:
         if np.isnan(enter_threshold) or np.isnan(exit_threshold):
             raise ValueError("switch thresholds must not be NaN (is the administrator fitted?)")
         if exit_threshold > enter_threshold:
-            raise ValueError(f"exit_threshold ({exit_threshold}) must be <= enter_threshold ({enter_threshold})")
+            raise ValueError(
+                f"exit_threshold ({exit_threshold}) must be <= enter_threshold ({enter_threshold})"
+            )
         if int(min_dwell) < 1:
             raise ValueError(f"min_dwell must be >= 1, got {min_dwell}")
         self.enter_threshold = float(enter_threshold)
@@ -137,7 +138,9 @@ class HysteresisSwitch:
 def as_batch(observation: dict) -> tuple[dict[str, np.ndarray], bool]:
     """A crowd observation with a leading batch axis, and whether it was a single observation."""
     if not isinstance(observation, dict) or "humans" not in observation:
-        raise TypeError("expected a crowd observation dict (the shield goes before any observation flattening)")
+        raise TypeError(
+            "expected a crowd observation dict (the shield goes before any observation flattening)"
+        )
     single = np.ndim(observation["humans"]) == 2
     batched = {k: np.asarray(v) for k, v in observation.items()}
     if single:
@@ -159,7 +162,9 @@ def finite_rows(obs: dict[str, np.ndarray]) -> np.ndarray:
     return ok
 
 
-def score_rows(administrator: Administrator, obs: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, str | None]:
+def score_rows(
+    administrator: Administrator, obs: dict[str, np.ndarray]
+) -> tuple[np.ndarray, np.ndarray, str | None]:
     """Scores (B,) and fail-safe rows (B,): non-finite observations and administrator errors go to the fallback.
 
     :return: ``(scores, failsafe, error)``; scores are NaN where no score could be computed.
@@ -173,15 +178,21 @@ def score_rows(administrator: Administrator, obs: dict[str, np.ndarray]) -> tupl
         try:
             values = np.asarray(administrator.score(subset), dtype=np.float64).reshape(-1)
             if len(values) != int(ok.sum()):
-                raise ValueError(f"administrator returned {len(values)} scores for {int(ok.sum())} observations")
+                raise ValueError(
+                    f"administrator returned {len(values)} scores for {int(ok.sum())} observations"
+                )
             scores[ok] = values
         except Exception as err:  # fail safe: any administrator failure hands control to the fallback
             error = f"{type(err).__name__}: {err}"
-            warnings.warn(f"switching administrator failed, using the fallback: {error}", RuntimeWarning, stacklevel=3)
+            warnings.warn(
+                f"switching administrator failed, using the fallback: {error}", RuntimeWarning, stacklevel=3
+            )
     return scores, np.isnan(scores), error
 
 
-def fallback_actions(fallback: Any, obs: dict[str, np.ndarray], shape: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+def fallback_actions(
+    fallback: Any, obs: dict[str, np.ndarray], shape: tuple[int, ...]
+) -> tuple[np.ndarray, np.ndarray]:
     """The fallback's actions for the rows of ``obs``, with rows it cannot plan replaced by zeros (stop).
 
     :param shape: per-row action shape.
@@ -189,7 +200,9 @@ def fallback_actions(fallback: Any, obs: dict[str, np.ndarray], shape: tuple[int
     """
     batch = len(next(iter(obs.values())))
     try:
-        actions = np.asarray(fallback.predict(obs, deterministic=True)[0], dtype=np.float64).reshape(batch, *shape)
+        actions = np.asarray(fallback.predict(obs, deterministic=True)[0], dtype=np.float64).reshape(
+            batch, *shape
+        )
     except Exception as err:
         warnings.warn(f"fallback failed, stopping: {type(err).__name__}: {err}", RuntimeWarning, stacklevel=3)
         return np.zeros((batch, *shape)), np.ones(batch, dtype=bool)
@@ -327,7 +340,9 @@ class SwitchingShield(gym.ActionWrapper):
         executed, fallback_failed = self._execute(action)
         proposed = np.array(action, copy=True)
         info_shield = self._info()
-        info_shield.update(proposed_action=proposed, executed_action=executed.copy(), fallback_failed=fallback_failed)
+        info_shield.update(
+            proposed_action=proposed, executed_action=executed.copy(), fallback_failed=fallback_failed
+        )
         observation, reward, terminated, truncated, info = self.env.step(executed)
         info["shield"] = info_shield
         self._decide(observation)
@@ -411,7 +426,9 @@ class SwitchingPolicy:
             proposed = proposed[None] if single else proposed
             failsafe |= ~np.isfinite(proposed).reshape(batch, -1).all(axis=1)
         except Exception as err:
-            warnings.warn(f"model failed, using the fallback: {type(err).__name__}: {err}", RuntimeWarning, stacklevel=2)
+            warnings.warn(
+                f"model failed, using the fallback: {type(err).__name__}: {err}", RuntimeWarning, stacklevel=2
+            )
             proposed, failsafe = None, np.ones(batch, dtype=bool)
         active = self.switch.update(scores, failsafe)
         action_space = getattr(self.model, "action_space", None)

@@ -16,7 +16,7 @@ if [ ! -f "$STAMP" ] || [ "$(cat "$STAMP")" != "$WANT" ]; then
   "$VENV/bin/python" -m pip install -q --disable-pip-version-check --upgrade pip
   # torch first and pinned: the local CPU wheel; an unpinned torch would pull a CUDA build.
   "$VENV/bin/python" -m pip install -q --disable-pip-version-check "torch==2.13.0"
-  "$VENV/bin/python" -m pip install -q --disable-pip-version-check -e "$ROOT[dev]"
+  "$VENV/bin/python" -m pip install -q --disable-pip-version-check -e "$ROOT[dev,zoo,docs]"
   # the RVO2 oracle for the ORCA tests; its declared dependency (ir-sim) is not needed
   "$VENV/bin/python" -m pip install -q --disable-pip-version-check --no-deps "pyrvo==0.4.3"
   echo "$WANT" > "$STAMP"

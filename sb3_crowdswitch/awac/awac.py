@@ -700,8 +700,14 @@ class AWAC(OffPolicyAlgorithm):
         episode_start: np.ndarray | None = None,
         deterministic: bool = False,
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
-        """SB3's ``predict``, after checking the observation's keys, shapes and values (clear ValueErrors)."""
+        """SB3's ``predict``, after checking the observation's keys, shapes and values (clear ValueErrors).
+
+        Keys the policy was not trained on are ignored: the unseen obstacle scenarios add ``obstacles`` /
+        ``obstacle_mask`` to the crowd observation, which a policy trained in open space never sees.
+        """
         check_observation(observation, self.observation_space)
+        if isinstance(observation, dict) and isinstance(self.observation_space, spaces.Dict):
+            observation = {key: observation[key] for key in self.observation_space.spaces}
         return super().predict(observation, state, episode_start, deterministic)
 
     def _excluded_save_params(self) -> list[str]:

@@ -2,11 +2,12 @@
 
 from sb3_crowdswitch.flows.administrator import SETTINGS, FlowAdministrator
 from sb3_crowdswitch.flows.coupling import GATv2AffineCoupling, GATv2Conditioner
-from sb3_crowdswitch.flows.data import HUMAN_FEATURES
+from sb3_crowdswitch.flows.data import FEATURE_MAPS, HUMAN_FEATURES, node_features
 from sb3_crowdswitch.flows.flow import GraphFlow, block_masks
 from sb3_crowdswitch.flows.graph import crowd_graph
 
 __all__ = [
+    "FEATURE_MAPS",
     "HUMAN_FEATURES",
     "SETTINGS",
     "FlowAdministrator",
@@ -15,4 +16,5 @@ __all__ = [
     "GraphFlow",
     "block_masks",
     "crowd_graph",
+    "node_features",
 ]

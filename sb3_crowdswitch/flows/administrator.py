@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from sb3_crowdswitch.flows.data import HUMAN_FEATURES, crowd_arrays, dataset_states, feature_indices
+from sb3_crowdswitch.flows.data import FEATURE_MAPS, crowd_arrays, dataset_states, node_features
 from sb3_crowdswitch.flows.flow import GraphFlow
 from sb3_crowdswitch.flows.graph import crowd_graph
 
@@ -32,10 +32,11 @@ SETTINGS: dict[str, dict[str, Any]] = {
         "exit_false_alarm": None,
         "min_dwell": 1,
     },
-    # same score made comparable across crowd sizes, a held-out quantile for a 5 % false-alarm rate,
+    # the full likelihood (well posed without an encoder, and the better detector on circle vs square
+    # crossing), made comparable across crowd sizes, a held-out quantile for a 5 % false-alarm rate,
     # hysteresis (leave the fallback below the 80th percentile) and a 1 s minimum stay on the fallback
     "calibrated": {
-        "score_mode": "latent",
+        "score_mode": "nll",
         "normalize": "zstat",
         "threshold_mode": "quantile",
         "false_alarm": 0.05,
@@ -53,10 +54,13 @@ class FlowAdministrator:
     of a crowd state; the higher :meth:`score`, the less familiar the state, and a shield hands control to the
     rule-based fallback when it exceeds :attr:`threshold`.
 
-    Nodes are the valid pedestrian rows of the observation (``mask`` 1) of a fully connected graph, with the
-    robot-centric features ``features`` standardised by the training data's statistics -- no learned encoder,
-    because an encoder trained jointly with the flow can shrink its features for free and collapse the
-    likelihood (``docs``/``flows_shields.md`` section 2).  The flow is ``depth`` blocks of RealNVP affine
+    Nodes are the valid pedestrian rows of the observation (``mask`` 1) of a fully connected graph. Their
+    features are a fixed bijection of each pedestrian's robot-frame position and velocity (``features``),
+    standardised by the training data's statistics -- no learned encoder, because an encoder trained jointly
+    with the flow can shrink its features for free and collapse the likelihood (flows_shields.md, section 2).
+    The default ``"logpolar"`` features (log distance, bearing, radial and tangential velocity) make the
+    density resolve near pedestrians finely: on Cartesian features every crowd gathered around the robot sits
+    at the mode of a wide crowd's density and looks *more* familiar than the training states themselves.  The flow is ``depth`` blocks of RealNVP affine
     couplings (mask ``b`` on the features, then ``1 - b``; eqs. 7-8) whose scale and shift are GATv2 nets
     over the pedestrian graph, with bounded log-scales and a standard normal prior per node.  The score is
     invariant to the order of pedestrians and ignores padded rows.
@@ -78,8 +82,8 @@ class FlowAdministrator:
     ``min_dwell`` are the hysteresis defaults shields take from the administrator.
 
     ``setting`` picks the decision options: ``"paper"`` (latent score summed over pedestrians, mean
-    threshold, memoryless switch) or ``"calibrated"`` (latent z-statistic, 5 % held-out quantile, exit at
-    the 80th percentile, 4-step dwell); explicit arguments override it.
+    threshold, memoryless switch) or ``"calibrated"`` (NLL z-statistic, 5 % held-out quantile, exit at the
+    80th percentile, 4-step dwell); explicit arguments override it.
 
     :param setting: ``"calibrated"`` (default) or ``"paper"``.
     :param score_mode: ``"latent"`` (eq. 10) or ``"nll"``.
@@ -90,9 +94,9 @@ class FlowAdministrator:
         for no hysteresis.
     :param min_dwell: steps a shield stays on the fallback once it takes over (1 = memoryless).
     :param empty_score: score of a crowd without pedestrians.
-    :param features: human-row columns used as node features (indices or names of ``HUMAN_FEATURES``);
-        default position and velocity. Constant columns (radius) and functions of others (dist) would make
-        the density degenerate.
+    :param features: node features, ``"logpolar"`` (default) or ``"cartesian"`` (px, py, vx, vy). Both are
+        bijections of position and velocity: constant columns (radius) or functions of others (dist) would
+        make the density degenerate. The ``nll`` score is the density of these features.
     :param depth: number of coupling blocks (2 couplings each).
     :param hidden: width of the GATv2 conditioners.
     :param heads: attention heads per GATv2 layer.
@@ -111,6 +115,9 @@ class FlowAdministrator:
     :param max_grad_norm: gradient-norm clip.
     :param seed: seed of the initialisation, the split, the shuffling and the noise (the fit is deterministic
         for a given seed and thread count).
+    :param backend: ``"dense"`` (default) evaluates each GATv2Conv on the padded (B, n, n) attention with its
+        own parameters -- the same function as PyG's message passing, several times faster for crowds of a few
+        dozen; ``"pyg"`` runs ``GATv2Conv.forward`` on a batched ``edge_index`` (both give the same scores).
     :param device: torch device.
     """
 
@@ -125,22 +132,23 @@ class FlowAdministrator:
         exit_false_alarm: float | None = _PRESET,
         min_dwell: int | None = None,
         empty_score: float = float("-inf"),
-        features: tuple[int | str, ...] = ("px", "py", "vx", "vy"),
-        depth: int = 3,
+        features: str = "logpolar",
+        depth: int = 2,
         hidden: int = 64,
         heads: int = 4,
         conv_layers: int = 1,
         scale_clamp: float = 2.0,
         share_conditioner: bool = True,
         noise_std: float = 0.02,
-        learning_rate: float = 2e-3,
+        learning_rate: float = 3e-3,
         weight_decay: float = 0.0,
-        batch_size: int = 128,
+        batch_size: int = 256,
         max_epochs: int = 60,
         patience: int = 8,
         val_fraction: float = 0.15,
         max_grad_norm: float = 10.0,
         seed: int = 0,
+        backend: str = "dense",
         device: str = "cpu",
     ) -> None:
         if setting not in SETTINGS:
@@ -151,15 +159,36 @@ class FlowAdministrator:
         self.normalize = preset["normalize"] if normalize is None else normalize
         self.threshold_mode = preset["threshold_mode"] if threshold_mode is None else threshold_mode
         self.false_alarm = preset["false_alarm"] if false_alarm is None else float(false_alarm)
-        self.exit_false_alarm = preset["exit_false_alarm"] if exit_false_alarm is _PRESET else exit_false_alarm
+        self.exit_false_alarm = (
+            preset["exit_false_alarm"] if exit_false_alarm is _PRESET else exit_false_alarm
+        )
         self.min_dwell = preset["min_dwell"] if min_dwell is None else int(min_dwell)
         self.empty_score = float(empty_score)
-        self.features = tuple(HUMAN_FEATURES[i] for i in feature_indices(features))
-        self.depth, self.hidden, self.heads, self.conv_layers = int(depth), int(hidden), int(heads), int(conv_layers)
+        if features not in FEATURE_MAPS:
+            raise ValueError(f"features must be one of {sorted(FEATURE_MAPS)}, got {features!r}")
+        self.features = features
+        self.feature_names = FEATURE_MAPS[features]
+        self.depth, self.hidden, self.heads, self.conv_layers = (
+            int(depth),
+            int(hidden),
+            int(heads),
+            int(conv_layers),
+        )
         self.scale_clamp, self.share_conditioner = float(scale_clamp), bool(share_conditioner)
-        self.noise_std, self.learning_rate, self.weight_decay = float(noise_std), float(learning_rate), float(weight_decay)
+        self.noise_std, self.learning_rate, self.weight_decay = (
+            float(noise_std),
+            float(learning_rate),
+            float(weight_decay),
+        )
         self.batch_size, self.max_epochs, self.patience = int(batch_size), int(max_epochs), int(patience)
-        self.val_fraction, self.max_grad_norm, self.seed = float(val_fraction), float(max_grad_norm), int(seed)
+        self.val_fraction, self.max_grad_norm, self.seed = (
+            float(val_fraction),
+            float(max_grad_norm),
+            int(seed),
+        )
+        if backend not in ("dense", "pyg"):
+            raise ValueError(f"backend must be 'dense' or 'pyg', got {backend!r}")
+        self.backend = backend
         self.device = torch.device(device)
         self._check_decision()
         if self.noise_std < 0 or self.batch_size < 1 or self.max_epochs < 1 or self.patience < 1:
@@ -167,8 +196,8 @@ class FlowAdministrator:
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
         self.flow = self._build()
-        self.mean_ = np.zeros(len(self.features), dtype=np.float32)
-        self.std_ = np.ones(len(self.features), dtype=np.float32)
+        self.mean_ = np.zeros(len(self.feature_names), dtype=np.float32)
+        self.std_ = np.ones(len(self.feature_names), dtype=np.float32)
         self.node_stats_: dict[str, tuple[float, float]] = {m: (0.0, 1.0) for m in SCORE_MODES}
         # per-graph score sums and node counts of the training and held-out states (for thresholds)
         self.calibration_: dict[str, dict[str, np.ndarray]] = {}
@@ -193,7 +222,9 @@ class FlowAdministrator:
         if not 0.0 < self.false_alarm < 1.0:
             raise ValueError(f"false_alarm must be in (0, 1), got {self.false_alarm}")
         if self.exit_false_alarm is not None and not self.false_alarm <= self.exit_false_alarm < 1.0:
-            raise ValueError(f"exit_false_alarm must be in [false_alarm, 1) or None, got {self.exit_false_alarm}")
+            raise ValueError(
+                f"exit_false_alarm must be in [false_alarm, 1) or None, got {self.exit_false_alarm}"
+            )
         if self.min_dwell < 1:
             raise ValueError(f"min_dwell must be >= 1, got {self.min_dwell}")
         if math.isnan(self.empty_score):
@@ -204,7 +235,7 @@ class FlowAdministrator:
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.seed)
             flow = GraphFlow(
-                len(self.features),
+                len(self.feature_names),
                 depth=self.depth,
                 hidden=self.hidden,
                 heads=self.heads,
@@ -215,7 +246,6 @@ class FlowAdministrator:
         return flow.to(self.device).eval()
 
     def _setup_tensors(self) -> None:
-        self._columns = np.array(feature_indices(self.features))
         self._mean_t = torch.as_tensor(self.mean_, device=self.device)
         self._std_t = torch.as_tensor(self.std_, device=self.device)
         # log-determinant of the standardisation per node: makes "nll" the density in observation units
@@ -225,11 +255,10 @@ class FlowAdministrator:
         """Constructor arguments that rebuild this administrator (saved with it)."""
         keys = (
             "setting score_mode normalize threshold_mode false_alarm exit_false_alarm min_dwell empty_score "
-            "depth hidden heads conv_layers scale_clamp share_conditioner noise_std learning_rate weight_decay "
-            "batch_size max_epochs patience val_fraction max_grad_norm seed"
+            "features depth hidden heads conv_layers scale_clamp share_conditioner noise_std learning_rate weight_decay "
+            "batch_size max_epochs patience val_fraction max_grad_norm seed backend"
         ).split()
         hparams = {k: getattr(self, k) for k in keys}
-        hparams["features"] = list(self.features)
         return hparams
 
     @property
@@ -237,9 +266,11 @@ class FlowAdministrator:
         return bool(self.calibration_)
 
     # -------------------------------------------------------------------------------------- features
-    def _node_features(self, humans: np.ndarray, mask: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
+    def _node_features(
+        self, humans: np.ndarray, mask: np.ndarray
+    ) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
         """Standardised (B, n, d) features, (B, n) validity and (B,) finiteness of each state."""
-        feats = humans[..., self._columns]
+        feats = node_features(humans, self.features)
         valid = mask > 0.5
         finite = np.isfinite(feats).all(axis=2) | ~valid
         ok = finite.all(axis=1)
@@ -248,17 +279,24 @@ class FlowAdministrator:
         x = (torch.from_numpy(feats).to(self.device) - self._mean_t) / self._std_t
         return x, torch.from_numpy(valid).to(self.device), ok
 
+    def _graph_terms(self, x: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-graph sums of the latent and nll node terms, (B,) each, on the chosen backend."""
+        if self.backend == "dense":
+            latent, nll = self.flow.node_terms(x, valid)
+            return latent.sum(dim=1), nll.sum(dim=1)
+        nodes, edge_index, batch = crowd_graph(x, valid)
+        latent, nll = self.flow.node_terms(nodes, edge_index)
+        zeros = torch.zeros(len(x), device=x.device, dtype=latent.dtype)
+        return zeros.index_add(0, batch, latent), zeros.index_add(0, batch, nll)
+
     @torch.inference_mode()
     def _graph_sums(self, x: torch.Tensor, valid: torch.Tensor, chunk: int = 4096) -> dict[str, np.ndarray]:
         """Per-graph sums of the latent and nll node terms and the node counts."""
         latent, nll = [], []
         for start in range(0, len(x), chunk):
-            xs, vs = x[start : start + chunk], valid[start : start + chunk]
-            nodes, edge_index, batch = crowd_graph(xs, vs)
-            lat, full = self.flow.node_terms(nodes, edge_index)
-            graphs = len(xs)
-            latent.append(torch.zeros(graphs, device=x.device).index_add_(0, batch, lat))
-            nll.append(torch.zeros(graphs, device=x.device).index_add_(0, batch, full))
+            lat, full = self._graph_terms(x[start : start + chunk], valid[start : start + chunk])
+            latent.append(lat)
+            nll.append(full)
         counts = valid.sum(dim=1).cpu().numpy()
         lat_sum = torch.cat(latent).double().cpu().numpy() if latent else np.zeros(0)
         nll_sum = torch.cat(nll).double().cpu().numpy() + counts * self._log_std if nll else np.zeros(0)
@@ -309,21 +347,23 @@ class FlowAdministrator:
         started = time.perf_counter()
         humans, mask, groups = dataset_states(data)
         nonempty = (mask > 0.5).any(axis=1)
-        feats = humans[..., self._columns]
+        feats = node_features(humans, self.features)
         finite = (np.isfinite(feats).all(axis=2) | (mask <= 0.5)).all(axis=1)
         keep = nonempty & finite
         if keep.sum() < 2:
             raise ValueError("need at least 2 finite crowd states with pedestrians to fit the flow")
-        humans, mask = humans[keep], mask[keep]
+        humans, mask, feats = humans[keep], mask[keep], feats[keep]
         groups = groups[keep] if groups is not None else None
         train, val = self._split(len(humans), groups)
 
         # standardisation from the training split's real pedestrians
-        rows = humans[train][mask[train] > 0.5][:, self._columns].astype(np.float64)
+        rows = feats[train][mask[train] > 0.5]
         std = rows.std(axis=0)
-        constant = [self.features[k] for k in np.flatnonzero(std < 1e-6)]
+        constant = [self.feature_names[k] for k in np.flatnonzero(std < 1e-6)]
         if constant:
-            raise ValueError(f"feature(s) {constant} are constant in the training data; drop them from `features`")
+            raise ValueError(
+                f"feature(s) {constant} are constant in the training data: the flow cannot fit them"
+            )
         self.mean_, self.std_ = rows.mean(axis=0).astype(np.float32), std.astype(np.float32)
         self._setup_tensors()
         x, valid, _ = self._node_features(humans, mask)
@@ -368,21 +408,24 @@ class FlowAdministrator:
 
     def _loss(self, x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
         """Full negative log-likelihood per node (the flow's own training objective)."""
-        nodes, edge_index, _ = crowd_graph(x, valid)
-        _, nll = self.flow.node_terms(nodes, edge_index)
-        return nll.mean()
+        _, nll = self._graph_terms(x, valid)
+        return nll.sum() / valid.sum()
 
     def _train(self, x_tr, v_tr, x_val, v_val, progress_bar: bool) -> tuple[int, float]:
         generator = torch.Generator().manual_seed(self.seed)
-        optimizer = torch.optim.Adam(self.flow.parameters(), lr=self.learning_rate, weight_decay=self.weight_decay)
-        best, best_state, stale, epoch = math.inf, copy.deepcopy(self.flow.state_dict()), 0, 0
+        optimizer = torch.optim.Adam(
+            self.flow.parameters(), lr=self.learning_rate, weight_decay=self.weight_decay
+        )
+        best, best_state, stale = math.inf, copy.deepcopy(self.flow.state_dict()), 0
         bar = None
         if progress_bar:
             from tqdm.auto import tqdm
 
             bar = tqdm(total=self.max_epochs, desc="flow epochs", leave=False)
         has_val = len(x_val) > 0
-        for epoch in range(1, self.max_epochs + 1):
+        epochs = 0
+        for _ in range(self.max_epochs):
+            epochs += 1
             self.flow.train()
             order = torch.randperm(len(x_tr), generator=generator)
             losses = []
@@ -413,7 +456,7 @@ class FlowAdministrator:
             bar.close()
         self.flow.load_state_dict(best_state)
         self.flow.eval()
-        return epoch, best
+        return epochs, best
 
     # ------------------------------------------------------------------------------------ thresholds
     def _set_thresholds(self) -> None:
@@ -428,7 +471,9 @@ class FlowAdministrator:
         val = val[np.isfinite(val)]
         self.threshold = _conformal_quantile(val, self.false_alarm)
         fa = self.exit_false_alarm
-        self.exit_threshold = self.threshold if fa is None else min(self.threshold, _conformal_quantile(val, fa))
+        self.exit_threshold = (
+            self.threshold if fa is None else min(self.threshold, _conformal_quantile(val, fa))
+        )
 
     def calibrate(self, data) -> FlowAdministrator:
         """Recompute the quantile thresholds on another held-out set of familiar states (split conformal).
@@ -499,7 +544,9 @@ class FlowAdministrator:
         if not isinstance(blob, dict) or blob.get("format") != FILE_FORMAT:
             raise ValueError(f"{str(path)!r} is not a FlowAdministrator file")
         if blob.get("version") != FILE_VERSION:
-            raise ValueError(f"{str(path)!r} has file version {blob.get('version')}, this code reads {FILE_VERSION}")
+            raise ValueError(
+                f"{str(path)!r} has file version {blob.get('version')}, this code reads {FILE_VERSION}"
+            )
         try:
             adm = cls(**blob["hparams"], device=device)
             adm.flow.load_state_dict(blob["state_dict"])

@@ -10,7 +10,37 @@ from __future__ import annotations
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 from torch_geometric.nn import GATv2Conv
+
+
+def dense_gatv2(conv: GATv2Conv, x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """``conv`` on fully connected graphs (self-loops included) held densely: the same function as
+    ``conv(x[valid], edge_index)`` on :func:`~sb3_crowdswitch.flows.graph.crowd_graph`'s edges.
+
+    PyG's message passing costs a fixed Python overhead per call that dominates for small crowds; with at
+    most a few dozen pedestrians the dense (B, n, n) attention is cheaper both for one state and for a batch.
+
+    :param x: (B, n, F) node features (padded rows may hold anything finite).
+    :param valid: (B, n) bool; padded nodes send no messages (their own outputs are meaningless).
+    :return: (B, n, heads * out_channels).
+    """
+    batch, nodes, _ = x.shape
+    heads, channels = conv.heads, conv.out_channels
+    x_l = conv.lin_l(x).view(batch, nodes, heads, channels)  # sources j
+    x_r = x_l if conv.share_weights else conv.lin_r(x).view(batch, nodes, heads, channels)  # targets i
+    pair = F.leaky_relu(x_r[:, :, None] + x_l[:, None], conv.negative_slope)  # (B, i, j, H, C)
+    logits = (pair * conv.att).sum(dim=-1)  # (B, i, j, H)
+    # an empty graph attends to its (zero) padding so the softmax stays finite; its outputs are unused
+    senders = valid | ~valid.any(dim=1, keepdim=True)
+    logits = logits.masked_fill(~senders[:, None, :, None], float("-inf"))
+    alpha = torch.softmax(logits, dim=2)
+    out = torch.einsum("bijh,bjhc->bihc", alpha, x_l).reshape(batch, nodes, heads * channels)
+    if conv.res is not None:
+        out = out + conv.res(x)
+    if conv.bias is not None:
+        out = out + conv.bias
+    return out
 
 
 class GATv2Conditioner(nn.Module):
@@ -25,7 +55,9 @@ class GATv2Conditioner(nn.Module):
     :param conv_layers: number of GATv2 layers.
     """
 
-    def __init__(self, in_dim: int, out_dim: int, hidden: int = 64, heads: int = 4, conv_layers: int = 1) -> None:
+    def __init__(
+        self, in_dim: int, out_dim: int, hidden: int = 64, heads: int = 4, conv_layers: int = 1
+    ) -> None:
         super().__init__()
         if hidden % heads:
             raise ValueError(f"hidden ({hidden}) must be a multiple of heads ({heads})")
@@ -42,9 +74,17 @@ class GATv2Conditioner(nn.Module):
         nn.init.zeros_(self.mlp[-1].bias)
 
     def forward(self, x: torch.Tensor, edge_index: torch.Tensor) -> torch.Tensor:
+        """PyG path: ``x`` (M, in_dim) nodes of a batched graph with ``edge_index``."""
         h = x
         for k, conv in enumerate(self.convs):
-            h = conv(h if k == 0 else nn.functional.elu(h), edge_index)
+            h = conv(h if k == 0 else F.elu(h), edge_index)
+        return self.mlp(h)
+
+    def forward_dense(self, x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """Dense path: ``x`` (B, n, in_dim) padded crowds, ``valid`` (B, n); same function as :meth:`forward`."""
+        h = x
+        for k, conv in enumerate(self.convs):
+            h = dense_gatv2(conv, h if k == 0 else F.elu(h), valid)
         return self.mlp(h)
 
 
@@ -86,24 +126,31 @@ class GATv2AffineCoupling(nn.Module):
             self.t_net = GATv2Conditioner(k, m, hidden, heads, conv_layers)
         self.share_conditioner = share_conditioner
 
-    def scale_shift(self, x_cond: torch.Tensor, edge_index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Bounded log-scale and shift for the transformed features, (M, m) each."""
-        if self.share_conditioner:
-            s, t = self.st_net(x_cond, edge_index).chunk(2, dim=-1)
-        else:
-            s, t = self.s_net(x_cond, edge_index), self.t_net(x_cond, edge_index)
+    def scale_shift(self, x_cond: torch.Tensor, graph: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Bounded log-scale and shift for the transformed features.
+
+        :param x_cond: conditioning features, (M, k) nodes (PyG path) or (B, n, k) padded crowds (dense path).
+        :param graph: ``edge_index`` (2, E) for the PyG path, or the (B, n) bool validity for the dense path.
+        """
+        dense = graph.dtype == torch.bool
+        nets = (self.st_net,) if self.share_conditioner else (self.s_net, self.t_net)
+        outs = [net.forward_dense(x_cond, graph) if dense else net(x_cond, graph) for net in nets]
+        s, t = outs[0].chunk(2, dim=-1) if self.share_conditioner else outs
         return self.scale_clamp * torch.tanh(s / self.scale_clamp), t
 
-    def forward(self, x: torch.Tensor, edge_index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Data -> latent direction: returns ``(y, log_det)`` with ``log_det`` per node, (M,)."""
-        s, t = self.scale_shift(x[:, self.cond_idx], edge_index)
+    def forward(self, x: torch.Tensor, graph: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Data -> latent direction: ``(y, log_det)`` with ``log_det`` per node ((M,) or (B, n)).
+
+        :param x: (M, d) nodes with ``graph`` = ``edge_index``, or (B, n, d) with ``graph`` = validity mask.
+        """
+        s, t = self.scale_shift(x[..., self.cond_idx], graph)
         y = x.clone()
-        y[:, self.trans_idx] = x[:, self.trans_idx] * torch.exp(s) + t
+        y[..., self.trans_idx] = x[..., self.trans_idx] * torch.exp(s) + t
         return y, s.sum(dim=-1)
 
-    def inverse(self, y: torch.Tensor, edge_index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Latent -> data direction: returns ``(x, log_det)`` of the inverse map, per node."""
-        s, t = self.scale_shift(y[:, self.cond_idx], edge_index)  # conditioning features are unchanged
+    def inverse(self, y: torch.Tensor, graph: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Latent -> data direction: ``(x, log_det)`` of the inverse map, per node."""
+        s, t = self.scale_shift(y[..., self.cond_idx], graph)  # conditioning features are unchanged
         x = y.clone()
-        x[:, self.trans_idx] = (y[:, self.trans_idx] - t) * torch.exp(-s)
+        x[..., self.trans_idx] = (y[..., self.trans_idx] - t) * torch.exp(-s)
         return x, -s.sum(dim=-1)

@@ -2,29 +2,38 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import numpy as np
 
 #: the per-human observation row (crowdsim.observation)
 HUMAN_FEATURES = ("px", "py", "vx", "vy", "radius", "dist", "radius_sum")
 
 
-def feature_indices(features: Sequence[int | str]) -> tuple[int, ...]:
-    """Column indices of the human rows from indices or names of :data:`HUMAN_FEATURES`."""
-    out = []
-    for f in features:
-        if isinstance(f, str):
-            if f not in HUMAN_FEATURES:
-                raise ValueError(f"unknown human feature {f!r}; known: {HUMAN_FEATURES}")
-            out.append(HUMAN_FEATURES.index(f))
-        elif 0 <= int(f) < len(HUMAN_FEATURES):
-            out.append(int(f))
-        else:
-            raise ValueError(f"human feature index {f} out of range 0..{len(HUMAN_FEATURES) - 1}")
-    if len(set(out)) != len(out) or len(out) < 2:
-        raise ValueError(f"features must be at least 2 distinct columns, got {tuple(features)}")
-    return tuple(out)
+#: node feature maps (each a bijection of a pedestrian's position and velocity in the robot frame)
+FEATURE_MAPS = {
+    "logpolar": ("log_dist", "bearing", "v_radial", "v_tangential"),
+    "cartesian": ("px", "py", "vx", "vy"),
+}
+#: closest centre distance the log-polar map resolves (m); overlapping a pedestrian is far out of the data anyway
+MIN_DIST = 1e-2
+
+
+def node_features(humans: np.ndarray, kind: str) -> np.ndarray:
+    """Per-pedestrian flow features (..., 4) from human rows (..., 7).
+
+    ``"cartesian"``: position and velocity in the goal frame. ``"logpolar"``: log centre distance, bearing
+    (atan2, in (-pi, pi]), and the velocity rotated into the bearing frame (radial = closing direction, and
+    tangential). The velocity rotation has unit Jacobian; log-polar positions weigh space by distance ratios, so
+    "all pedestrians within a few metres" is a small volume -- unlikely unless the training crowds did that.
+    """
+    px, py, vx, vy = (humans[..., k].astype(np.float64) for k in range(4))
+    if kind == "cartesian":
+        return np.stack([px, py, vx, vy], axis=-1)
+    if kind != "logpolar":
+        raise ValueError(f"unknown features {kind!r}; known: {sorted(FEATURE_MAPS)}")
+    with np.errstate(invalid="ignore"):  # non-finite inputs give non-finite features, flagged by the caller
+        dist = np.maximum(np.hypot(px, py), MIN_DIST)
+        cos, sin = px / dist, py / dist
+        return np.stack([np.log(dist), np.arctan2(py, px), vx * cos + vy * sin, vy * cos - vx * sin], axis=-1)
 
 
 def crowd_arrays(observation) -> tuple[np.ndarray, np.ndarray, bool]:
@@ -57,7 +66,9 @@ def dataset_states(data) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         for k, episode in enumerate(data.iterate_episodes()):
             obs = episode.observations
             if not isinstance(obs, dict) or "humans" not in obs:
-                raise TypeError("the dataset's observations are not crowd observations (Dict with 'humans', 'mask')")
+                raise TypeError(
+                    "the dataset's observations are not crowd observations (Dict with 'humans', 'mask')"
+                )
             humans.append(np.asarray(obs["humans"], dtype=np.float32))
             masks.append(np.asarray(obs["mask"], dtype=np.float32))
             groups.append(np.full(len(humans[-1]), k))

@@ -53,7 +53,7 @@ class GraphFlow(nn.Module):
     def __init__(
         self,
         dim: int,
-        depth: int = 3,
+        depth: int = 2,
         hidden: int = 64,
         heads: int = 4,
         conv_layers: int = 1,
@@ -67,21 +67,31 @@ class GraphFlow(nn.Module):
         couplings = []
         for mask in block_masks(dim, depth):
             for b in (mask, ~mask):
-                couplings.append(GATv2AffineCoupling(b, hidden, heads, conv_layers, scale_clamp, share_conditioner))
+                couplings.append(
+                    GATv2AffineCoupling(b, hidden, heads, conv_layers, scale_clamp, share_conditioner)
+                )
         self.couplings = nn.ModuleList(couplings)
 
-    def forward(self, x: torch.Tensor, edge_index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Data -> latent: ``(z, log_det)`` with the log-determinant per node, (M,)."""
-        log_det = x.new_zeros(x.shape[0])
+    def forward(self, x: torch.Tensor, graph: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Data -> latent: ``(z, log_det)`` with the log-determinant per node.
+
+        Two equivalent layouts: PyG's, ``x`` (M, d) nodes with ``graph`` = ``edge_index`` (2, E) from
+        :func:`~sb3_crowdswitch.flows.graph.crowd_graph`; or dense, ``x`` (B, n, d) padded crowds with ``graph``
+        = (B, n) bool validity (fully connected; padded rows are carried along but influence nothing and get
+        ``log_det`` 0).
+        """
+        log_det = x.new_zeros(x.shape[:-1])
         for coupling in self.couplings:
-            x, ld = coupling(x, edge_index)
+            x, ld = coupling(x, graph)
             log_det = log_det + ld
+        if graph.dtype == torch.bool:
+            log_det = log_det * graph
         return x, log_det
 
-    def inverse(self, z: torch.Tensor, edge_index: torch.Tensor) -> torch.Tensor:
-        """Latent -> data."""
+    def inverse(self, z: torch.Tensor, graph: torch.Tensor) -> torch.Tensor:
+        """Latent -> data (same layouts as :meth:`forward`)."""
         for coupling in reversed(self.couplings):
-            z, _ = coupling.inverse(z, edge_index)
+            z, _ = coupling.inverse(z, graph)
         return z
 
     @staticmethod
@@ -89,8 +99,11 @@ class GraphFlow(nn.Module):
         """``-log N(z; 0, I)`` per node, (M,) -- the per-node term of eq. 10."""
         return 0.5 * (z.pow(2).sum(dim=-1) + z.shape[-1] * LOG_2PI)
 
-    def node_terms(self, x: torch.Tensor, edge_index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Per-node ``-log p_Z(f(x))`` and ``-log p_X(x)`` (the latter sums to the graph's exact NLL)."""
-        z, log_det = self(x, edge_index)
+    def node_terms(self, x: torch.Tensor, graph: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-node ``-log p_Z(f(x))`` and ``-log p_X(x)`` (the latter sums to the graph's exact NLL);
+        padded nodes of the dense layout get 0 for both."""
+        z, log_det = self(x, graph)
         latent = self.prior_nll(z)
+        if graph.dtype == torch.bool:
+            latent = latent * graph
         return latent, latent - log_det

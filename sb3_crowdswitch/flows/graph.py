@@ -23,7 +23,9 @@ def _uniform_edges(num_graphs: int, num_nodes: int) -> torch.Tensor:
     return torch.stack([(src + offsets).reshape(-1), (dst + offsets).reshape(-1)])
 
 
-def crowd_graph(features: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def crowd_graph(
+    features: torch.Tensor, valid: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Flatten padded crowd rows into one batched graph.
 
     :param features: (B, n, d) node features; rows where ``valid`` is False are ignored whatever they hold.
@@ -36,11 +38,11 @@ def crowd_graph(features: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tens
     if num_graphs and bool((counts == width).all()):
         # every row valid (the common case: fixed crowd size): no gather, cached edges
         x = features.reshape(num_graphs * width, -1)
-        batch = torch.arange(num_graphs).repeat_interleave(width)
-        return x, _uniform_edges(num_graphs, width), batch
+        batch = torch.arange(num_graphs, device=valid.device).repeat_interleave(width)
+        return x, _uniform_edges(num_graphs, width).to(valid.device), batch
     flat_valid = valid.reshape(-1)
     x = features.reshape(num_graphs * width, -1)[flat_valid]
-    batch = torch.arange(num_graphs).repeat_interleave(counts)
+    batch = torch.arange(num_graphs, device=valid.device).repeat_interleave(counts)
     node_id = torch.cumsum(flat_valid.long(), 0).reshape(num_graphs, width) - 1
     pairs = valid[:, :, None] & valid[:, None, :]  # (B, i, j), self-pairs included
     b, i, j = pairs.nonzero(as_tuple=True)

@@ -5,11 +5,21 @@ presets:
     n_cases: 500          # CrowdNav's test set: seeds 1000 .. 1499
     batch_size: 500       # cases simulated side by side
     scenarios: [circle_crossing, square_crossing, pillar_crossing, corridor, dense_circle_crossing]
+    train_env: crowdsim/SquareCrossing-v0
+    train_seed: 0
+    n_timesteps: null     # null: the AWAC recipe's n_timesteps (zoo/hyperparams/awac.yml)
+    flow_overrides: {}    # on top of zoo/hyperparams/flow.yml
+    random_switch_seeds: {circle_crossing: 100, default: 10}   # the paper averages 100 seeds (circle)
     trajectory_examples: 4
   quick:
-    n_cases: 40
-    batch_size: 40
+    n_cases: 30
+    batch_size: 30
     scenarios: [circle_crossing, square_crossing, pillar_crossing]
+    train_env: crowdsim/SquareCrossing-v0
+    train_seed: 0
+    n_timesteps: 200
+    flow_overrides: {max_epochs: 3, hidden: 32}
+    random_switch_seeds: {default: 2}
     trajectory_examples: 4
 
 # scenario name -> CrowdNavEnv options
@@ -20,7 +30,8 @@ scenarios:
   corridor: {scenario: corridor}
   dense_circle_crossing: {scenario: circle_crossing, human_num: 10}
 
-# The paper's Tables I (square crossing) and II (circle crossing): success, collision, nav time mean/std.
+# The paper's Tables I (square crossing) and II (circle crossing): success, collision, nav time mean/std,
+# and Table III (outcome changes against learning-only over the 500 circle-crossing cases).
 paper_results:
   square_crossing:
     ORCA: {success: 1.000, collision: 0.000, nav_time_mean: 8.49, nav_time_std: 1.13}
@@ -28,5 +39,9 @@ paper_results:
   circle_crossing:
     ORCA: {success: 1.000, collision: 0.000, nav_time_mean: 10.02, nav_time_std: 0.96}
     learning: {success: 0.638, collision: 0.362, nav_time_mean: 8.70, nav_time_std: 0.87}
-    random_switching: {success: 0.778, collision: 0.222, nav_time_mean: 8.98, nav_time_std: 0.70}
-    proposed: {success: 0.978, collision: 0.022, nav_time_mean: 8.84, nav_time_std: 0.84}
+    random_switching: {success: 0.778, collision: 0.222, nav_time_mean: 8.98, nav_time_std: 0.70, switching_rate: 0.604}
+    proposed: {success: 0.978, collision: 0.022, nav_time_mean: 8.84, nav_time_std: 0.84, switching_rate: 0.604}
+paper_outcome_changes:
+  circle_crossing:
+    random_switching: {S-S: 260, S-F: 59, F-S: 129, F-F: 52}
+    proposed: {S-S: 318, S-F: 1, F-S: 171, F-F: 10}

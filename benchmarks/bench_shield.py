@@ -1,0 +1,116 @@
+"""Decision latency of the switching shield: learned policy + flow score + ORCA fallback, per step.
+
+For 5 and 12 pedestrians (circle crossing), batch 1, it times each part alone and the whole
+``SwitchingPolicy.predict`` -- once with the fallback driving every step (worst case: the policy, the score and
+ORCA all run) and once with the learned policy driving (policy + score) -- and prints p50 / p99 in ms. Then it
+times batched decisions for 512 crowds at once (worst case again) and prints decisions per second.
+
+The learned policy is an untrained AWAC ``MultiInputPolicy`` (the relational-graph extractor; weights do not
+change its cost); the administrator is ``FlowAdministrator()`` with default architecture, fitted for two epochs
+on a few episodes (training does not change its cost either). Target: p50 <= 2 ms on one core for 5 pedestrians.
+
+Usage: ``python benchmarks/bench_shield.py [--threads 1] [--repeats 2000] [--batch 512]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+
+import crowdsim  # noqa: F401  (registers the envs)
+import gymnasium as gym
+import numpy as np
+import torch
+from crowdsim.observation import stack_observations
+from crowdsim.policies import ORCAPolicy
+
+from sb3_crowdswitch import AWAC, FlowAdministrator, SwitchingPolicy
+
+ENV_ID = "crowdsim/CircleCrossing-v0"
+
+
+def observations(human_num: int, count: int, seed: int = 0) -> list[dict[str, np.ndarray]]:
+    """Crowd observations along ORCA-driven circle-crossing episodes."""
+    env = gym.make(ENV_ID, human_num=human_num)
+    orca, out, case = ORCAPolicy(), [], 1000 + seed
+    while len(out) < count:
+        obs, _ = env.reset(seed=case)
+        case += 1
+        for _ in range(40):
+            out.append(obs)
+            obs, _, term, trunc, _ = env.step(orca.predict(obs)[0])
+            if term or trunc or len(out) >= count:
+                break
+    return out
+
+
+def timings(fn, inputs, repeats: int) -> np.ndarray:
+    for obs in inputs[:50]:  # warm-up
+        fn(obs)
+    out = np.empty(repeats)
+    for k in range(repeats):
+        obs = inputs[k % len(inputs)]
+        start = time.perf_counter()
+        fn(obs)
+        out[k] = time.perf_counter() - start
+    return out * 1e3
+
+
+def fitted_administrator() -> FlowAdministrator:
+    os.environ.setdefault("MINARI_DATASETS_PATH", tempfile.mkdtemp(prefix="bench_shield_"))
+    from sb3_crowdswitch.datasets import collect
+
+    dataset = collect("crowdsim/SquareCrossing-v0", 10, dataset_id="bench/shield-square-v0", overwrite=True)
+    return FlowAdministrator(max_epochs=2).fit(dataset)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--repeats", type=int, default=2000)
+    parser.add_argument("--batch", type=int, default=512)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+
+    admin = fitted_administrator()
+    print(f"torch {torch.__version__}, {args.threads} thread(s); administrator: {admin!r}")
+    print(f"flow: depth {admin.depth}, hidden {admin.hidden}, heads {admin.heads}, features {admin.features}")
+    orca = ORCAPolicy()
+    header = f"{'pedestrians':>11}  {'part':<34} {'p50 ms':>8} {'p99 ms':>8}"
+    print(header)
+    print("-" * len(header))
+    for human_num in (5, 12):
+        inputs = observations(human_num, 400)
+        env = gym.make(ENV_ID, human_num=human_num)
+        model = AWAC("MultiInputPolicy", env, seed=0, device="cpu")
+        fallback_always = SwitchingPolicy(model, admin, threshold=-np.inf)
+        learned_always = SwitchingPolicy(model, admin, threshold=np.inf)
+        parts = {
+            "policy (AWAC predict)": lambda obs, m=model: m.predict(obs, deterministic=True),
+            "score (flow)": admin.score,
+            "fallback (ORCA)": orca.predict,
+            "decision, fallback drives (all 3)": fallback_always.predict,
+            "decision, learned drives (pol+score)": learned_always.predict,
+        }
+        for name, fn in parts.items():
+            ms = timings(fn, inputs, args.repeats)
+            print(f"{human_num:>11}  {name:<34} {np.percentile(ms, 50):8.3f} {np.percentile(ms, 99):8.3f}")
+
+    print(f"\nbatched decisions, batch {args.batch} (fallback drives every row: policy + score + ORCA)")
+    for human_num in (5, 12):
+        batch = stack_observations(observations(human_num, args.batch, seed=7))
+        env = gym.make(ENV_ID, human_num=human_num)
+        policy = SwitchingPolicy(
+            AWAC("MultiInputPolicy", env, seed=0, device="cpu"), admin, threshold=-np.inf
+        )
+        ms = timings(lambda obs, p=policy: p.predict(obs), [batch], max(20, args.repeats // 50))
+        p50 = np.percentile(ms, 50)
+        print(
+            f"{human_num:>11} pedestrians: {p50:8.2f} ms per batch, {args.batch / p50 * 1e3:10.0f} decisions/s"
+        )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,499 @@
+"""rl_zoo3 with AWAC, the crowdsim environments and the switching shield.
+
+``python -m sb3_crowdswitch.zoo train|enjoy|record_video [rl_zoo3 arguments]`` runs rl_zoo3's own entry points
+(``rl_zoo3.train.train``, ``rl_zoo3.enjoy.enjoy``, ``rl_zoo3.record_video``) with:
+
+- ``awac`` registered in rl_zoo3's ``ALGOS`` (and an Optuna sampler for ``-optimize``), ``crowdsim`` imported so
+  its environments are registered;
+- ``--algo awac`` by default; for ``train``, our recipe ``zoo/hyperparams/<algo>.yml`` as ``--conf-file`` when no
+  conf file is given; for ``enjoy`` / ``record_video``, ``-f logs`` (rl_zoo3's training folder) instead of
+  ``rl-trained-agents``, which would try to download from the Hugging Face hub;
+- an offline-aware :class:`OfflineExperimentManager`: the recipe's ``dataset:`` block (ours, not rl_zoo3's) is
+  turned into a local Minari dataset (built or reused by :func:`sb3_crowdswitch.training.recipe_dataset`) before
+  the model is made, so rl_zoo3 creates ``AWAC("MultiInputPolicy", env, dataset="<dataset id>", ...)`` and calls
+  ``learn(n_timesteps)`` (= gradient steps); ``normalize`` is refused and ``n_envs`` forced to 1 for offline
+  training (the env is never stepped, so VecNormalize statistics would stay at their initial values and extra
+  envs would only rescale rl_zoo3's per-env eval/save frequencies);
+- ``--shield-flow PATH`` (enjoy / record_video): every env is wrapped in
+  ``SwitchingShield(env, FlowAdministrator.load(PATH))`` through rl_zoo3's own ``env_wrapper`` mechanism, as the
+  innermost wrapper (the shield reads the crowd ``Dict`` observation). The same wrapper can be named in a recipe:
+  ``env_wrapper: [{sb3_crowdswitch.zoo.flow_shield: {flow: path/to/flow.pt}}]``.
+
+Hooks into rl_zoo3 (each set only for the duration of one command, then restored): ``rl_zoo3.train``'s
+``ExperimentManager`` name is pointed at :class:`OfflineExperimentManager`; with a shield, ``create_test_env``
+(in ``rl_zoo3``, ``rl_zoo3.utils`` and ``rl_zoo3.enjoy``) prepends the shield to the run's ``env_wrapper``.
+Called in-process, :func:`main` also sets ``sys.orig_argv`` so that ``command.txt`` records this command.
+
+Outputs keep rl_zoo3's layout: ``logs/awac/<env>_<n>/<env>.zip`` and ``logs/awac/<env>_<n>/<env>/{config.yml,
+args.yml, command.txt}``; videos go to ``<run>/videos/`` (``<run>/videos-shielded/`` with a shield).
+
+Examples::
+
+    python -m sb3_crowdswitch.zoo train --env crowdsim/SquareCrossing-v0 -n 2500
+    python -m sb3_crowdswitch.zoo enjoy --env crowdsim/SquareCrossing-v0 --no-render -n 200
+    python -m sb3_crowdswitch.zoo enjoy --env crowdsim/SquareCrossing-v0 --shield-flow flow.pt -n 200
+    python -m sb3_crowdswitch.zoo record_video --env crowdsim/SquareCrossing-v0 --shield-flow flow.pt -n 100
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import functools
+import importlib
+import io
+import os
+import runpy
+import sys
+import warnings
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import crowdsim  # noqa: F401  (registers the crowdsim/* environments)
+import gymnasium as gym
+from huggingface_sb3 import EnvironmentName
+
+try:
+    import rl_zoo3
+    import rl_zoo3.enjoy
+    import rl_zoo3.train
+    import rl_zoo3.utils
+    from rl_zoo3.exp_manager import ExperimentManager
+    from rl_zoo3.hyperparams_opt import HYPERPARAMS_CONVERTER, HYPERPARAMS_SAMPLER
+except ImportError as error:  # pragma: no cover - depends on the optional extra
+    raise ImportError(
+        "sb3_crowdswitch.zoo needs rl_zoo3: pip install 'sb3-crowdswitch[zoo]' (or 'rl_zoo3>=2.4')"
+    ) from error
+
+from sb3_crowdswitch.awac import AWAC
+from sb3_crowdswitch.recipes import zoo_dir
+from sb3_crowdswitch.training import recipe_dataset
+
+ALGO_NAME = "awac"
+#: dotted path rl_zoo3's ``env_wrapper`` mechanism imports the shield from
+SHIELD_WRAPPER = "sb3_crowdswitch.zoo.flow_shield"
+COMMANDS = ("train", "enjoy", "record_video")
+
+
+# ------------------------------------------------------------------------------------------ registration
+def convert_awac_params(sampled: dict[str, Any]) -> dict[str, Any]:
+    """Optuna trial parameters -> AWAC constructor arguments (rl_zoo3's ``HYPERPARAMS_CONVERTER`` contract)."""
+    params = dict(sampled)
+    if "one_minus_gamma" in params:
+        params["gamma"] = 1.0 - params.pop("one_minus_gamma")
+    if "batch_size_pow" in params:
+        params["batch_size"] = 2 ** params.pop("batch_size_pow")
+    return params
+
+
+def sample_awac_params(trial: Any, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
+    """Optuna search space for offline AWAC (rl_zoo3's ``HYPERPARAMS_SAMPLER`` contract).
+
+    Only the knobs the references disagree on (offline_rl.md section 1): lambda, learning rate, batch size,
+    discount and polyak coefficient; the network stays the recipe's (the graph extractor).
+    """
+    sampled = {
+        "awac_lambda": trial.suggest_float("awac_lambda", 0.03, 3.0, log=True),
+        "learning_rate": trial.suggest_float("learning_rate", 3e-5, 1e-3, log=True),
+        "batch_size_pow": trial.suggest_int("batch_size_pow", 6, 10),  # 64 .. 1024
+        "one_minus_gamma": trial.suggest_float("one_minus_gamma", 1e-3, 0.1, log=True),
+        "tau": trial.suggest_float("tau", 1e-3, 0.05, log=True),
+    }
+    params = convert_awac_params(sampled)
+    trial.set_user_attr("gamma", params["gamma"])
+    trial.set_user_attr("batch_size", params["batch_size"])
+    return params
+
+
+def register() -> None:
+    """Make ``awac`` known to rl_zoo3: ``ALGOS`` (the one dict that train, enjoy and record_video read) and
+    the Optuna sampler/converter. Idempotent; runs when this module is imported, because rl_zoo3 validates
+    ``--algo`` against ``ALGOS`` at argument-parsing time (``--gym-packages`` would come too late)."""
+    rl_zoo3.utils.ALGOS[ALGO_NAME] = AWAC
+    HYPERPARAMS_SAMPLER[ALGO_NAME] = sample_awac_params
+    HYPERPARAMS_CONVERTER[ALGO_NAME] = convert_awac_params
+
+
+register()
+
+
+# ------------------------------------------------------------------------------------ experiment manager
+class OfflineExperimentManager(ExperimentManager):
+    """rl_zoo3's ``ExperimentManager`` that understands offline AWAC and our recipe's ``dataset:`` block.
+
+    - ``dataset: {n_episodes, behavior, seed[, dataset_id]}`` is resolved after rl_zoo3 merged the conf file
+      and ``-params`` overrides: the Minari dataset is built (or reused when it is already local) and the model
+      gets ``dataset=<dataset id>``; the saved ``config.yml`` records that id. A string (an id or a path) is
+      passed through unchanged.
+    - Offline runs refuse ``normalize`` and run with one env (see the module docstring).
+    - ``-i/--trained-agent`` continues on the conf's dataset (``load_dataset``), not only the one saved in the zip.
+
+    Online AWAC (``offline: False``; a ``dataset`` is optional and resolved the same way, as the start of its
+    replay buffer) and any other algorithm otherwise get rl_zoo3's behaviour unchanged.
+    """
+
+    def _is_awac(self) -> bool:
+        algo = rl_zoo3.utils.ALGOS[self.algo]
+        return isinstance(algo, type) and issubclass(algo, AWAC)
+
+    def _is_offline(self, hyperparams: dict[str, Any]) -> bool:
+        return self._is_awac() and bool(hyperparams.get("offline", True))
+
+    def read_hyperparameters(self) -> tuple[dict[str, Any], dict[str, Any]]:
+        hyperparams, saved_hyperparams = super().read_hyperparameters()
+        if not self._is_awac():
+            return hyperparams, saved_hyperparams
+        spec = hyperparams.get("dataset")
+        if spec is None and not self._is_offline(hyperparams):
+            return hyperparams, saved_hyperparams  # online AWAC from scratch
+        if spec is None:
+            raise ValueError(
+                f"offline {self.algo} needs a dataset: add a `dataset:` entry for {self.env_name.gym_id} to "
+                f"{self.config} (a recipe block {{n_episodes, behavior, seed}}, a Minari dataset id or a path), "
+                'or pass -params dataset:"dict(n_episodes=200)"'
+            )
+        if isinstance(spec, dict):
+            dataset = recipe_dataset(self.env_name.gym_id, spec, progress=self.show_progress)
+            spec = dataset.spec.dataset_id
+            if self.verbose > 0:
+                print(
+                    f"Offline dataset: {spec} ({dataset.total_episodes} episodes, {dataset.total_steps} steps)"
+                )
+        hyperparams["dataset"] = saved_hyperparams["dataset"] = spec
+        return hyperparams, saved_hyperparams
+
+    def _preprocess_hyperparams(
+        self, hyperparams: dict[str, Any]
+    ) -> tuple[dict[str, Any], Callable | None, list, Callable | None]:
+        offline = self._is_offline(hyperparams)
+        processed = super()._preprocess_hyperparams(hyperparams)
+        if offline:
+            if self.normalize:
+                raise ValueError(
+                    "normalize is not supported for offline training: VecNormalize statistics are updated by "
+                    "env steps, which offline training never takes, so observations would be clipped by "
+                    "unfitted statistics. Normalise inside the features extractor instead."
+                )
+            if self.n_envs != 1:
+                warnings.warn(
+                    f"n_envs={self.n_envs} ignored: offline training never steps the env; using 1",
+                    stacklevel=1,
+                )
+                self.n_envs = 1
+        return processed
+
+    def _load_pretrained_agent(self, hyperparams: dict[str, Any], env: Any) -> Any:
+        # AWAC.load(**kwargs) would only set a `dataset` attribute: load the conf's dataset explicitly
+        dataset = hyperparams.pop("dataset", None) if self._is_awac() else None
+        model = super()._load_pretrained_agent(hyperparams, env)
+        if dataset is not None:
+            model.load_dataset(dataset)
+        return model
+
+
+# ---------------------------------------------------------------------------------------------- shield
+class ShieldLog(gym.Wrapper):
+    """Counts what the shield below it did over the whole run (all episodes) and prints it on ``close()``.
+
+    rl_zoo3's enjoy / record_video print rewards only; this line shows whether and how often the fallback drove.
+    """
+
+    def __init__(self, env: gym.Env, verbose: int = 1) -> None:
+        super().__init__(env)
+        self.verbose = verbose
+        self.steps = self.fallback_steps = self.episodes = self.failsafe_steps = 0
+        self._closed = False
+
+    def step(self, action: Any):
+        observation, reward, terminated, truncated, info = self.env.step(action)
+        shield = info.get("shield", {})
+        self.steps += 1
+        self.fallback_steps += bool(shield.get("active", False))
+        self.failsafe_steps += bool(shield.get("failsafe", False))
+        self.episodes += bool(terminated or truncated)
+        return observation, reward, terminated, truncated, info
+
+    def summary(self) -> dict[str, Any]:
+        """Steps, steps driven by the fallback, their share, fail-safe steps and finished episodes so far."""
+        return {
+            "steps": self.steps,
+            "fallback_steps": self.fallback_steps,
+            "fallback_share": self.fallback_steps / self.steps if self.steps else float("nan"),
+            "failsafe_steps": self.failsafe_steps,
+            "episodes": self.episodes,
+        }
+
+    def close(self) -> None:
+        if self.verbose > 0 and not self._closed and self.steps:
+            s = self.summary()
+            print(
+                f"Shield: the fallback drove {s['fallback_steps']}/{s['steps']} steps "
+                f"({100 * s['fallback_share']:.1f} %), fail-safe {s['failsafe_steps']}, "
+                f"{s['episodes']} episodes, threshold {self.env.get_wrapper_attr('threshold'):.4g}"
+            )
+        self._closed = True
+        super().close()
+
+
+def _import_object(dotted: str) -> Any:
+    module, _, name = dotted.rpartition(".")
+    if not module:
+        raise ValueError(f"expected a dotted path such as crowdsim.policies.ORCAPolicy, got {dotted!r}")
+    return getattr(importlib.import_module(module), name)
+
+
+def flow_shield(
+    env: gym.Env,
+    flow: str,
+    threshold: float | None = None,
+    exit_threshold: float | None = None,
+    min_dwell: int | None = None,
+    fallback: str | None = None,
+    verbose: int = 1,
+) -> gym.Env:
+    """``SwitchingShield(env, FlowAdministrator.load(flow), ...)`` for rl_zoo3's ``env_wrapper`` hyperparameter.
+
+    rl_zoo3 builds wrappers from YAML as ``wrapper(env, **kwargs)``, so everything is a plain value here: the
+    administrator is a file written by ``FlowAdministrator.save`` and ``fallback`` a dotted class path
+    (instantiated without arguments; default: the shield's own, ``ORCAPolicy``). The shield must be the
+    innermost wrapper (first in an ``env_wrapper`` list): it reads the crowd ``Dict`` observation.
+
+    :return: the shield inside a :class:`ShieldLog`, which prints how often the fallback drove on ``close()``.
+    """
+    # imported here: the shield and the flows are optional for train-only use of this module
+    from sb3_crowdswitch.flows import FlowAdministrator
+    from sb3_crowdswitch.shield import SwitchingShield
+
+    administrator = FlowAdministrator.load(flow)
+    fallback_policy = _import_object(fallback)() if fallback else None
+    shield = SwitchingShield(
+        env,
+        administrator,
+        fallback=fallback_policy,
+        threshold=threshold,
+        exit_threshold=exit_threshold,
+        min_dwell=min_dwell,
+    )
+    return ShieldLog(shield, verbose=verbose)
+
+
+def _wrapper_list(spec: Any) -> list:
+    if spec is None:
+        return []
+    return list(spec) if isinstance(spec, list) else [spec]
+
+
+def _shielding_create_test_env(
+    create_test_env: Callable[..., Any], shield: dict[str, Any]
+) -> Callable[..., Any]:
+    """``create_test_env`` with the shield prepended to the run's ``env_wrapper`` list (innermost wrapper)."""
+
+    @functools.wraps(create_test_env)
+    def create(*args: Any, hyperparams: dict[str, Any] | None = None, **kwargs: Any) -> Any:
+        hyperparams = dict(hyperparams or {})
+        others = [w for w in _wrapper_list(hyperparams.get("env_wrapper")) if not _is_shield(w)]
+        hyperparams["env_wrapper"] = [{SHIELD_WRAPPER: dict(shield)}, *others]
+        return create_test_env(*args, hyperparams=hyperparams, **kwargs)
+
+    return create
+
+
+def _is_shield(wrapper: Any) -> bool:
+    # a run trained with the shield in its env_wrapper: --shield-flow replaces it rather than shielding twice
+    name = next(iter(wrapper)) if isinstance(wrapper, dict) else wrapper
+    return name == SHIELD_WRAPPER
+
+
+# ------------------------------------------------------------------------------------- command plumbing
+@contextlib.contextmanager
+def _patched(target: Any, name: str, value: Any) -> Iterator[None]:
+    old = getattr(target, name)
+    setattr(target, name, value)
+    try:
+        yield
+    finally:
+        setattr(target, name, old)
+
+
+@contextlib.contextmanager
+def _argv(prog: str, args: Sequence[str]) -> Iterator[None]:
+    # rl_zoo3's entry points parse sys.argv themselves
+    old = sys.argv
+    sys.argv = [prog, *args]
+    try:
+        yield
+    finally:
+        sys.argv = old
+
+
+def _peek(args: Sequence[str], *options: tuple[tuple[str, ...], dict[str, Any]]) -> argparse.Namespace:
+    """Read a few rl_zoo3 options without consuming them (exact spellings only: no abbreviations)."""
+    parser = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+    for flags, kwargs in options:
+        parser.add_argument(*flags, **kwargs)
+    return parser.parse_known_args(list(args))[0]
+
+
+def _defaults(args: Sequence[str], folder_flags: tuple[str, ...]) -> tuple[list[str], argparse.Namespace]:
+    """Prepend ``--algo awac`` and ``-f logs`` when absent: defaults go first, so any later spelling wins."""
+    seen = _peek(args, (("--algo",), {}), (folder_flags, {"dest": "folder"}))
+    prefix = []
+    if seen.algo is None:
+        prefix += ["--algo", ALGO_NAME]
+    if seen.folder is None:
+        prefix += [folder_flags[0], "logs"]
+    seen.algo = seen.algo or ALGO_NAME
+    seen.folder = seen.folder or "logs"
+    return [*prefix, *args], seen
+
+
+def train(args: Sequence[str]) -> None:
+    """``rl_zoo3.train.train()`` with AWAC registered, our recipe as default conf and offline-aware set-up."""
+    full, seen = _defaults(args, ("-f", "--log-folder"))
+    if _peek(args, (("-conf", "--conf-file"), {"dest": "conf"})).conf is None:
+        recipe = zoo_dir() / "hyperparams" / f"{seen.algo}.yml"
+        if recipe.is_file():  # other algorithms keep rl_zoo3's own hyperparameter files
+            full = ["--conf-file", str(recipe), *full]
+    # rl_zoo3.train.train() builds `ExperimentManager(args, ...)` by its module-level name: swapping that name for
+    # our subclass is the one hook that keeps rl_zoo3's own argument parsing, layout, callbacks and saving
+    with (
+        _argv("python -m sb3_crowdswitch.zoo train", full),
+        _patched(rl_zoo3.train, "ExperimentManager", OfflineExperimentManager),
+    ):
+        rl_zoo3.train.train()
+
+
+SHIELD_OPTIONS = argparse.ArgumentParser(
+    prog="python -m sb3_crowdswitch.zoo enjoy|record_video",
+    add_help=False,
+    allow_abbrev=False,
+    description="Options added to rl_zoo3's (every other argument goes to rl_zoo3 unchanged):",
+)
+SHIELD_OPTIONS.add_argument(
+    "--shield-flow",
+    metavar="PATH",
+    help="wrap the env in SwitchingShield(env, FlowAdministrator.load(PATH)) (a FlowAdministrator.save file)",
+)
+SHIELD_OPTIONS.add_argument("--shield-threshold", type=float, help="enter the fallback above this score")
+SHIELD_OPTIONS.add_argument(
+    "--shield-exit-threshold", type=float, help="leave the fallback at/below this score"
+)
+SHIELD_OPTIONS.add_argument("--shield-min-dwell", type=int, help="minimum consecutive steps on the fallback")
+SHIELD_OPTIONS.add_argument(
+    "--shield-fallback", metavar="CLASS", help="fallback policy class (default crowdsim.policies.ORCAPolicy)"
+)
+
+
+def _split_shield_options(args: Sequence[str]) -> tuple[dict[str, Any] | None, list[str]]:
+    """Our ``--shield-*`` options as ``flow_shield`` kwargs (None without ``--shield-flow``), and the rest."""
+    if "-h" in args or "--help" in args:
+        SHIELD_OPTIONS.print_help()
+        print()
+    options, rest = SHIELD_OPTIONS.parse_known_args(list(args))
+    extra = {
+        "threshold": options.shield_threshold,
+        "exit_threshold": options.shield_exit_threshold,
+        "min_dwell": options.shield_min_dwell,
+        "fallback": options.shield_fallback,
+    }
+    if options.shield_flow is None:
+        given = [f"--shield-{k.replace('_', '-')}" for k, v in extra.items() if v is not None]
+        if given:
+            SHIELD_OPTIONS.error(f"{', '.join(given)} need(s) --shield-flow")
+        return None, rest
+    flow = Path(options.shield_flow).expanduser().resolve()
+    if not flow.is_file():
+        raise FileNotFoundError(f"--shield-flow: no FlowAdministrator file at {str(flow)!r}")
+    return {"flow": str(flow), **{k: v for k, v in extra.items() if v is not None}}, rest
+
+
+@contextlib.contextmanager
+def _shield_envs(shield: dict[str, Any] | None) -> Iterator[None]:
+    """Within the block, rl_zoo3's test envs are shielded (every module that bound ``create_test_env``)."""
+    if shield is None:
+        yield
+        return
+    shielded = _shielding_create_test_env(rl_zoo3.utils.create_test_env, shield)
+    with (
+        _patched(rl_zoo3.utils, "create_test_env", shielded),  # record_video imports it from here at run time
+        _patched(rl_zoo3, "create_test_env", shielded),
+        _patched(rl_zoo3.enjoy, "create_test_env", shielded),  # bound at import by rl_zoo3.enjoy
+    ):
+        yield
+
+
+def enjoy(args: Sequence[str]) -> None:
+    """``rl_zoo3.enjoy.enjoy()`` with AWAC registered, ``-f logs`` by default and the optional shield."""
+    shield, rest = _split_shield_options(args)
+    full, _ = _defaults(rest, ("-f", "--folder"))
+    with _argv("python -m sb3_crowdswitch.zoo enjoy", full), _shield_envs(shield):
+        rl_zoo3.enjoy.enjoy()
+
+
+def _video_folder(args: Sequence[str], seen: argparse.Namespace) -> str | None:
+    """``<run>/videos-shielded``, so that a shielded clip does not overwrite the plain one (same file name)."""
+    peek = _peek(
+        args,
+        (("--env",), {"default": "CartPole-v1"}),
+        (("--exp-id",), {"type": int, "default": 0}),
+        (("--load-best",), {"action": "store_true"}),
+        (("--load-checkpoint",), {"type": int}),
+        (("--load-last-checkpoint",), {"action": "store_true"}),
+    )
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):  # get_model_path prints "Loading latest experiment"
+            _, _, log_path = rl_zoo3.utils.get_model_path(
+                peek.exp_id,
+                seen.folder,
+                seen.algo,
+                EnvironmentName(peek.env),
+                peek.load_best,
+                peek.load_checkpoint,
+                peek.load_last_checkpoint,
+            )
+    except (AssertionError, ValueError):
+        return None  # rl_zoo3 reports the missing model itself
+    return os.path.join(log_path, "videos-shielded")
+
+
+def record_video(args: Sequence[str]) -> None:
+    """rl_zoo3's ``record_video`` script (it only has a ``__main__`` block) with AWAC and the optional shield."""
+    shield, rest = _split_shield_options(args)
+    full, seen = _defaults(rest, ("-f", "--folder"))
+    if shield is not None and _peek(rest, (("-o", "--output-folder"), {"dest": "out"})).out is None:
+        folder = _video_folder(rest, seen)
+        if folder is not None:
+            full = ["-o", folder, *full]
+    with _argv("python -m sb3_crowdswitch.zoo record_video", full), _shield_envs(shield):
+        runpy.run_module("rl_zoo3.record_video", run_name="__main__")
+
+
+USAGE = """usage: python -m sb3_crowdswitch.zoo {train,enjoy,record_video} [rl_zoo3 arguments]
+
+rl_zoo3's train / enjoy / record_video with AWAC registered (--algo awac by default), the crowdsim envs and
+zoo/hyperparams/awac.yml as default conf file. enjoy and record_video also take --shield-flow PATH
+(see `python -m sb3_crowdswitch.zoo enjoy --help`).
+"""
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Dispatch to :func:`train`, :func:`enjoy` or :func:`record_video`; argparse errors raise SystemExit."""
+    in_process = argv is not None
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = argv[0].replace("-", "_") if argv else ""  # record-video works too
+    if command not in COMMANDS:
+        print(USAGE, end="")
+        return 0 if argv[:1] in (["-h"], ["--help"]) else 2
+    run = {"train": train, "enjoy": enjoy, "record_video": record_video}[command]
+    if not in_process:
+        run(argv[1:])
+        return 0
+    # rl_zoo3 writes sys.orig_argv to command.txt: record the equivalent command, not the host process's
+    with _patched(sys, "orig_argv", [sys.executable, "-m", "sb3_crowdswitch.zoo", *argv]):
+        run(argv[1:])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

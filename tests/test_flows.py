@@ -1,0 +1,362 @@
+"""Graph normalizing flow and FlowAdministrator: invertibility, log-det, batching, invariances, persistence."""
+
+import copy
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from sb3_crowdswitch import FlowAdministrator
+from sb3_crowdswitch.flows import GraphFlow, block_masks, crowd_graph
+from sb3_crowdswitch.flows.administrator import SETTINGS
+
+torch.set_num_threads(1)
+
+TINY = dict(depth=1, hidden=16, heads=2, max_epochs=4, batch_size=64, patience=2)
+
+
+def crowd_states(n: int, max_humans: int = 6, seed: int = 0, min_humans: int = 1) -> dict[str, np.ndarray]:
+    """Random crowd observations with varying crowd sizes (padded rows all zero, as the simulator pads)."""
+    rng = np.random.default_rng(seed)
+    humans = np.zeros((n, max_humans, 7), dtype=np.float32)
+    mask = np.zeros((n, max_humans), dtype=np.float32)
+    counts = rng.integers(min_humans, max_humans + 1, size=n)
+    for b, count in enumerate(counts):
+        pos = rng.uniform(-5, 5, size=(count, 2))
+        vel = rng.normal(0, 0.6, size=(count, 2))
+        humans[b, :count, :2], humans[b, :count, 2:4] = pos, vel
+        humans[b, :count, 4] = 0.3
+        humans[b, :count, 5] = np.hypot(pos[:, 0], pos[:, 1])
+        humans[b, :count, 6] = 0.6
+        mask[b, :count] = 1.0
+    robot = np.tile(np.array([4.0, 1.0, 0.0, 0.3, 0.0, 0.0], dtype=np.float32), (n, 1))
+    return {"robot": robot, "humans": humans, "mask": mask}
+
+
+def row(obs: dict, b: int) -> dict:
+    return {k: v[b] for k, v in obs.items()}
+
+
+def randomised_flow(
+    dim: int = 4, depth: int = 2, seed: int = 0, dtype=torch.float64, noise: float = 0.3
+) -> GraphFlow:
+    """A flow whose couplings are far from the identity (the zero-initialised heads get random weights)."""
+    torch.manual_seed(seed)
+    flow = GraphFlow(dim, depth=depth, hidden=16, heads=2).to(dtype)
+    with torch.no_grad():
+        for p in flow.parameters():
+            p.add_(noise * torch.randn_like(p))
+    return flow.eval()
+
+
+@pytest.fixture(scope="module")
+def adm() -> FlowAdministrator:
+    return FlowAdministrator(**TINY).fit(crowd_states(400, seed=1))
+
+
+# ----------------------------------------------------------------------------------------------- flow
+# float32 round trips lose ~1e-6 relative per coupling, so the float32 case uses milder random weights
+@pytest.mark.parametrize("dtype, noise, tol", [(torch.float32, 0.1, 1e-5), (torch.float64, 0.3, 1e-12)])
+def test_flow_is_invertible(dtype, noise, tol):
+    flow = randomised_flow(dtype=dtype, noise=noise)
+    torch.manual_seed(1)
+    x, edge_index, _ = crowd_graph(torch.randn(8, 5, 4, dtype=dtype), torch.rand(8, 5) > 0.3)
+    with torch.no_grad():
+        z, log_det = flow(x, edge_index)
+        back = flow.inverse(z, edge_index)
+    assert (z - x).abs().max() > 0.1  # the flow is not the identity
+    torch.testing.assert_close(back, x, atol=tol, rtol=tol)
+    assert torch.isfinite(log_det).all()
+
+
+def test_fitted_flow_round_trips_real_states(adm):
+    x, valid, _ = adm._node_features(*[crowd_states(50, seed=21)[k] for k in ("humans", "mask")])
+    nodes, edge_index, _ = crowd_graph(x, valid)
+    with torch.no_grad():
+        back = adm.flow.inverse(adm.flow(nodes, edge_index)[0], edge_index)
+    torch.testing.assert_close(back, nodes, atol=1e-5, rtol=1e-5)
+
+
+def test_log_det_matches_autograd_jacobian():
+    flow = randomised_flow(depth=2, seed=3)
+    x, edge_index, _ = crowd_graph(
+        torch.randn(1, 3, 4, dtype=torch.float64), torch.ones(1, 3, dtype=torch.bool)
+    )
+
+    def f(flat):
+        return flow(flat.reshape(3, 4), edge_index)[0].reshape(-1)
+
+    jac = torch.autograd.functional.jacobian(f, x.reshape(-1))
+    sign, logabs = torch.linalg.slogdet(jac)
+    assert sign > 0
+    _, log_det = flow(x, edge_index)
+    torch.testing.assert_close(log_det.sum(), logabs, atol=1e-8, rtol=1e-8)
+
+
+def test_masks_are_on_features_and_each_block_uses_b_then_its_complement():
+    masks = block_masks(4, 3)
+    assert [m.tolist() for m in masks] == [
+        [True, True, False, False],
+        [True, False, True, False],
+        [True, False, False, True],
+    ]
+    flow = GraphFlow(4, depth=3)
+    for k, mask in enumerate(masks):
+        first, second = flow.couplings[2 * k], flow.couplings[2 * k + 1]
+        assert first.cond_idx.tolist() == mask.nonzero().flatten().tolist()
+        assert second.cond_idx.tolist() == (~mask).nonzero().flatten().tolist()
+
+
+def test_untrained_flow_starts_at_identity_and_scales_are_bounded():
+    flow = GraphFlow(4, depth=2, scale_clamp=1.5)
+    x, edge_index, _ = crowd_graph(torch.randn(4, 5, 4), torch.ones(4, 5, dtype=torch.bool))
+    z, log_det = flow(x, edge_index)
+    torch.testing.assert_close(z, x)
+    assert log_det.abs().max() == 0
+    big = randomised_flow()
+    with torch.no_grad():
+        for p in big.parameters():
+            p.mul_(50.0)
+        _, log_det = big(x.double() * 100, edge_index)
+    # 4 couplings, 2 transformed features each, |log-scale| < 2 per feature
+    assert log_det.abs().max() <= 4 * 2 * 2.0
+
+
+def test_crowd_graph_is_fully_connected_with_self_loops():
+    valid = torch.tensor(
+        [[True, False, True, True], [False, False, False, False], [True, False, False, False]]
+    )
+    features = torch.arange(3 * 4 * 2, dtype=torch.float32).reshape(3, 4, 2)
+    x, edge_index, batch = crowd_graph(features, valid)
+    assert x.shape == (4, 2) and batch.tolist() == [0, 0, 0, 2]
+    torch.testing.assert_close(x, features[valid])
+    edges = set(map(tuple, edge_index.t().tolist()))
+    assert edges == {(i, j) for i in range(3) for j in range(3)} | {(3, 3)}
+    # the uniform fast path builds the same graph as the general one
+    full = torch.ones(2, 3, dtype=torch.bool)
+    _, fast, _ = crowd_graph(torch.zeros(2, 3, 2), full)
+    assert set(map(tuple, fast.t().tolist())) == {
+        (i + o, j + o) for o in (0, 3) for i in range(3) for j in range(3)
+    }
+
+
+# ------------------------------------------------------------------------------------- administrator
+def test_fit_sets_threshold_and_score_shapes(adm):
+    obs = crowd_states(7, seed=9)
+    batch = adm.score(obs)
+    assert batch.shape == (7,) and batch.dtype == np.float64 and np.isfinite(batch).all()
+    single = adm.score(row(obs, 0))
+    assert isinstance(single, float) and np.ndim(single) == 0
+    assert math.isfinite(adm.threshold) and adm.exit_threshold <= adm.threshold
+    assert adm.fit_info_["epochs"] >= 1 and adm.fit_info_["val_states"] > 0
+
+
+def test_batch_scores_equal_single_scores(adm):
+    obs = crowd_states(12, seed=4)
+    batch = adm.score(obs)
+    singles = np.array([adm.score(row(obs, b)) for b in range(12)])
+    np.testing.assert_allclose(batch, singles, rtol=1e-5, atol=1e-5)
+    listed = adm.score([row(obs, b) for b in range(12)])
+    np.testing.assert_allclose(listed, batch, rtol=0, atol=1e-12)
+
+
+def test_score_is_permutation_invariant_and_ignores_padding(adm):
+    obs = crowd_states(20, seed=5, min_humans=3)
+    base = adm.score(obs)
+    rng = np.random.default_rng(0)
+    shuffled = {k: v.copy() for k, v in obs.items()}
+    for b in range(20):
+        order = rng.permutation(6)  # moves padded rows between real ones too
+        shuffled["humans"][b] = obs["humans"][b, order]
+        shuffled["mask"][b] = obs["mask"][b, order]
+    np.testing.assert_allclose(adm.score(shuffled), base, rtol=1e-5, atol=1e-5)
+    garbage = {k: v.copy() for k, v in obs.items()}
+    pad = garbage["mask"] < 0.5
+    garbage["humans"][pad] = rng.normal(0, 1e3, size=(pad.sum(), 7))
+    garbage["humans"][pad, 0] = np.nan
+    np.testing.assert_array_equal(adm.score(garbage), base)
+
+
+def test_empty_crowd_rule(adm):
+    obs = crowd_states(3, seed=6)
+    obs["mask"][1] = 0.0
+    obs["humans"][1] = 0.0
+    scores = adm.score(obs)
+    assert scores[1] == -math.inf and np.isfinite(scores[[0, 2]]).all()
+    assert adm.score(row(obs, 1)) == -math.inf
+    assert adm.configure(empty_score=math.inf).score(row(obs, 1)) == math.inf
+
+
+def test_non_finite_pedestrian_scores_nan(adm):
+    obs = crowd_states(3, seed=7)
+    obs["humans"][2, 0, 1] = np.inf
+    scores = adm.score(obs)
+    assert np.isnan(scores[2]) and np.isfinite(scores[:2]).all()
+
+
+def test_score_modes_and_normalisations(adm):
+    obs = crowd_states(30, seed=8)
+    counts = obs["mask"].sum(axis=1)
+    total = adm.score(obs, score_mode="latent", normalize="sum")
+    np.testing.assert_allclose(
+        adm.score(obs, score_mode="latent", normalize="node"), total / counts, rtol=1e-6
+    )
+    m, s = adm.node_stats_["latent"]
+    np.testing.assert_allclose(
+        adm.score(obs, score_mode="latent", normalize="zstat"),
+        (total - counts * m) / (np.sqrt(counts) * s),
+        rtol=1e-5,
+        atol=1e-6,
+    )
+    nll = adm.score(obs, score_mode="nll", normalize="sum")
+    assert not np.allclose(nll, total)
+    # the latent score of a standard-normal flow output is at least the prior's normaliser
+    assert (total >= 0.5 * counts * 4 * math.log(2 * math.pi) - 1e-6).all()
+
+
+def test_zstat_is_comparable_across_crowd_sizes():
+    # on familiar data the z-statistic's quantile threshold flags small and large crowds alike, the sum does not
+    adm = FlowAdministrator(**{**TINY, "max_epochs": 8}, false_alarm=0.1).fit(crowd_states(1500, seed=2))
+    test = crowd_states(3000, seed=3)
+    counts = test["mask"].sum(axis=1)
+    small, large = counts <= 2, counts >= 5
+    z = adm.score(test)
+    total_adm = adm.configure(normalize="sum")
+    total = total_adm.score(test)
+    z_gap = abs(np.mean(z[small] > adm.threshold) - np.mean(z[large] > adm.threshold))
+    sum_gap = abs(np.mean(total[small] > total_adm.threshold) - np.mean(total[large] > total_adm.threshold))
+    assert z_gap < 0.1 < sum_gap
+
+
+def test_threshold_modes(adm):
+    train = adm.configure(threshold_mode="mean", normalize="sum", score_mode="latent")
+    scores = train._normalised(train.calibration_["train"], "latent", "sum")
+    assert train.threshold == pytest.approx(scores.mean())
+    assert train.exit_threshold == train.threshold
+    quant = adm.configure(threshold_mode="quantile", false_alarm=0.1, exit_false_alarm=0.3)
+    val = quant._normalised(quant.calibration_["val"], quant.score_mode, quant.normalize)
+    assert np.mean(val > quant.threshold) <= 0.1
+    assert np.mean(val > quant.exit_threshold) <= 0.3 and quant.exit_threshold < quant.threshold
+    # configure() returns a copy that shares the flow and leaves the original alone
+    assert quant.flow is adm.flow and adm.threshold != quant.threshold
+    with pytest.raises(ValueError, match="decision settings"):
+        adm.configure(depth=3)
+
+
+def test_paper_and_calibrated_settings():
+    paper = FlowAdministrator.paper()
+    assert (paper.score_mode, paper.normalize, paper.threshold_mode) == ("latent", "sum", "mean")
+    assert paper.exit_false_alarm is None and paper.min_dwell == 1
+    default = FlowAdministrator()
+    assert default.setting == "calibrated"
+    for key, value in SETTINGS["calibrated"].items():
+        assert getattr(default, key) == value
+    assert FlowAdministrator.paper(exit_false_alarm=0.2, threshold_mode="quantile").exit_false_alarm == 0.2
+    with pytest.raises(ValueError):
+        FlowAdministrator(setting="nope")
+    with pytest.raises(ValueError):
+        FlowAdministrator(score_mode="logpz")
+
+
+def test_fit_is_seeded_and_deterministic():
+    data = crowd_states(300, seed=11)
+    probe = crowd_states(10, seed=12)
+    a = FlowAdministrator(**TINY, seed=3).fit(data).score(probe)
+    b = FlowAdministrator(**TINY, seed=3).fit(data).score(probe)
+    c = FlowAdministrator(**TINY, seed=4).fit(data).score(probe)
+    np.testing.assert_array_equal(a, b)
+    assert not np.allclose(a, c)
+
+
+def test_save_load_gives_identical_scores(adm, tmp_path):
+    path = tmp_path / "flow.pt"
+    adm.save(path)
+    loaded = FlowAdministrator.load(path)
+    obs = crowd_states(15, seed=13)
+    np.testing.assert_array_equal(loaded.score(obs), adm.score(obs))
+    assert loaded.threshold == adm.threshold and loaded.exit_threshold == adm.exit_threshold
+    assert loaded.get_hparams() == adm.get_hparams()
+    # the stored calibration scores let a loaded administrator switch threshold mode without data
+    assert loaded.configure(threshold_mode="mean").threshold == adm.configure(threshold_mode="mean").threshold
+
+
+def test_load_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no FlowAdministrator file"):
+        FlowAdministrator.load(tmp_path / "missing.pt")
+    broken = tmp_path / "broken.pt"
+    broken.write_bytes(b"not a torch file")
+    with pytest.raises(ValueError, match="not a readable FlowAdministrator"):
+        FlowAdministrator.load(broken)
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"weights": torch.zeros(3)}, foreign)
+    with pytest.raises(ValueError, match="not a FlowAdministrator file"):
+        FlowAdministrator.load(foreign)
+    with pytest.raises(RuntimeError, match="fit"):
+        FlowAdministrator(**TINY).save(tmp_path / "unfitted.pt")
+
+
+def test_truncated_file_is_a_clear_error(adm, tmp_path):
+    path = tmp_path / "flow.pt"
+    adm.save(path)
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match="FlowAdministrator"):
+        FlowAdministrator.load(path)
+
+
+def test_fit_from_minari_dataset(tmp_path, monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "datasets"))
+    from sb3_crowdswitch.datasets import collect
+
+    ds = collect("crowdsim/SquareCrossing-v0", 6)
+    adm = FlowAdministrator(**TINY).fit(ds, progress_bar=True)
+    # whole episodes are held out
+    assert adm.fit_info_["val_states"] > 0 and adm.fit_info_["states"] == ds.total_steps + ds.total_episodes
+    episode = next(ds.iterate_episodes())
+    scores = adm.score({k: episode.observations[k] for k in ("humans", "mask")})
+    assert scores.shape == (len(episode.observations["humans"]),) and np.isfinite(scores).all()
+
+
+def test_fit_rejects_constant_features_and_bad_data():
+    with pytest.raises(ValueError, match="constant"):
+        still = crowd_states(50)
+        still["humans"][..., 2:4] = 0.0
+        FlowAdministrator(**TINY, features="cartesian").fit(still)
+    empty = crowd_states(10)
+    empty["mask"][:] = 0
+    with pytest.raises(ValueError, match="at least 2"):
+        FlowAdministrator(**TINY).fit(empty)
+    with pytest.raises(TypeError, match="crowd observation"):
+        FlowAdministrator(**TINY).fit(np.zeros((10, 4)))
+
+
+def test_dense_backend_equals_pyg_gatv2conv():
+    flow = randomised_flow(dtype=torch.float64, noise=0.2)
+    obs = crowd_states(16, seed=30)
+    x = torch.from_numpy(obs["humans"][..., :4].astype(np.float64))
+    valid = torch.from_numpy(obs["mask"] > 0.5)
+    valid[3] = False  # an empty crowd too
+    x[~valid] = 0.0
+    z_dense, ld_dense = flow(x, valid)
+    nodes, edge_index, _ = crowd_graph(x, valid)
+    z_pyg, ld_pyg = flow(nodes, edge_index)
+    torch.testing.assert_close(z_dense[valid], z_pyg, atol=1e-10, rtol=1e-10)
+    torch.testing.assert_close(ld_dense[valid], ld_pyg, atol=1e-10, rtol=1e-10)
+    assert (ld_dense[~valid] == 0).all()
+    torch.testing.assert_close(flow.inverse(z_dense, valid)[valid], x[valid], atol=1e-10, rtol=1e-10)
+
+
+def test_administrator_backends_agree(adm):
+    obs = crowd_states(25, seed=31)
+    pyg = copy.copy(adm)
+    pyg.backend = "pyg"
+    np.testing.assert_allclose(pyg.score(obs), adm.score(obs), rtol=1e-5, atol=1e-5)
+
+
+def test_calibrate_on_new_familiar_data(adm):
+    fresh = crowd_states(500, seed=40)
+    calibrated = copy.copy(adm).calibrate(fresh)
+    scores = calibrated.score(fresh)
+    assert np.mean(scores > calibrated.threshold) <= calibrated.false_alarm
+    assert np.mean(scores > calibrated.exit_threshold) <= calibrated.exit_false_alarm

@@ -1,0 +1,99 @@
+"""`crowdswitch reproduce`: the quick preset end to end (same code path as the paper preset), and its parts."""
+
+import json
+import time
+
+import numpy as np
+import pytest
+import torch
+from crowdsim.rollout import Episode
+
+from sb3_crowdswitch.evaluation import outcome_changes
+from sb3_crowdswitch.recipes import preset
+from sb3_crowdswitch.reproduce import Cache, run
+
+METRICS = {"success", "collision", "timeout", "nav_time_mean", "nav_time_std", "path_length", "min_dist"}
+METRICS |= {"personal_space_share", "jerk", "switching_rate"}
+METHODS = {"ORCA", "Linear", "learning", "random switching", "proposed (paper)", "proposed (calibrated)"}
+
+
+def _episode(seed: int, outcome: str) -> Episode:
+    zeros = np.zeros((2, 2))
+    return Episode(
+        seed,
+        outcome,
+        1.0,
+        zeros,
+        np.zeros((2, 1, 2)),
+        zeros[0],
+        zeros[:1],
+        np.ones(2),
+        0.25,
+        np.zeros(1),
+        np.zeros(1),
+    )
+
+
+def test_outcome_changes_count_each_case_once():
+    reference = [
+        _episode(1, "success"),
+        _episode(2, "collision"),
+        _episode(3, "success"),
+        _episode(4, "timeout"),
+    ]
+    method = [
+        _episode(1, "success"),
+        _episode(2, "success"),
+        _episode(3, "collision"),
+        _episode(4, "timeout"),
+    ]
+    assert outcome_changes(reference, method) == {"S-S": 1, "S-F": 1, "F-S": 1, "F-F": 1}
+    with pytest.raises(ValueError, match="missing"):
+        outcome_changes(reference[:1], method)
+
+
+def test_cache_keys_follow_inputs(tmp_path):
+    cache = Cache(tmp_path)
+    calls = []
+    assert cache.pickled("s", Cache.key("a", 1), lambda: calls.append(1) or 5) == 5
+    assert cache.pickled("s", Cache.key("a", 1), lambda: calls.append(1) or 6) == 5
+    assert cache.pickled("s", Cache.key("a", 2), lambda: calls.append(1) or 7) == 7
+    assert len(calls) == 2
+
+
+def test_presets_come_from_the_recipe():
+    paper, quick = preset("paper"), preset("quick")
+    assert paper["n_cases"] == 500 and paper["random_switch_seeds"]["circle_crossing"] == 100
+    assert quick["n_cases"] < paper["n_cases"]
+    with pytest.raises(ValueError, match="unknown preset"):
+        preset("huge")
+
+
+@pytest.mark.slow
+def test_quick_preset_end_to_end_and_cached_rerun(tmp_path, monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "datasets"))
+    torch.set_num_threads(2)
+    out = tmp_path / "out"
+    start = time.perf_counter()
+    document = run(out, preset="quick", progress=False)
+    first = time.perf_counter() - start
+    results = json.loads((out / "results.json").read_text())
+    for scenario in preset("quick")["scenarios"]:
+        assert set(results[scenario]) == METHODS
+        for metrics in results[scenario].values():
+            assert METRICS <= set(metrics)
+    assert results["circle_crossing"]["ORCA"]["success"] == 1.0
+    assert {"S-S", "S-F", "F-S", "F-F"} == set(
+        results["outcome_changes"]["circle_crossing"]["proposed (paper)"]
+    )
+    tables = (out / "tables.md").read_text()
+    for title in ("Table I", "Table II", "Table III", "*(paper)*"):
+        assert title in tables
+    for name in document["meta"]["figures"]:
+        assert (out / name).stat().st_size > 10_000
+    assert any("fig8_heatmap" in f for f in document["meta"]["figures"])
+    # a rerun finds every stage in the cache and gives the same numbers
+    start = time.perf_counter()
+    again = run(out, preset="quick", progress=False)
+    assert time.perf_counter() - start < first / 2
+    assert again["circle_crossing"] == document["circle_crossing"]

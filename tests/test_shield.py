@@ -1,0 +1,404 @@
+"""SwitchingShield, SwitchingPolicy, HysteresisSwitch and RandomSwitch: SB3 integration, fail safe, switch logic."""
+
+import crowdsim  # noqa: F401  (registers the envs)
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from crowdsim.policies import ORCAPolicy
+from crowdsim.rollout import case_seeds, rollout
+from gymnasium.wrappers import FlattenObservation
+from stable_baselines3 import PPO, SAC
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from sb3_crowdswitch import AWAC, FlowAdministrator, RandomSwitch, SwitchingPolicy, SwitchingShield
+from sb3_crowdswitch.flows import SETTINGS
+from sb3_crowdswitch.shield import HysteresisSwitch
+
+torch.set_num_threads(1)
+
+ENV_ID = "crowdsim/CircleCrossing-v0"
+TINY_FLOW = dict(depth=1, hidden=16, heads=2, max_epochs=3, batch_size=64, patience=2)
+TINY_NET = dict(net_arch=[16])
+
+
+class ScriptedAdmin:
+    """Administrator returning scores from a script (one per call), threshold 0.5."""
+
+    threshold = 0.5
+
+    def __init__(self, scores, exit_threshold=None, min_dwell=1):
+        self.scores = list(scores)
+        self.calls = 0
+        if exit_threshold is not None:
+            self.exit_threshold = exit_threshold
+        self.min_dwell = min_dwell
+
+    def score(self, observation):
+        value = self.scores[min(self.calls, len(self.scores) - 1)]
+        self.calls += 1
+        batch = np.ndim(observation["humans"]) == 3
+        return np.full(len(observation["humans"]), value) if batch else np.float64(value)
+
+
+class RaisingAdmin:
+    threshold = 0.5
+
+    def score(self, observation):
+        raise RuntimeError("model exploded")
+
+
+class NaNObservation(gym.Wrapper):
+    """Puts NaN into one human's position on step ``at``."""
+
+    def __init__(self, env, at=2):
+        super().__init__(env)
+        self.at, self.t = at, 0
+
+    def reset(self, **kwargs):
+        self.t = 0
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        obs, r, term, trunc, info = self.env.step(action)
+        self.t += 1
+        if self.t == self.at:
+            obs = {k: v.copy() for k, v in obs.items()}
+            obs["humans"][0, 0] = np.nan
+        return obs, r, term, trunc, info
+
+
+class BrokenFallback:
+    def __init__(self, mode):
+        self.mode = mode
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        if self.mode == "raise":
+            raise RuntimeError("cannot plan")
+        batch = np.asarray(observation["robot"]).reshape(-1, 6).shape[0]
+        return np.full((batch, 2), np.nan, dtype=np.float32), None
+
+
+@pytest.fixture(scope="module")
+def minari_path(tmp_path_factory):
+    root = tmp_path_factory.mktemp("minari")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("MINARI_DATASETS_PATH", str(root))
+        yield root
+
+
+@pytest.fixture(scope="module")
+def dataset(minari_path):
+    from sb3_crowdswitch.datasets import collect
+
+    return collect("crowdsim/SquareCrossing-v0", 6)
+
+
+@pytest.fixture(scope="module")
+def flow_admin(dataset):
+    return FlowAdministrator(**TINY_FLOW).fit(dataset)
+
+
+def run_episode(env, act, seed=1000, max_steps=400):
+    obs, info = env.reset(seed=seed)
+    infos = [info]
+    for _ in range(max_steps):
+        obs, _, term, trunc, info = env.step(act(obs))
+        infos.append(info)
+        if term or trunc:
+            break
+    return infos
+
+
+def assert_shield_info(info):
+    shield = info["shield"]
+    assert isinstance(shield["active"], bool) and isinstance(shield["score"], float)
+    assert isinstance(shield["threshold"], float)
+
+
+# ---------------------------------------------------------------------------------------- switch logic
+def test_memoryless_switch_follows_eq_9():
+    switch = HysteresisSwitch(0.5)
+    scores = [0.1, 0.6, 0.5, 0.7, 0.2]
+    assert [bool(switch.update([s])[0]) for s in scores] == [False, True, False, True, False]
+    assert switch.memoryless and switch.switches[0] == 4
+
+
+def test_hysteresis_and_dwell():
+    switch = HysteresisSwitch(enter_threshold=1.0, exit_threshold=0.0, min_dwell=1)
+    scores = [0.5, 1.5, 0.5, 0.5, -0.5, 0.5, 1.2]
+    # enters above 1, stays while above 0, leaves at <= 0, does not re-enter at 0.5
+    assert [bool(switch.update([s])[0]) for s in scores] == [False, True, True, True, False, False, True]
+    dwell = HysteresisSwitch(enter_threshold=1.0, min_dwell=3)
+    scores = [2.0, 0.0, 0.0, 0.0, 2.0, 0.0, 0.0, 0.0]
+    # each take-over lasts at least 3 steps, then control returns as soon as the score allows
+    assert [bool(dwell.update([s])[0]) for s in scores] == [True, True, True, False, True, True, True, False]
+    assert dwell.fallback_steps[0] == 6
+
+
+def test_switch_rows_are_independent_and_reset_per_row():
+    switch = HysteresisSwitch(1.0, 0.0, min_dwell=2, batch_size=3)
+    np.testing.assert_array_equal(switch.update([2.0, 0.5, 2.0]), [True, False, True])
+    switch.reset(np.array([False, False, True]))
+    np.testing.assert_array_equal(switch.update([0.5, 0.5, 0.5]), [True, False, False])
+    # row 0 has dwelt 2 steps and leaves; NaN or a forced row goes to the fallback and restarts the dwell
+    np.testing.assert_array_equal(
+        switch.update([-1.0, np.nan, 0.5], force=[False, False, True]), [False, True, True]
+    )
+    np.testing.assert_array_equal(switch.update([-1.0, -1.0, -1.0]), [False, True, True])
+    np.testing.assert_array_equal(switch.update([-1.0, -1.0, -1.0]), [False, False, False])
+
+
+def test_switch_validates_settings():
+    with pytest.raises(ValueError, match="exit_threshold"):
+        HysteresisSwitch(0.0, exit_threshold=1.0)
+    with pytest.raises(ValueError, match="min_dwell"):
+        HysteresisSwitch(0.0, min_dwell=0)
+    with pytest.raises(ValueError, match="fitted"):
+        SwitchingShield(gym.make(ENV_ID), FlowAdministrator(**TINY_FLOW))
+
+
+def test_thresholds_come_from_the_administrator_unless_given(flow_admin):
+    env = gym.make(ENV_ID)
+    shield = SwitchingShield(env, flow_admin)
+    assert shield.threshold == flow_admin.threshold and shield.exit_threshold == flow_admin.exit_threshold
+    assert shield.switch.min_dwell == flow_admin.min_dwell
+    explicit = SwitchingShield(env, flow_admin, threshold=3.0)
+    assert explicit.threshold == explicit.exit_threshold == 3.0
+    paper = flow_admin.configure(**SETTINGS["paper"])
+    assert SwitchingShield(env, paper).switch.memoryless
+    assert not SwitchingShield(env, flow_admin).switch.memoryless  # the calibrated default has hysteresis
+
+
+# --------------------------------------------------------------------------------------------- shield
+def test_shield_is_an_action_wrapper_with_info_each_step(flow_admin):
+    shield = SwitchingShield(gym.make(ENV_ID), flow_admin)
+    assert isinstance(shield, gym.ActionWrapper)
+    infos = run_episode(shield, lambda obs: np.array([1.0, 0.0], dtype=np.float32))
+    for info in infos:
+        assert_shield_info(info)
+    assert infos[-1]["shield"]["fallback_steps"] == sum(i["shield"]["active"] for i in infos[1:])
+    with pytest.raises(RuntimeError, match="reset"):
+        SwitchingShield(gym.make(ENV_ID), flow_admin).step(np.zeros(2, dtype=np.float32))
+
+
+def test_shield_executes_fallback_when_active_and_agent_otherwise():
+    admin = ScriptedAdmin([0.0, 1.0, 0.0])
+    shield = SwitchingShield(gym.make(ENV_ID), admin)
+    obs, info = shield.reset(seed=1000)
+    assert info["shield"]["active"] is False
+    agent = np.array([0.3, -0.2], dtype=np.float32)
+    _, _, _, _, info = shield.step(agent)  # decided on the reset observation (score 0)
+    assert not info["shield"]["active"]
+    np.testing.assert_allclose(info["shield"]["executed_action"], agent)
+    last = shield.last_observation
+    _, _, _, _, info = shield.step(agent)  # decided on a score of 1 > 0.5
+    assert info["shield"]["active"] and info["shield"]["score"] == 1.0
+    np.testing.assert_allclose(info["shield"]["executed_action"], ORCAPolicy().predict(last)[0], atol=1e-6)
+    np.testing.assert_allclose(info["shield"]["proposed_action"], agent)
+
+
+def test_shield_never_mutates_the_callers_action():
+    shield = SwitchingShield(gym.make(ENV_ID), ScriptedAdmin([0.0, 1.0] * 50))
+    shield.reset(seed=1001)
+    for _ in range(6):
+        action = np.array([5.0, -3.0], dtype=np.float32)  # out of the Box: the shield clips a copy
+        before = action.copy()
+        executed = shield.action(action)
+        assert executed is not action
+        _, _, _, _, info = shield.step(action)
+        np.testing.assert_array_equal(action, before)
+        assert info["shield"]["executed_action"] is not action
+
+
+def test_shield_goes_before_observation_flattening(flow_admin):
+    with pytest.raises(ValueError, match="before|first"):
+        SwitchingShield(FlattenObservation(gym.make(ENV_ID)), flow_admin)
+    flat = FlattenObservation(SwitchingShield(gym.make(ENV_ID), flow_admin))
+    obs, info = flat.reset(seed=1000)
+    assert obs.ndim == 1 and "shield" in info
+
+
+def test_failsafe_on_non_finite_observation(flow_admin):
+    shield = SwitchingShield(NaNObservation(gym.make(ENV_ID), at=2), flow_admin, threshold=1e9)
+    infos = run_episode(shield, lambda obs: np.array([1.0, 0.0], dtype=np.float32), max_steps=4)
+    # step 2 returned a NaN observation, so step 3 was decided fail-safe on it and ORCA stopped the robot
+    assert not infos[2]["shield"]["active"]
+    assert infos[3]["shield"]["active"] and infos[3]["shield"]["failsafe"]
+    assert np.isnan(infos[3]["shield"]["score"])
+    np.testing.assert_array_equal(infos[3]["shield"]["executed_action"], [0.0, 0.0])
+
+
+def test_failsafe_on_administrator_error():
+    shield = SwitchingShield(gym.make(ENV_ID), RaisingAdmin())
+    with pytest.warns(RuntimeWarning, match="exploded"):
+        _, info = shield.reset(seed=1000)
+    assert info["shield"]["active"] and info["shield"]["failsafe"] and "exploded" in info["shield"]["error"]
+    with pytest.warns(RuntimeWarning):
+        _, _, _, _, info = shield.step(np.array([1.0, 0.0], dtype=np.float32))
+    assert info["shield"]["active"] and np.isfinite(info["shield"]["executed_action"]).all()
+
+
+def test_failsafe_on_non_finite_proposed_action():
+    shield = SwitchingShield(gym.make(ENV_ID), ScriptedAdmin([0.0]))
+    shield.reset(seed=1000)
+    _, _, _, _, info = shield.step(np.array([np.nan, 0.0], dtype=np.float32))
+    assert info["shield"]["active"] and info["shield"]["failsafe"]
+    assert np.isfinite(info["shield"]["executed_action"]).all()
+
+
+@pytest.mark.parametrize("mode", ["raise", "nan"])
+def test_fallback_that_cannot_plan_stops_the_robot(mode):
+    shield = SwitchingShield(gym.make(ENV_ID), ScriptedAdmin([1.0]), fallback=BrokenFallback(mode))
+    shield.reset(seed=1000)
+    with pytest.warns(RuntimeWarning) if mode == "raise" else _nullcontext():
+        _, _, _, _, info = shield.step(np.array([1.0, 0.0], dtype=np.float32))
+    assert info["shield"]["fallback_failed"]
+    np.testing.assert_array_equal(info["shield"]["executed_action"], [0.0, 0.0])
+
+
+class _nullcontext:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+
+def test_shield_hysteresis_and_dwell_in_the_env():
+    admin = ScriptedAdmin([0.0, 1.0, 0.0, 0.0, 0.0, 0.0], min_dwell=3)
+    shield = SwitchingShield(gym.make(ENV_ID), admin)
+    infos = run_episode(shield, lambda obs: np.array([0.5, 0.0], dtype=np.float32), max_steps=5)
+    assert [i["shield"]["active"] for i in infos[1:]] == [False, True, True, True, False]
+    assert infos[-1]["shield"]["switches"] == 2
+
+
+# --------------------------------------------------------------------------------------- SB3 models
+def shielded_vec_env(admin, n=2):
+    return DummyVecEnv([lambda: SwitchingShield(gym.make(ENV_ID), admin) for _ in range(n)])
+
+
+def test_shield_around_ppo_inside_a_vec_env(flow_admin):
+    env = shielded_vec_env(flow_admin)
+    model = PPO(
+        "MultiInputPolicy", env, n_steps=16, batch_size=16, n_epochs=1, policy_kwargs=dict(TINY_NET), seed=0
+    )
+    model.learn(32)
+    obs = env.reset()
+    for _ in range(5):
+        obs, _, _, infos = env.step(model.predict(obs, deterministic=True)[0])
+        assert all("shield" in info for info in infos)
+
+
+def test_shield_around_sac(flow_admin):
+    env = SwitchingShield(gym.make(ENV_ID), flow_admin)
+    model = SAC(
+        "MultiInputPolicy",
+        env,
+        learning_starts=8,
+        batch_size=8,
+        buffer_size=100,
+        policy_kwargs=dict(TINY_NET),
+        seed=0,
+    )
+    model.learn(12)
+    infos = run_episode(env, lambda obs: model.predict(obs, deterministic=True)[0], max_steps=10)
+    for info in infos:
+        assert_shield_info(info)
+
+
+def test_shield_around_awac(dataset, flow_admin):
+    env = SwitchingShield(gym.make("crowdsim/SquareCrossing-v0"), flow_admin)
+    model = AWAC("MultiInputPolicy", env, dataset=dataset, batch_size=16, seed=0)
+    model.learn(3)
+    infos = run_episode(env, lambda obs: model.predict(obs, deterministic=True)[0], max_steps=10)
+    for info in infos:
+        assert_shield_info(info)
+    # and the policy-level switch on a batch of observations
+    policy = SwitchingPolicy(model, flow_admin)
+    episodes = rollout(
+        policy,
+        case_seeds(3),
+        env_kwargs={"scenario": "circle_crossing"},
+        on_step=lambda obs, act, alive: {"switched": policy.last_active.copy()},
+    )
+    assert len(episodes) == 3 and all(e.extras["switched"].dtype == bool for e in episodes)
+
+
+# ------------------------------------------------------------------------------------ SwitchingPolicy
+def test_switching_policy_single_equals_batch(flow_admin):
+    env = gym.make(ENV_ID)
+    model = PPO("MultiInputPolicy", env, policy_kwargs=dict(TINY_NET), seed=0)
+    observations = [env.reset(seed=1000 + i)[0] for i in range(4)]
+    batch = {k: np.stack([o[k] for o in observations]) for k in observations[0]}
+    policy = SwitchingPolicy(model, flow_admin, threshold=float(np.median(flow_admin.score(batch))))
+    actions, _ = policy.predict(batch)
+    active = policy.last_active.copy()
+    assert actions.shape == (4, 2) and active.any() and not active.all()
+    for i, obs in enumerate(observations):
+        single = SwitchingPolicy(model, flow_admin, threshold=policy.threshold)
+        action, _ = single.predict(obs)
+        assert action.shape == (2,)
+        np.testing.assert_allclose(action, actions[i], atol=1e-6)
+    fallback = ORCAPolicy().predict(batch)[0]
+    np.testing.assert_allclose(actions[active], fallback[active], atol=1e-6)
+    np.testing.assert_allclose(
+        actions[~active], model.predict(batch, deterministic=True)[0][~active], atol=1e-6
+    )
+
+
+def test_switching_policy_resets_rows_on_episode_start():
+    admin = ScriptedAdmin([1.0, 0.0, 0.0], min_dwell=5)
+    policy = SwitchingPolicy(ORCAPolicy(), admin)
+    env = gym.make(ENV_ID)
+    obs = {k: np.stack([v, v]) for k, v in env.reset(seed=1000)[0].items()}
+    policy.predict(obs)
+    np.testing.assert_array_equal(policy.last_active, [True, True])
+    policy.predict(obs, episode_start=np.array([True, False]))
+    np.testing.assert_array_equal(policy.last_active, [False, True])  # the reset row left, the other dwells
+
+
+def test_switching_policy_failsafe_rows():
+    policy = SwitchingPolicy(ORCAPolicy(), ScriptedAdmin([0.0]))
+    env = gym.make(ENV_ID)
+    obs = {k: np.stack([v, v]) for k, v in env.reset(seed=1000)[0].items()}
+    obs["robot"][1, 0] = np.nan
+    actions, _ = policy.predict(obs)
+    np.testing.assert_array_equal(policy.last_active, [False, True])
+    np.testing.assert_array_equal(policy.last_failsafe, [False, True])
+    assert np.isfinite(actions).all()
+
+
+def test_switching_policy_with_evaluate_policy(flow_admin):
+    env = DummyVecEnv([lambda: Monitor(gym.make(ENV_ID)) for _ in range(2)])
+    model = PPO("MultiInputPolicy", env, policy_kwargs=dict(TINY_NET), seed=0)
+    policy = SwitchingPolicy(model, flow_admin)
+    mean, std = evaluate_policy(policy, env, n_eval_episodes=2)
+    assert np.isfinite(mean) and np.isfinite(std)
+
+
+# --------------------------------------------------------------------------------------- RandomSwitch
+def test_random_switch_rate_and_seed():
+    obs = {"humans": np.zeros((20000, 5, 7)), "mask": np.ones((20000, 5))}
+    scores = RandomSwitch(0.3, seed=1).score(obs)
+    assert abs(np.mean(scores > RandomSwitch.threshold) - 0.3) < 0.015
+    np.testing.assert_array_equal(scores, RandomSwitch(0.3, seed=1).score(obs))
+    assert not np.array_equal(scores, RandomSwitch(0.3, seed=2).score(obs))
+    assert RandomSwitch(0.0, seed=0).score(obs).max() == 0 and RandomSwitch(1.0, seed=0).score(obs).min() == 1
+    single = RandomSwitch(0.5, seed=0).score({"humans": np.zeros((5, 7)), "mask": np.ones(5)})
+    assert isinstance(single, float)
+    with pytest.raises(ValueError):
+        RandomSwitch(1.5)
+
+
+def test_random_switch_in_the_shield():
+    shield = SwitchingShield(gym.make(ENV_ID), RandomSwitch(0.6, seed=0))
+    active = []
+    for seed in range(1000, 1006):
+        infos = run_episode(
+            shield, lambda obs: np.array([0.0, 0.0], dtype=np.float32), seed=seed, max_steps=40
+        )
+        active += [i["shield"]["active"] for i in infos[1:]]
+    assert abs(np.mean(active) - 0.6) < 0.1

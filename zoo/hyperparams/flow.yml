@@ -1,0 +1,19 @@
+# The switching administrator's recipe, keyed by the env id of its training data.
+# `dataset` names the same Minari dataset as the AWAC recipe (the paper fits both on the same 200 episodes).
+# Each entry under `settings` is a FlowAdministrator setting: `paper` reproduces the paper's decision rule
+# (eq. 10 summed over pedestrians, mean training threshold, memoryless); `calibrated` is our better-posed one.
+crowdsim/SquareCrossing-v0:
+  dataset:
+    n_episodes: 200
+    behavior: default
+    seed: 2000
+  network:
+    depth: 3
+    hidden: 64
+    heads: 4
+    max_epochs: 60
+    patience: 8
+    seed: 0
+  settings:
+    paper: {setting: paper}
+    calibrated: {setting: calibrated}
