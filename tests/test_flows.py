@@ -331,9 +331,10 @@ def test_fit_rejects_constant_features_and_bad_data():
         FlowAdministrator(**TINY).fit(np.zeros((10, 4)))
 
 
-def test_dense_backend_equals_pyg_gatv2conv():
+@pytest.mark.parametrize("crowds", [16, 64])  # both code paths of the dense attention (few / many crowds)
+def test_dense_backend_equals_pyg_gatv2conv(crowds):
     flow = randomised_flow(dtype=torch.float64, noise=0.2)
-    obs = crowd_states(16, seed=30)
+    obs = crowd_states(crowds, seed=30)
     x = torch.from_numpy(obs["humans"][..., :4].astype(np.float64))
     valid = torch.from_numpy(obs["mask"] > 0.5)
     valid[3] = False  # an empty crowd too

@@ -143,7 +143,7 @@ class FlowAdministrator:
         learning_rate: float = 3e-3,
         weight_decay: float = 0.0,
         batch_size: int = 256,
-        max_epochs: int = 60,
+        max_epochs: int = 100,
         patience: int = 8,
         val_fraction: float = 0.15,
         max_grad_norm: float = 10.0,

@@ -14,30 +14,55 @@ from torch.nn import functional as F
 from torch_geometric.nn import GATv2Conv
 
 
+def attention_block(valid: torch.Tensor) -> torch.Tensor:
+    """(B, 1, n, 1) bool: True where node j of a dense crowd sends no messages (a padded row).
+
+    An empty crowd lets its padding send, so every softmax stays finite (its outputs are unused). Idempotent:
+    an already prepared mask passes through, so a flow computes it once for all its couplings.
+    """
+    if valid.ndim == 4:
+        return valid
+    senders = valid | ~valid.any(dim=1, keepdim=True)
+    return ~senders[:, None, :, None]
+
+
+def _linear(layer: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    # F.linear on the layer's own parameters skips nn.Module's call overhead (it dominates for one crowd)
+    return F.linear(x, layer.weight, layer.bias)
+
+
 def dense_gatv2(conv: GATv2Conv, x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     """``conv`` on fully connected graphs (self-loops included) held densely: the same function as
-    ``conv(x[valid], edge_index)`` on :func:`~sb3_crowdswitch.flows.graph.crowd_graph`'s edges.
+    ``conv(x[valid], edge_index)`` on :func:`~sb3_crowdswitch.flows.graph.crowd_graph`'s edges, computed from
+    the conv's own parameters.
 
     PyG's message passing costs a fixed Python overhead per call that dominates for small crowds; with at
     most a few dozen pedestrians the dense (B, n, n) attention is cheaper both for one state and for a batch.
 
     :param x: (B, n, F) node features (padded rows may hold anything finite).
-    :param valid: (B, n) bool; padded nodes send no messages (their own outputs are meaningless).
+    :param valid: (B, n) bool validity, or :func:`attention_block` of it; padded nodes send no messages
+        (their own outputs are meaningless).
     :return: (B, n, heads * out_channels).
     """
     batch, nodes, _ = x.shape
     heads, channels = conv.heads, conv.out_channels
-    x_l = conv.lin_l(x).view(batch, nodes, heads, channels)  # sources j
-    x_r = x_l if conv.share_weights else conv.lin_r(x).view(batch, nodes, heads, channels)  # targets i
+    x_l = _linear(conv.lin_l, x).view(batch, nodes, heads, channels)  # sources j
+    x_r = (
+        x_l if conv.share_weights else _linear(conv.lin_r, x).view(batch, nodes, heads, channels)
+    )  # targets i
     pair = F.leaky_relu(x_r[:, :, None] + x_l[:, None], conv.negative_slope)  # (B, i, j, H, C)
-    logits = (pair * conv.att).sum(dim=-1)  # (B, i, j, H)
-    # an empty graph attends to its (zero) padding so the softmax stays finite; its outputs are unused
-    senders = valid | ~valid.any(dim=1, keepdim=True)
-    logits = logits.masked_fill(~senders[:, None, :, None], float("-inf"))
-    alpha = torch.softmax(logits, dim=2)
-    out = torch.einsum("bijh,bjhc->bihc", alpha, x_l).reshape(batch, nodes, heads * channels)
+    # logits a^T LeakyReLU(W_r x_i + W_l x_j), then sum_j alpha_ij W_l x_j per head; each computed two
+    # equivalent ways: broadcasting is fastest for a few crowds (einsum / matmul setup dominates), not for many
+    small = pair.numel() < 65536
+    logits = (pair * conv.att).sum(dim=-1) if small else torch.einsum("bijhc,hc->bijh", pair, conv.att[0])
+    alpha = torch.softmax(logits.masked_fill(attention_block(valid), float("-inf")), dim=2)  # (B, i, j, H)
+    if small:
+        out = (alpha[..., None] * x_l[:, None]).sum(dim=2)
+    else:
+        out = torch.matmul(alpha.permute(0, 3, 1, 2), x_l.transpose(1, 2)).transpose(1, 2)
+    out = out.reshape(batch, nodes, heads * channels)
     if conv.res is not None:
-        out = out + conv.res(x)
+        out = out + _linear(conv.res, x)
     if conv.bias is not None:
         out = out + conv.bias
     return out
@@ -85,7 +110,8 @@ class GATv2Conditioner(nn.Module):
         h = x
         for k, conv in enumerate(self.convs):
             h = dense_gatv2(conv, h if k == 0 else F.elu(h), valid)
-        return self.mlp(h)
+        h = F.elu(_linear(self.mlp[1], F.elu(h)))  # self.mlp, unrolled (same function, less overhead)
+        return _linear(self.mlp[3], h)
 
 
 class GATv2AffineCoupling(nn.Module):

@@ -8,7 +8,7 @@ import math
 import torch
 from torch import nn
 
-from sb3_crowdswitch.flows.coupling import GATv2AffineCoupling
+from sb3_crowdswitch.flows.coupling import GATv2AffineCoupling, attention_block
 
 LOG_2PI = math.log(2.0 * math.pi)
 
@@ -80,18 +80,21 @@ class GraphFlow(nn.Module):
         = (B, n) bool validity (fully connected; padded rows are carried along but influence nothing and get
         ``log_det`` 0).
         """
+        dense = graph.dtype == torch.bool
+        links = attention_block(graph) if dense else graph  # the dense attention mask, once for all couplings
         log_det = x.new_zeros(x.shape[:-1])
         for coupling in self.couplings:
-            x, ld = coupling(x, graph)
+            x, ld = coupling(x, links)
             log_det = log_det + ld
-        if graph.dtype == torch.bool:
+        if dense:
             log_det = log_det * graph
         return x, log_det
 
     def inverse(self, z: torch.Tensor, graph: torch.Tensor) -> torch.Tensor:
         """Latent -> data (same layouts as :meth:`forward`)."""
+        links = attention_block(graph) if graph.dtype == torch.bool else graph
         for coupling in reversed(self.couplings):
-            z, _ = coupling.inverse(z, graph)
+            z, _ = coupling.inverse(z, links)
         return z
 
     @staticmethod
