@@ -59,11 +59,13 @@ class FlowAdministrator:
     standardised by the training data's statistics -- no learned encoder, because an encoder trained jointly
     with the flow can shrink its features for free and collapse the likelihood (flows_shields.md, section 2).
     The default ``"logpolar"`` features (log distance, bearing, radial and tangential velocity) make the
-    density resolve near pedestrians finely: on Cartesian features every crowd gathered around the robot sits
-    at the mode of a wide crowd's density and looks *more* familiar than the training states themselves.  The flow is ``depth`` blocks of RealNVP affine
-    couplings (mask ``b`` on the features, then ``1 - b``; eqs. 7-8) whose scale and shift are GATv2 nets
-    over the pedestrian graph, with bounded log-scales and a standard normal prior per node.  The score is
-    invariant to the order of pedestrians and ignores padded rows.
+    density resolve near pedestrians finely: on Cartesian features a crowd gathered around the robot sits at
+    the mode of a wide crowd's density and looks *more* familiar than the training states themselves.
+
+    The flow is ``depth`` blocks of RealNVP affine couplings (mask ``b`` on the features, then ``1 - b``;
+    eqs. 7-8) whose scale and shift are GATv2 nets over the pedestrian graph, with bounded log-scales and a
+    standard normal prior per node.  The score is invariant to the order of pedestrians and ignores padded
+    rows.
 
     Scores (``score_mode``): ``"latent"`` is eq. 10, ``-log p_Z(f(s))``; ``"nll"`` is the full
     ``-log p_X(s)`` (eq. 10 plus the flow's and the standardisation's log-determinants).  Both are sums over
@@ -116,8 +118,9 @@ class FlowAdministrator:
     :param seed: seed of the initialisation, the split, the shuffling and the noise (the fit is deterministic
         for a given seed and thread count).
     :param backend: ``"dense"`` (default) evaluates each GATv2Conv on the padded (B, n, n) attention with its
-        own parameters -- the same function as PyG's message passing, several times faster for crowds of a few
-        dozen; ``"pyg"`` runs ``GATv2Conv.forward`` on a batched ``edge_index`` (both give the same scores).
+        own parameters -- the same function as PyG's message passing without its per-call overhead (about
+        1.5x faster here, for one crowd and for training batches); ``"pyg"`` runs ``GATv2Conv.forward`` on a
+        batched ``edge_index``. Both give the same scores (tested).
     :param device: torch device.
     """
 
@@ -144,8 +147,8 @@ class FlowAdministrator:
         weight_decay: float = 0.0,
         batch_size: int = 256,
         max_epochs: int = 100,
-        patience: int = 8,
-        val_fraction: float = 0.15,
+        patience: int = 12,
+        val_fraction: float = 0.25,
         max_grad_norm: float = 10.0,
         seed: int = 0,
         backend: str = "dense",
@@ -292,15 +295,16 @@ class FlowAdministrator:
     @torch.inference_mode()
     def _graph_sums(self, x: torch.Tensor, valid: torch.Tensor, chunk: int = 4096) -> dict[str, np.ndarray]:
         """Per-graph sums of the latent and nll node terms and the node counts."""
-        latent, nll = [], []
-        for start in range(0, len(x), chunk):
-            lat, full = self._graph_terms(x[start : start + chunk], valid[start : start + chunk])
-            latent.append(lat)
-            nll.append(full)
-        counts = valid.sum(dim=1).cpu().numpy()
-        lat_sum = torch.cat(latent).double().cpu().numpy() if latent else np.zeros(0)
-        nll_sum = torch.cat(nll).double().cpu().numpy() + counts * self._log_std if nll else np.zeros(0)
-        return {"latent": lat_sum, "nll": nll_sum, "count": counts.astype(np.float64)}
+        if len(x) <= chunk:  # one call (always, when scoring online)
+            latent, nll = self._graph_terms(x, valid)
+        else:
+            parts = [
+                self._graph_terms(x[k : k + chunk], valid[k : k + chunk]) for k in range(0, len(x), chunk)
+            ]
+            latent, nll = (torch.cat(column) for column in zip(*parts, strict=True))
+        both = torch.stack([latent, nll]).cpu().numpy().astype(np.float64)
+        counts = valid.sum(dim=1).cpu().numpy().astype(np.float64)
+        return {"latent": both[0], "nll": both[1] + counts * self._log_std, "count": counts}
 
     def _normalised(self, sums: dict[str, np.ndarray], score_mode: str, normalize: str) -> np.ndarray:
         total, count = sums[score_mode], sums["count"]

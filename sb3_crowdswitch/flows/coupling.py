@@ -61,11 +61,11 @@ def dense_gatv2(conv: GATv2Conv, x: torch.Tensor, valid: torch.Tensor) -> torch.
     else:
         out = torch.matmul(alpha.permute(0, 3, 1, 2), x_l.transpose(1, 2)).transpose(1, 2)
     out = out.reshape(batch, nodes, heads * channels)
-    if conv.res is not None:
-        out = out + _linear(conv.res, x)
-    if conv.bias is not None:
-        out = out + conv.bias
-    return out
+    if (
+        conv.res is not None
+    ):  # GATv2Conv's residual has no bias of its own: add the conv's bias in the same op
+        return out + F.linear(x, conv.res.weight, conv.bias)
+    return out if conv.bias is None else out + conv.bias
 
 
 class GATv2Conditioner(nn.Module):
@@ -171,7 +171,7 @@ class GATv2AffineCoupling(nn.Module):
         """
         s, t = self.scale_shift(x[..., self.cond_idx], graph)
         y = x.clone()
-        y[..., self.trans_idx] = x[..., self.trans_idx] * torch.exp(s) + t
+        y[..., self.trans_idx] = torch.addcmul(t, x[..., self.trans_idx], torch.exp(s))
         return y, s.sum(dim=-1)
 
     def inverse(self, y: torch.Tensor, graph: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
