@@ -51,7 +51,9 @@ def test_cli_train_and_evaluate(tmp_path, capsys):
 @pytest.mark.slow
 def test_recipe_learns_the_papers_learning_based_policy():
     # Table I: the learning-based policy succeeds >= 90 % in square crossing and is faster than ORCA
-    model, _ = train(seed=0)  # its training time is a benchmark figure (benchmarks/bench_recipe.py), not a test
+    model, _ = train(
+        seed=0
+    )  # its training time is a benchmark figure (benchmarks/bench_recipe.py), not a test
     seeds = case_seeds(500)
     learned = summarize(rollout(model, seeds, env_kwargs={"scenario": "square_crossing"}))
     orca = summarize(rollout(ORCAPolicy(), seeds, env_kwargs={"scenario": "square_crossing"}))
