@@ -420,7 +420,10 @@ class SwitchingPolicy:
         scores, failsafe, _ = score_rows(self.administrator, obs)
         try:
             proposed, state = self.model.predict(
-                observation, state=state, episode_start=episode_start, deterministic=deterministic
+                _model_view(self.model, observation),
+                state=state,
+                episode_start=episode_start,
+                deterministic=deterministic,
             )
             proposed = np.array(proposed, copy=True)
             proposed = proposed[None] if single else proposed
@@ -443,6 +446,15 @@ class SwitchingPolicy:
             actions[active] = _clip_to(action_space, fallback).astype(actions.dtype)
         self.last_active, self.last_scores, self.last_failsafe = active, scores, failsafe
         return (actions[0] if single else actions), state
+
+
+def _model_view(model: Any, observation: Any) -> Any:
+    """The observation keys the model was trained on: the fallback may see more (the unseen obstacle
+    scenarios add obstacle edges), but SB3 rejects keys that are not in its observation space."""
+    space = getattr(model, "observation_space", None)
+    if isinstance(observation, dict) and isinstance(space, spaces.Dict):
+        return {key: observation[key] for key in space.spaces if key in observation}
+    return observation
 
 
 # ------------------------------------------------------------------------------------- random baseline

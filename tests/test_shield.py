@@ -402,3 +402,15 @@ def test_random_switch_in_the_shield():
         )
         active += [i["shield"]["active"] for i in infos[1:]]
     assert abs(np.mean(active) - 0.6) < 0.1
+
+
+def test_switching_policy_hides_keys_the_model_never_saw():
+    from stable_baselines3 import PPO
+
+    from crowdsim.rollout import case_seeds, rollout
+    from sb3_crowdswitch import RandomSwitch, SwitchingPolicy
+
+    model = PPO("MultiInputPolicy", gym.make("crowdsim/CircleCrossing-v0"), n_steps=8, batch_size=8, seed=0)
+    policy = SwitchingPolicy(model, RandomSwitch(0.5, seed=0))
+    episodes = rollout(policy, case_seeds(3), env_kwargs={"scenario": "pillar_crossing"})
+    assert len(episodes) == 3
