@@ -9,6 +9,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
+
 from crowdsim import CrowdNavEnv, CrowdNavVectorEnv, LinearPolicy, ORCAPolicy
 from crowdsim.rollout import case_seeds, rollout
 

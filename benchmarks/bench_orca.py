@@ -25,6 +25,7 @@ import platform
 import time
 
 import numpy as np
+
 from crowdsim import orca
 
 N_AGENTS = 6

@@ -15,9 +15,9 @@ import tempfile
 import time
 
 import torch
+
 from crowdsim import ORCAPolicy
 from crowdsim.rollout import case_seeds, rollout, summarize
-
 from sb3_crowdswitch.training import train
 
 

@@ -19,13 +19,13 @@ import os
 import tempfile
 import time
 
-import crowdsim  # noqa: F401  (registers the envs)
 import gymnasium as gym
 import numpy as np
 import torch
+
+import crowdsim  # noqa: F401  (registers the envs)
 from crowdsim.observation import stack_observations
 from crowdsim.policies import ORCAPolicy
-
 from sb3_crowdswitch import AWAC, FlowAdministrator, SwitchingPolicy
 
 ENV_ID = "crowdsim/CircleCrossing-v0"

@@ -53,8 +53,8 @@ def _evaluate(args: argparse.Namespace) -> int:
     import json
 
     import gymnasium as gym
-    from crowdsim.rollout import case_seeds, rollout, summarize
 
+    from crowdsim.rollout import case_seeds, rollout, summarize
     from sb3_crowdswitch.policies_io import load_policy
 
     policy = load_policy(args.policy)

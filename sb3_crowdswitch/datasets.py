@@ -14,14 +14,15 @@ import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
-import crowdsim
 import gymnasium as gym
 import minari
 import numpy as np
-from crowdsim import LinearPolicy, ORCAPolicy
-from crowdsim.rollout import TRAIN_SEED_OFFSET, Episode, rollout
 from minari.data_collector import EpisodeBuffer
 from minari.dataset.minari_dataset import parse_dataset_id
+
+import crowdsim
+from crowdsim import LinearPolicy, ORCAPolicy
+from crowdsim.rollout import TRAIN_SEED_OFFSET, Episode, rollout
 
 RULE_POLICIES = {"orca": ORCAPolicy, "linear": LinearPolicy}
 

@@ -10,8 +10,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
-from crowdsim.rollout import Episode, rollout, summarize
 
+from crowdsim.rollout import Episode, rollout, summarize
 from sb3_crowdswitch.shield import RandomSwitch, SwitchingPolicy
 
 OUTCOME_CHANGES = ("S-S", "S-F", "F-S", "F-F")

@@ -10,6 +10,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+
 from crowdsim.render import plot_trajectory  # noqa: E402
 from crowdsim.rollout import Episode  # noqa: E402
 

@@ -20,11 +20,11 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import crowdsim
 import numpy as np
+
+import crowdsim
 from crowdsim import LinearPolicy, ORCAPolicy
 from crowdsim.rollout import Episode, case_seeds
-
 from sb3_crowdswitch import plots
 from sb3_crowdswitch.awac import AWAC
 from sb3_crowdswitch.evaluation import metrics, outcome_changes, random_switching, run_method

@@ -14,8 +14,9 @@ from typing import Any, Protocol
 
 import gymnasium as gym
 import numpy as np
-from crowdsim.policies import ORCAPolicy
 from gymnasium import spaces
+
+from crowdsim.policies import ORCAPolicy
 
 
 class Administrator(Protocol):

@@ -10,11 +10,11 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-import crowdsim  # noqa: F401  (registers the environments)
 import gymnasium as gym
 import minari
 import torch
 
+import crowdsim  # noqa: F401  (registers the environments)
 from sb3_crowdswitch.awac import AWAC
 from sb3_crowdswitch.datasets import collect, default_dataset_id
 from sb3_crowdswitch.recipes import load_recipe

@@ -50,9 +50,10 @@ from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
-import crowdsim  # noqa: F401  (registers the crowdsim/* environments)
 import gymnasium as gym
 from huggingface_sb3 import EnvironmentName
+
+import crowdsim  # noqa: F401  (registers the crowdsim/* environments)
 
 try:
     import rl_zoo3

@@ -1,13 +1,14 @@
 import subprocess
 import sys
 
-import crowdsim
 import gymnasium as gym
 import numpy as np
 import pytest
+from gymnasium.utils.env_checker import check_env as gym_check_env
+
+import crowdsim
 from crowdsim import CrowdNavEnv, LinearPolicy, ORCAPolicy
 from crowdsim.scenarios import Layout
-from gymnasium.utils.env_checker import check_env as gym_check_env
 
 ALL_IDS = list(crowdsim.ENV_SPECS)
 

@@ -11,10 +11,11 @@ import sys
 
 import numpy as np
 import pytest
-from crowdsim import orca
-from crowdsim.orca import Obstacles, solve
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+
+from crowdsim import orca
+from crowdsim.orca import Obstacles, solve
 
 KW = dict(dt=0.25, time_horizon=5.0, neighbor_dist=10.0, max_neighbors=10)  # CrowdNav's ORCA settings
 

@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+
 from crowdsim import CrowdNavEnv, LinearPolicy, ORCAPolicy
 from crowdsim.observation import stack_observations
 

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from crowdsim import LinearPolicy, ORCAPolicy
 from crowdsim.rollout import case_seeds, rollout, summarize
 

@@ -6,8 +6,8 @@ import time
 import numpy as np
 import pytest
 import torch
-from crowdsim.rollout import Episode
 
+from crowdsim.rollout import Episode
 from sb3_crowdswitch.evaluation import outcome_changes
 from sb3_crowdswitch.recipes import preset
 from sb3_crowdswitch.reproduce import Cache, run

@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+
 from crowdsim.scenarios import (
     AgentSpec,
     CircleCrossing,

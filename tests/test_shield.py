@@ -1,18 +1,18 @@
 """SwitchingShield, SwitchingPolicy, HysteresisSwitch and RandomSwitch: SB3 integration, fail safe, switch logic."""
 
-import crowdsim  # noqa: F401  (registers the envs)
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from crowdsim.policies import ORCAPolicy
-from crowdsim.rollout import case_seeds, rollout
 from gymnasium.wrappers import FlattenObservation
 from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv
 
+import crowdsim  # noqa: F401  (registers the envs)
+from crowdsim.policies import ORCAPolicy
+from crowdsim.rollout import case_seeds, rollout
 from sb3_crowdswitch import AWAC, FlowAdministrator, RandomSwitch, SwitchingPolicy, SwitchingShield
 from sb3_crowdswitch.flows import SETTINGS
 from sb3_crowdswitch.shield import HysteresisSwitch

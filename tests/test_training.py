@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 import torch
+
 from crowdsim import ORCAPolicy
 from crowdsim.rollout import case_seeds, rollout, summarize
-
 from sb3_crowdswitch.cli import main as cli_main
 from sb3_crowdswitch.training import algo_recipe, train
 

@@ -1,8 +1,9 @@
 import gymnasium as gym
 import numpy as np
 import pytest
-from crowdsim import CrowdNavEnv, CrowdNavVectorEnv, ORCAPolicy
 from gymnasium.vector import AutoresetMode
+
+from crowdsim import CrowdNavEnv, CrowdNavVectorEnv, ORCAPolicy
 
 
 def _noisy_orca(obs, rng):

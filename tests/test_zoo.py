@@ -18,10 +18,10 @@ import yaml
 
 pytest.importorskip("rl_zoo3")
 
-import crowdsim  # noqa: E402, F401  (registers the envs)
 from rl_zoo3.hyperparams_opt import HYPERPARAMS_CONVERTER, HYPERPARAMS_SAMPLER  # noqa: E402
 from rl_zoo3.utils import ALGOS  # noqa: E402
 
+import crowdsim  # noqa: E402, F401  (registers the envs)
 from sb3_crowdswitch import zoo  # noqa: E402
 from sb3_crowdswitch.awac import AWAC  # noqa: E402
 
