@@ -29,6 +29,7 @@ from sb3_crowdswitch import plots
 from sb3_crowdswitch.awac import AWAC
 from sb3_crowdswitch.evaluation import metrics, outcome_changes, random_switching, run_method
 from sb3_crowdswitch.flows import FlowAdministrator
+from sb3_crowdswitch.observations import SpaceFitted
 from sb3_crowdswitch.recipes import load_recipe
 from sb3_crowdswitch.recipes import preset as load_preset
 from sb3_crowdswitch.shield import SwitchingPolicy
@@ -44,7 +45,6 @@ TABLE_COLUMNS = (
     "path_length",
 )
 EXTRA_COLUMNS = ("min_dist", "personal_space_share", "jerk")
-SWITCHING_METHODS = ("proposed (paper)", "proposed (calibrated)")
 
 
 class Cache:
@@ -137,7 +137,7 @@ def _evaluate_scenario(
     methods: dict[str, tuple[Any, str]] = {
         "ORCA": (ORCAPolicy(), "orca"),
         "Linear": (LinearPolicy(), "linear"),
-        "learning": (model, model_key),
+        "learning": (SpaceFitted(model), model_key),
     }
     for name, (admin, key) in flows.items():
         methods[f"proposed ({name})"] = (SwitchingPolicy(model, admin), f"{model_key}+{key}")
@@ -153,8 +153,8 @@ def _evaluate_scenario(
         _report(scenario, name, results[name], time.perf_counter() - start)
     changes = {
         name: outcome_changes(episodes["learning"], episodes[name])
-        for name in SWITCHING_METHODS
-        if name in episodes
+        for name in episodes
+        if name.startswith("proposed")
     }
     rate = results["proposed (paper)"]["switching_rate"]
     n_seeds = settings["random_switch_seeds"].get(scenario, settings["random_switch_seeds"]["default"])
@@ -162,7 +162,9 @@ def _evaluate_scenario(
     summary, mean_changes, first = cache.pickled(
         "random",
         Cache.key(scenario, options, settings["n_cases"], model_key, rate, n_seeds),
-        lambda: random_switching(model, rate, n_seeds, seeds, options, episodes["learning"], batch),
+        lambda: random_switching(
+            SpaceFitted(model), rate, n_seeds, seeds, options, episodes["learning"], batch
+        ),
     )
     results["random switching"], episodes["random switching"] = summary, first
     changes["random switching"] = mean_changes

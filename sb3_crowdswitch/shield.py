@@ -17,6 +17,7 @@ import numpy as np
 from gymnasium import spaces
 
 from crowdsim.policies import ORCAPolicy
+from sb3_crowdswitch.observations import fit_to_space
 
 
 class Administrator(Protocol):
@@ -450,12 +451,9 @@ class SwitchingPolicy:
 
 
 def _model_view(model: Any, observation: Any) -> Any:
-    """The observation keys the model was trained on: the fallback may see more (the unseen obstacle
-    scenarios add obstacle edges), but SB3 rejects keys that are not in its observation space."""
-    space = getattr(model, "observation_space", None)
-    if isinstance(observation, dict) and isinstance(space, spaces.Dict):
-        return {key: observation[key] for key in space.spaces if key in observation}
-    return observation
+    """What the model may see: the keys it was trained on and as many (nearest) pedestrians as it has slots;
+    the administrator and the fallback see the whole observation."""
+    return fit_to_space(observation, getattr(model, "observation_space", None))
 
 
 # ------------------------------------------------------------------------------------- random baseline

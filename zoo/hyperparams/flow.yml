@@ -17,3 +17,5 @@ crowdsim/SquareCrossing-v0:
   settings:
     paper: {setting: paper}
     calibrated: {setting: calibrated}
+    # a sparser switch: 1 % false alarms on familiar states, memoryless (trades safety for speed)
+    calibrated_fa1: {setting: calibrated, false_alarm: 0.01, exit_false_alarm: null, min_dwell: 1}

@@ -1,0 +1,56 @@
+"""Fitting a crowd observation to the observation space a model was trained on.
+
+A model trained in the paper's setting has 5 pedestrian slots and no obstacle keys; the unseen scenarios
+add obstacle edges and the dense crowd has 10 pedestrians.  Like a robot whose perception keeps a fixed
+number of tracks, the model then sees the nearest pedestrians that fit its slots (the fallback and the
+administrator still see everyone).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+
+DIST_COLUMN = 5  # centre distance to the robot in the crowd observation's human rows
+
+
+def fit_to_space(observation: Any, space: spaces.Space | None) -> Any:
+    """Drop keys ``space`` lacks and keep the nearest pedestrians when there are more rows than slots."""
+    if not (isinstance(observation, dict) and isinstance(space, spaces.Dict)):
+        return observation
+    view = {key: observation[key] for key in space.spaces if key in observation}
+    humans_space = space.spaces.get("humans")
+    if humans_space is None or "humans" not in view or "mask" not in view:
+        return view
+    humans, mask = np.asarray(view["humans"]), np.asarray(view["mask"])
+    slots = humans_space.shape[0]
+    if humans.shape[-2] <= slots:
+        return view
+    batched = humans.ndim == 3
+    humans, mask = (humans, mask) if batched else (humans[None], mask[None])
+    # padded rows sort last; among real ones the nearest come first
+    distance = np.where(mask > 0.5, humans[..., DIST_COLUMN], np.inf)
+    keep = np.argsort(distance, axis=1, kind="stable")[:, :slots]
+    rows = np.arange(len(humans))[:, None]
+    view["humans"], view["mask"] = humans[rows, keep], mask[rows, keep]
+    if not batched:
+        view["humans"], view["mask"] = view["humans"][0], view["mask"][0]
+    return view
+
+
+class SpaceFitted:
+    """A model whose ``predict`` first fits the observation to its space (see :func:`fit_to_space`).
+
+    :param model: anything with SB3's ``predict`` and an ``observation_space``.
+    """
+
+    def __init__(self, model: Any) -> None:
+        self.model = model
+        self.observation_space = getattr(model, "observation_space", None)
+        self.action_space = getattr(model, "action_space", None)
+
+    def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
+        view = fit_to_space(observation, self.observation_space)
+        return self.model.predict(view, state=state, episode_start=episode_start, deterministic=deterministic)

@@ -1,0 +1,45 @@
+import gymnasium as gym
+import numpy as np
+
+import crowdsim  # noqa: F401
+from sb3_crowdswitch.observations import SpaceFitted, fit_to_space
+
+SPACE = gym.make("crowdsim/CircleCrossing-v0").observation_space  # 5 pedestrian slots
+
+
+def _dense_obs():
+    obs, _ = gym.make("crowdsim/DenseCircleCrossing-v0").reset(seed=1000)
+    return obs
+
+
+def test_keeps_the_nearest_pedestrians_that_fit():
+    obs = _dense_obs()
+    view = fit_to_space(obs, SPACE)
+    assert view["humans"].shape == (5, 7) and view["mask"].tolist() == [1.0] * 5
+    nearest = np.sort(obs["humans"][:, 5])[:5]
+    np.testing.assert_array_equal(view["humans"][:, 5], nearest)
+    assert SPACE.contains({k: v for k, v in view.items()})
+
+
+def test_batches_drop_unknown_keys_and_ignore_padding():
+    obs, _ = gym.make("crowdsim/PillarCrossing-v0", max_humans=8).reset(seed=3)
+    batch = {k: np.stack([v, v]) for k, v in obs.items()}
+    view = fit_to_space(batch, SPACE)
+    assert set(view) == {"robot", "humans", "mask"}
+    assert view["humans"].shape == (2, 5, 7) and view["mask"].sum() == 10  # the 3 padded rows went
+
+
+def test_observations_that_fit_pass_through_and_models_get_the_view():
+    obs = gym.make("crowdsim/CircleCrossing-v0").reset(seed=0)[0]
+    assert fit_to_space(obs, SPACE)["humans"] is obs["humans"]
+
+    class Recorder:
+        observation_space = SPACE
+
+        def predict(self, observation, state=None, episode_start=None, deterministic=True):
+            self.seen = observation
+            return np.zeros(2), None
+
+    model = Recorder()
+    SpaceFitted(model).predict(_dense_obs())
+    assert model.seen["humans"].shape == (5, 7)
