@@ -307,7 +307,13 @@ class AWACPolicy(BasePolicy):
         return self.actor(observation, deterministic)
 
     def set_training_mode(self, mode: bool) -> None:
-        """Put the actor and critic in training or evaluation mode (the target critic stays in eval mode)."""
+        """Put the actor and critic in training or evaluation mode (the target critic stays in eval mode).
+
+        A no-op when already in that mode: SB3's ``predict`` calls this on every call, and walking the five
+        graph networks' module trees costs a quarter of a shielded decision's latency.
+        """
+        if self.training == mode and self.actor.training == mode and self.critic.training == mode:
+            return
         self.actor.set_training_mode(mode)
         self.critic.set_training_mode(mode)
         self.training = mode
