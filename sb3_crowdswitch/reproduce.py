@@ -130,7 +130,7 @@ def _fit_flows(settings: dict, cache: Cache, progress: bool) -> dict[str, tuple[
 
 
 def _evaluate_scenario(
-    scenario, options, settings, model, model_key, flows, cache
+    scenario, options, settings, model, model_key, flows, cache, progress
 ) -> tuple[dict, dict, dict]:
     seeds = case_seeds(settings["n_cases"])
     batch = settings["batch_size"]
@@ -147,7 +147,7 @@ def _evaluate_scenario(
         runs = cache.pickled(
             "eval",
             Cache.key(scenario, options, settings["n_cases"], name, key),
-            lambda policy=policy: run_method(policy, seeds, options, batch),
+            lambda policy=policy: run_method(policy, seeds, options, batch, progress=progress),
         )
         results[name], episodes[name] = metrics(runs), runs
         _report(scenario, name, results[name], time.perf_counter() - start)
@@ -315,7 +315,7 @@ def run(out: str | Path, preset: str = "paper", progress: bool = True) -> dict:
     def evaluate_all():
         for scenario, options in settings["scenario_options"].items():
             results[scenario], changes[scenario], episodes[scenario] = _evaluate_scenario(
-                scenario, options, settings, model, model_key, flows, cache
+                scenario, options, settings, model, model_key, flows, cache, progress
             )
 
     stages.run("evaluate", evaluate_all)
