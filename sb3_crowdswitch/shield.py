@@ -16,6 +16,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from crowdsim.observation import finite_rows
 from crowdsim.policies import ORCAPolicy
 from sb3_crowdswitch.observations import fit_to_space
 
@@ -148,20 +149,6 @@ def as_batch(observation: dict) -> tuple[dict[str, np.ndarray], bool]:
     if single:
         batched = {k: v[None] for k, v in batched.items()}
     return batched, single
-
-
-def finite_rows(obs: dict[str, np.ndarray]) -> np.ndarray:
-    """(B,) rows whose real entries are all finite; padded human / obstacle rows (mask 0) are ignored."""
-    batch = len(next(iter(obs.values())))
-    ok = np.ones(batch, dtype=bool)
-    masks = {"humans": "mask", "obstacles": "obstacle_mask"}
-    for key, value in obs.items():
-        value = np.asarray(value, dtype=np.float64).reshape(batch, *np.shape(value)[1:])
-        finite = np.isfinite(value)
-        if key in masks and masks[key] in obs:
-            finite = finite.all(axis=tuple(range(2, value.ndim))) | (np.asarray(obs[masks[key]]) <= 0.5)
-        ok &= finite.reshape(batch, -1).all(axis=1)
-    return ok
 
 
 def score_rows(

@@ -121,6 +121,20 @@ def _segments_in_goal_frame(segments, robot_pos, cos, sin, max_segments):
     return out, mask
 
 
+def finite_rows(obs: dict[str, np.ndarray]) -> np.ndarray:
+    """(B,) rows whose real entries are all finite; padded human / obstacle rows (mask 0) are ignored."""
+    batch = len(next(iter(obs.values())))
+    ok = np.ones(batch, dtype=bool)
+    masks = {"humans": "mask", "obstacles": "obstacle_mask"}
+    for key, value in obs.items():
+        value = np.asarray(value, dtype=np.float64).reshape(batch, *np.shape(value)[1:])
+        finite = np.isfinite(value)
+        if key in masks and masks[key] in obs:
+            finite = finite.all(axis=tuple(range(2, value.ndim))) | (np.asarray(obs[masks[key]]) <= 0.5)
+        ok &= finite.reshape(batch, -1).all(axis=1)
+    return ok
+
+
 def stack_observations(observations) -> dict[str, np.ndarray]:
     """Stack a list of single observations (or pass a batched dict through) into a batched dict."""
     if isinstance(observations, dict):

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from crowdsim import orca
-from crowdsim.observation import HUMAN_DIM, ROBOT_DIM
+from crowdsim.observation import HUMAN_DIM, ROBOT_DIM, finite_rows
 
 ORCA_RADIUS_PADDING = 0.01
 
@@ -36,16 +36,6 @@ def as_batch(observation: dict) -> tuple[dict[str, np.ndarray], bool]:
     if mask.shape != humans.shape[:2]:
         raise ValueError(f"observation['mask'] must have shape {humans.shape[:2]}, got {mask.shape}")
     return batched, single
-
-
-def _finite_rows(obs: dict[str, np.ndarray]) -> np.ndarray:
-    """Rows whose real entries are all finite (padded human rows are ignored)."""
-    ok = np.isfinite(obs["robot"]).all(axis=1)
-    valid = obs["mask"] > 0.5
-    ok &= ~(valid & ~np.isfinite(obs["humans"]).all(axis=2)).any(axis=1)
-    if "obstacles" in obs:
-        ok &= ~((obs["obstacle_mask"] > 0.5) & ~np.isfinite(obs["obstacles"]).all(axis=2)).any(axis=1)
-    return ok
 
 
 class LinearPolicy:
@@ -102,7 +92,7 @@ class ORCAPolicy:
 
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
         obs, single = as_batch(observation)
-        ok = _finite_rows(obs)
+        ok = finite_rows(obs)
         safe = {k: np.where(_row_mask(ok, v), v, 0.0) for k, v in obs.items()}
         velocities = self._plan(safe)
         v_pref = safe["robot"][:, 1]
