@@ -95,6 +95,7 @@ def test_quick_preset_end_to_end_and_cached_rerun(tmp_path, monkeypatch):
     assert any("fig8_heatmap" in f for f in document["meta"]["figures"])
     # a rerun finds every stage in the cache and gives the same numbers
     start = time.perf_counter()
-    again = run(out, preset="quick", progress=False)
+    run(out, preset="quick", progress=False)
     assert time.perf_counter() - start < first / 2
-    assert again["circle_crossing"] == document["circle_crossing"]
+    rerun = json.loads((out / "results.json").read_text())  # JSON: NaN metrics became null, comparable
+    assert rerun["circle_crossing"] == results["circle_crossing"]
