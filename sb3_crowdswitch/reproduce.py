@@ -13,10 +13,12 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import multiprocessing
 import os
 import pickle
 import time
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -172,6 +174,26 @@ def _evaluate_scenario(
     return results, changes, episodes
 
 
+def _worker_count(requested, n_jobs: int) -> int:
+    if requested == "auto":
+        requested = os.cpu_count() or 1
+    if not isinstance(requested, int) or requested < 1:
+        raise ValueError(f"workers must be a positive integer or 'auto', got {requested!r}")
+    return max(1, min(requested, n_jobs))
+
+
+def _evaluate_in_worker(scenario, options, settings, model_file, model_key, flow_files, cache_root):
+    """One scenario's evaluation in a worker process (models reloaded from the stage cache)."""
+    import torch
+
+    torch.set_num_threads(1)
+    model = AWAC.load(model_file, device="cpu")
+    flows = {name: (FlowAdministrator.load(path), key) for name, (path, key) in flow_files.items()}
+    return _evaluate_scenario(
+        scenario, options, settings, model, model_key, flows, Cache(Path(cache_root)), False
+    )
+
+
 def _report(scenario: str, method: str, m: dict, seconds: float) -> None:
     rate = (
         "" if math.isnan(m.get("switching_rate", float("nan"))) else f"  fallback {m['switching_rate']:.3f}"
@@ -313,10 +335,37 @@ def run(out: str | Path, preset: str = "paper", progress: bool = True) -> dict:
     episodes: dict[str, dict[str, list[Episode]]] = {}
 
     def evaluate_all():
-        for scenario, options in settings["scenario_options"].items():
-            results[scenario], changes[scenario], episodes[scenario] = _evaluate_scenario(
-                scenario, options, settings, model, model_key, flows, cache, progress
-            )
+        jobs = list(settings["scenario_options"].items())
+        workers = _worker_count(settings.get("workers", "auto"), len(jobs))
+        if workers == 1:
+            outputs = [
+                _evaluate_scenario(scenario, options, settings, model, model_key, flows, cache, progress)
+                for scenario, options in jobs
+            ]
+        else:
+            # one process per scenario at a time: the simulator and numpy are single-threaded
+            flow_files = {
+                name: (str(cache.path(f"flow-{name}", key, ".pt")), key) for name, (_, key) in flows.items()
+            }
+            model_file = str(cache.path("awac", model_key, ".zip"))
+            context = multiprocessing.get_context("spawn")  # no fork after torch has started its threads
+            with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+                futures = [
+                    pool.submit(
+                        _evaluate_in_worker,
+                        scenario,
+                        options,
+                        settings,
+                        model_file,
+                        model_key,
+                        flow_files,
+                        cache.root,
+                    )
+                    for scenario, options in jobs
+                ]
+                outputs = [future.result() for future in futures]
+        for (scenario, _), (res, chg, eps) in zip(jobs, outputs, strict=True):
+            results[scenario], changes[scenario], episodes[scenario] = res, chg, eps
 
     stages.run("evaluate", evaluate_all)
     figures = stages.run("figures", lambda: _figures(out, settings, episodes, flows))

@@ -11,6 +11,7 @@ presets:
     flow_overrides: {}    # on top of zoo/hyperparams/flow.yml
     random_switch_seeds: {circle_crossing: 100, default: 10}   # the paper averages 100 seeds (circle)
     trajectory_examples: 4
+    workers: auto         # scenarios evaluated in parallel processes, one per core
   quick:
     n_cases: 30
     batch_size: 30
@@ -21,6 +22,7 @@ presets:
     flow_overrides: {max_epochs: 3, hidden: 32}
     random_switch_seeds: {default: 2}
     trajectory_examples: 4
+    workers: auto
 
 # scenario name -> CrowdNavEnv options
 scenarios:
