@@ -42,9 +42,12 @@ def recipe_dataset(env_id: str, spec: dict, progress: bool = False) -> minari.Mi
         int(spec.get("seed", 2000)),
     )
     dataset_id = spec.get("dataset_id") or default_dataset_id(env_id, behavior, n_episodes, seed)
-    if dataset_id in minari.list_local_datasets():
+    try:  # collect() checks for an existing local dataset before doing any work
+        return collect(
+            env_id, n_episodes, behavior=behavior, seed=seed, dataset_id=dataset_id, progress=progress
+        )
+    except FileExistsError:
         return minari.load_dataset(dataset_id)
-    return collect(env_id, n_episodes, behavior=behavior, seed=seed, dataset_id=dataset_id, progress=progress)
 
 
 def train(

@@ -25,11 +25,10 @@ import numpy as np
 
 from crowdsim import orca
 from crowdsim.observation import build_observation, goal_frame, to_world_frame
+from crowdsim.policies import ORCA_RADIUS_PADDING
 from crowdsim.scenarios import DISCOMFORT_DIST, AgentSpec, Layout, Scenario
 from crowdsim.world import World
 
-#: CrowdNav's ORCA padding of every radius (``crowd_sim/envs/policy/orca.py``)
-ORCA_RADIUS_PADDING = 0.01
 REWARD_MODES = ("crowdnav", "paper")
 
 
@@ -214,10 +213,7 @@ class CrowdBatch:
         dmin = _swept_min_separation(self.positions, self.velocities, self.radii, robot_vel, dt)
         hit_human = dmin < 0
         hit_obstacle = np.array(
-            [
-                bool(active[b]) and world.has_obstacles and world.swept_hit(0, robot_vel[b] * dt)
-                for b, world in enumerate(self.worlds)
-            ]
+            [bool(active[b]) and world.swept_hit(0, robot_vel[b] * dt) for b, world in enumerate(self.worlds)]
         )
         next_robot = self.positions[:, 0] + robot_vel * dt
         reached = np.hypot(*(next_robot - self.goals[:, 0]).T) < self.radii[:, 0]

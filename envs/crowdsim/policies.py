@@ -11,6 +11,7 @@ import numpy as np
 from crowdsim import orca
 from crowdsim.observation import HUMAN_DIM, ROBOT_DIM, finite_rows
 
+#: CrowdNav's ORCA padding of every radius (``crowd_sim/envs/policy/orca.py``), for robot and humans alike
 ORCA_RADIUS_PADDING = 0.01
 
 

@@ -113,16 +113,3 @@ class World:
         if start == end:
             return self.clearance(index) < 0
         return self.space.segment_query_first(start, end, radius, _OBSTACLES_ONLY) is not None
-
-    def obstacle_segments(self) -> np.ndarray:
-        """All obstacle edges as (E, 2, 2) world-frame segments, from the space's shapes."""
-        segments = []
-        for shape in self.obstacle_shapes:
-            if isinstance(shape, pymunk.Segment):
-                segments.append([tuple(shape.a), tuple(shape.b)])
-            else:
-                vertices = [tuple(v) for v in shape.get_vertices()]
-                segments.extend(
-                    [vertices[k], vertices[(k + 1) % len(vertices)]] for k in range(len(vertices))
-                )
-        return np.asarray(segments, dtype=np.float64).reshape(-1, 2, 2)
