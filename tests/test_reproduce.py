@@ -1,7 +1,7 @@
 """`crowdswitch reproduce`: the quick preset end to end (same code path as the paper preset), and its parts."""
 
 import json
-import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -70,14 +70,17 @@ def test_presets_come_from_the_recipe():
         preset("huge")
 
 
+def _file_stamps(*roots: Path) -> dict[str, int]:
+    """Every file under ``roots`` with its modification time: what a run wrote."""
+    return {str(p): p.stat().st_mtime_ns for root in roots for p in sorted(root.rglob("*")) if p.is_file()}
+
+
 @pytest.mark.slow
 def test_quick_preset_end_to_end_and_cached_rerun(tmp_path, monkeypatch):
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "datasets"))
     torch.set_num_threads(2)
     out = tmp_path / "out"
-    start = time.perf_counter()
     document = run(out, preset="quick", progress=False)
-    first = time.perf_counter() - start
     results = json.loads((out / "results.json").read_text())
     for scenario in preset("quick")["scenarios"]:
         assert set(results[scenario]) == METHODS
@@ -93,9 +96,10 @@ def test_quick_preset_end_to_end_and_cached_rerun(tmp_path, monkeypatch):
     for name in document["meta"]["figures"]:
         assert (out / name).stat().st_size > 10_000
     assert any("fig8_heatmap" in f for f in document["meta"]["figures"])
-    # a rerun finds every stage in the cache and gives the same numbers
-    start = time.perf_counter()
+    # a rerun finds every stage in the cache: it writes no cache entry or dataset file, and gives
+    # the same numbers (checked through files, not wall time, which depends on the machine's load)
+    before = _file_stamps(out / "cache", tmp_path / "datasets")
     run(out, preset="quick", progress=False)
-    assert time.perf_counter() - start < first / 2
+    assert _file_stamps(out / "cache", tmp_path / "datasets") == before
     rerun = json.loads((out / "results.json").read_text())  # JSON: NaN metrics became null, comparable
     assert rerun["circle_crossing"] == results["circle_crossing"]
