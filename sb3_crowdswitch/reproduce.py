@@ -1,9 +1,9 @@
 """``crowdswitch reproduce``: the paper's simulation study (Section V), stage by stage.
 
 Stages: collect the 200-episode square-crossing dataset -> train AWAC -> fit the flow administrators
-(paper setting and calibrated setting) -> evaluate every method over the test cases of every scenario
-(ORCA, straight line, learning-only, random switching at the proposed method's measured rate, the proposed
-method in both settings) -> figures.  Every stage's product is cached under ``DIR/cache`` by a hash of its
+(every setting of ``zoo/hyperparams/flow.yml``: the paper's and ours) -> evaluate every method over the test
+cases of every scenario (ORCA, straight line, learning-only, the proposed method in each setting, random
+switching at the measured rate of each setting the preset's ``random_switch_match`` names) -> figures.  Every stage's product is cached under ``DIR/cache`` by a hash of its
 inputs, so a rerun skips what is done; each stage prints its wall time.  All numbers come from the preset in
 ``zoo/experiments/reproduce.yml`` and the recipes in ``zoo/hyperparams``.
 """
@@ -31,6 +31,7 @@ from sb3_crowdswitch import plots
 from sb3_crowdswitch.awac import AWAC
 from sb3_crowdswitch.evaluation import metrics, outcome_changes, random_switching, run_method
 from sb3_crowdswitch.flows import FlowAdministrator
+from sb3_crowdswitch.flows.administrator import FILE_VERSION as FLOW_FILE_VERSION
 from sb3_crowdswitch.observations import SpaceFitted
 from sb3_crowdswitch.recipes import load_recipe
 from sb3_crowdswitch.recipes import preset as load_preset
@@ -92,7 +93,7 @@ class Stages:
         return value
 
 
-def _train_model(settings: dict, cache: Cache, progress: bool) -> tuple[AWAC, str, dict]:
+def trained_model(settings: dict, cache: Cache, progress: bool) -> tuple[AWAC, str, dict]:
     env_id = settings["train_env"]
     hyper = algo_recipe("awac", env_id)
     steps = settings["n_timesteps"] or hyper["n_timesteps"]
@@ -119,7 +120,7 @@ def _fit_flows(settings: dict, cache: Cache, progress: bool) -> dict[str, tuple[
     flows = {}
     for name, setting in entry["settings"].items():
         hparams = {**entry.get("network", {}), **settings.get("flow_overrides", {}), **setting}
-        key = Cache.key("flow", hparams, dataset.spec.dataset_id, crowdsim.__version__)
+        key = Cache.key("flow", hparams, dataset.spec.dataset_id, crowdsim.__version__, FLOW_FILE_VERSION)
         path = cache.path(f"flow-{name}", key, ".pt")
         if path.is_file():
             admin = FlowAdministrator.load(path)
@@ -158,19 +159,21 @@ def _evaluate_scenario(
         for name in episodes
         if name.startswith("proposed")
     }
-    rate = results["proposed (paper)"]["switching_rate"]
     n_seeds = settings["random_switch_seeds"].get(scenario, settings["random_switch_seeds"]["default"])
-    start = time.perf_counter()
-    summary, mean_changes, first = cache.pickled(
-        "random",
-        Cache.key(scenario, options, settings["n_cases"], model_key, rate, n_seeds),
-        lambda: random_switching(
-            SpaceFitted(model), rate, n_seeds, seeds, options, episodes["learning"], batch
-        ),
-    )
-    results["random switching"], episodes["random switching"] = summary, first
-    changes["random switching"] = mean_changes
-    _report(scenario, f"random x{n_seeds}", summary, time.perf_counter() - start)
+    for setting in settings["random_switch_match"]:
+        # the paper's control: switch at random, as often as the proposed method did in this scenario
+        rate = results[f"proposed ({setting})"]["switching_rate"]
+        name = f"random switching ({setting} rate)"
+        start = time.perf_counter()
+        summary, mean_changes, first = cache.pickled(
+            "random",
+            Cache.key(scenario, options, settings["n_cases"], model_key, rate, n_seeds),
+            lambda rate=rate: random_switching(
+                SpaceFitted(model), rate, n_seeds, seeds, options, episodes["learning"], batch
+            ),
+        )
+        results[name], episodes[name], changes[name] = summary, first, mean_changes
+        _report(scenario, f"random x{n_seeds} ({setting} rate)", summary, time.perf_counter() - start)
     return results, changes, episodes
 
 
@@ -257,7 +260,7 @@ def render_tables(results: dict, changes: dict, settings: dict, meta: dict) -> s
         "",
         f"{n} test cases per scenario (seeds 1000 .. {999 + n}); preset `{meta['preset']}`. "
         "Rows marked *(paper)* are the published numbers. Random switching is averaged over the switch seeds "
-        "given in its row; its rate is the proposed (paper) method's measured rate in that scenario.",
+        "given in its row; its rate is the named setting's measured rate in that scenario.",
         "",
     ]
     titles = {"square_crossing": "Table I: square crossing", "circle_crossing": "Table II: circle crossing"}
@@ -327,8 +330,13 @@ def run(out: str | Path, preset: str = "paper", progress: bool = True) -> dict:
     dataset = stages.run(
         "dataset", lambda: recipe_dataset(settings["train_env"], awac_recipe["dataset"], progress)
     )
-    model, model_key, train_report = stages.run("train", lambda: _train_model(settings, cache, progress))
+    model, model_key, train_report = stages.run("train", lambda: trained_model(settings, cache, progress))
     flows = stages.run("flow", lambda: _fit_flows(settings, cache, progress))
+    unmatched = set(settings["random_switch_match"]) - set(flows)
+    if unmatched:
+        raise ValueError(
+            f"random_switch_match names setting(s) {sorted(unmatched)} that zoo/hyperparams/flow.yml lacks"
+        )
 
     results: dict[str, dict] = {}
     changes: dict[str, dict] = {}

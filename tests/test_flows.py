@@ -215,6 +215,84 @@ def test_score_modes_and_normalisations(adm):
     assert (total >= 0.5 * counts * 4 * math.log(2 * math.pi) - 1e-6).all()
 
 
+def test_max_normalisation_is_the_least_familiar_pedestrian(adm):
+    obs = crowd_states(30, seed=8, min_humans=2)
+    for mode in ("latent", "nll"):
+        peak = adm.score(obs, score_mode=mode, normalize="max")
+        mean = adm.score(obs, score_mode=mode, normalize="node")
+        assert (peak >= mean - 1e-9).all() and (peak > mean + 1e-6).any()
+        # the maximum and the sum agree for a crowd of one
+        one = {k: v.copy() for k, v in obs.items()}
+        one["mask"][:, 1:] = 0.0
+        np.testing.assert_allclose(
+            adm.score(one, score_mode=mode, normalize="max"),
+            adm.score(one, score_mode=mode, normalize="sum"),
+            rtol=1e-9,
+        )
+    # one pedestrian far outside the training crowds flags the state, however familiar the others are
+    odd = {k: v.copy() for k, v in obs.items()}
+    odd["humans"][:, 0, :2] = [0.02, 0.0]
+    odd["humans"][:, 0, 2:4] = [-4.0, 3.0]
+    assert (adm.score(odd, normalize="max") > adm.score(obs, normalize="max")).all()
+    broken = {k: v.copy() for k, v in obs.items()}
+    broken["humans"][3, 1, 2] = np.nan
+    peak = adm.score(broken, normalize="max")
+    assert np.isnan(peak[3]) and np.isfinite(np.delete(peak, 3)).all()  # fails safe, alone
+
+
+def test_sensing_radius_ignores_the_crowd_beyond_it():
+    data = crowd_states(400, seed=1)
+    near = FlowAdministrator(**TINY, sensing_radius=3.0).fit(data)
+    assert near.fit_info_["skipped_states"] > 0  # states with nobody within 3 m carry no density
+    obs = crowd_states(20, seed=14, min_humans=3)
+    moved = {k: v.copy() for k, v in obs.items()}
+    dist = np.hypot(obs["humans"][..., 0], obs["humans"][..., 1])
+    far = (dist > 3.0) & (obs["mask"] > 0.5)
+    assert far.any() and (~far & (obs["mask"] > 0.5)).any()
+    moved["humans"][far, :2] *= 1.5  # farther still, and faster
+    moved["humans"][far, 2:4] = 1.7
+    np.testing.assert_array_equal(near.score(moved), near.score(obs))
+    alone = {k: v.copy() for k, v in obs.items()}
+    alone["humans"][..., :2] = np.where(dist[..., None] > 3.0, alone["humans"][..., :2], 4.0)
+    assert (near.score(alone) == -math.inf).all()  # nobody within range: the empty-crowd rule
+    assert not np.array_equal(FlowAdministrator(**TINY).fit(data).score(moved), near.score(moved))
+    for bad in (0.0, -1.0, math.nan, math.inf):
+        with pytest.raises(ValueError, match="sensing_radius"):
+            FlowAdministrator(sensing_radius=bad)
+    with pytest.raises(ValueError, match="within 0.01 m"):
+        FlowAdministrator(**TINY, sensing_radius=0.01).fit(data)
+    nan_row = {k: v.copy() for k, v in obs.items()}
+    nan_row["humans"][0, 0, 0] = np.nan  # an unknown position is not "out of range": fail safe
+    assert np.isnan(near.score(nan_row)[0])
+
+
+def test_obstacles_in_range_are_unfamiliar(adm):
+    obs = crowd_states(4, seed=15)
+    base = adm.score(obs)
+    edges = np.zeros((4, 3, 4), dtype=np.float32)
+    edges[:, 0] = [2.0, -1.0, 2.0, 1.0]  # a wall 2 m ahead (the robot sits at the origin)
+    edges[:, 1] = [0.0, 9.0, 1.0, 9.0]  # 9 m away
+    emask = np.array([[1, 1, 0], [0, 1, 0], [0, 0, 0], [1, 0, 0]], dtype=np.float32)
+    walled = {**obs, "obstacles": edges, "obstacle_mask": emask}
+    scores = adm.score(walled)
+    assert (scores[[0, 1, 3]] == math.inf).all() and scores[2] == base[2]  # no radius: any real edge counts
+    local = adm.configure()
+    local.sensing_radius = 4.0
+    ranged = local.score(walled)
+    assert ranged[0] == ranged[3] == math.inf
+    np.testing.assert_array_equal(ranged[[1, 2]], local.score(obs)[[1, 2]])  # far or padded edges: no effect
+    assert (adm.configure(obstacle_score=-math.inf).score(walled) == base).all()
+    broken = {**walled, "obstacles": edges.copy()}
+    broken["obstacles"][3, 0, 1] = np.nan
+    assert (
+        np.isnan(adm.score(broken)[3])
+        and np.isfinite(adm.configure(obstacle_score=-math.inf).score(obs)).all()
+    )
+    assert adm.score([row(walled, b) for b in range(4)]).tolist() == scores.tolist()
+    with pytest.raises(ValueError, match="obstacle_score"):
+        FlowAdministrator(obstacle_score=math.nan)
+
+
 def test_zstat_is_comparable_across_crowd_sizes():
     # on familiar data the z-statistic's quantile threshold flags small and large crowds alike, the sum does not
     adm = FlowAdministrator(**{**TINY, "max_epochs": 8}, false_alarm=0.1).fit(crowd_states(1500, seed=2))
@@ -252,6 +330,11 @@ def test_paper_and_calibrated_settings():
     assert default.setting == "calibrated"
     for key, value in SETTINGS["calibrated"].items():
         assert getattr(default, key) == value
+    local = FlowAdministrator(setting="local")
+    for key, value in SETTINGS["local"].items():
+        assert getattr(local, key) == value
+    assert local.sensing_radius == 4.0 and default.sensing_radius is None and paper.sensing_radius is None
+    assert FlowAdministrator(setting="local", sensing_radius=None).sensing_radius is None
     assert FlowAdministrator.paper(exit_false_alarm=0.2, threshold_mode="quantile").exit_false_alarm == 0.2
     with pytest.raises(ValueError):
         FlowAdministrator(setting="nope")
@@ -279,6 +362,18 @@ def test_save_load_gives_identical_scores(adm, tmp_path):
     assert loaded.get_hparams() == adm.get_hparams()
     # the stored calibration scores let a loaded administrator switch threshold mode without data
     assert loaded.configure(threshold_mode="mean").threshold == adm.configure(threshold_mode="mean").threshold
+    assert loaded.configure(normalize="max").threshold == adm.configure(normalize="max").threshold
+    local = FlowAdministrator(**TINY, setting="local", sensing_radius=3.5).fit(crowd_states(300, seed=2))
+    local.save(tmp_path / "local.pt")
+    again = FlowAdministrator.load(tmp_path / "local.pt")
+    assert again.sensing_radius == 3.5 and again.normalize == "max"
+    np.testing.assert_array_equal(again.score(obs), local.score(obs))
+    # files of another format version are refused by name, not misread
+    blob = torch.load(path, weights_only=True)
+    blob["version"] = 1
+    torch.save(blob, tmp_path / "old.pt")
+    with pytest.raises(ValueError, match="file version 1"):
+        FlowAdministrator.load(tmp_path / "old.pt")
 
 
 def test_load_errors(tmp_path):
@@ -348,11 +443,14 @@ def test_dense_backend_equals_pyg_gatv2conv(crowds):
     torch.testing.assert_close(flow.inverse(z_dense, valid)[valid], x[valid], atol=1e-10, rtol=1e-10)
 
 
-def test_administrator_backends_agree(adm):
+@pytest.mark.parametrize("normalize", ["zstat", "max"])
+def test_administrator_backends_agree(adm, normalize):
     obs = crowd_states(25, seed=31)
-    pyg = copy.copy(adm)
+    obs["mask"][4] = 0.0  # an empty crowd in the batch
+    dense = adm.configure(normalize=normalize)
+    pyg = copy.copy(dense)
     pyg.backend = "pyg"
-    np.testing.assert_allclose(pyg.score(obs), adm.score(obs), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(pyg.score(obs), dense.score(obs), rtol=1e-5, atol=1e-5)
 
 
 def test_calibrate_on_new_familiar_data(adm):

@@ -14,8 +14,8 @@ from sb3_crowdswitch.reproduce import Cache, run
 
 METRICS = {"success", "collision", "timeout", "nav_time_mean", "nav_time_std", "path_length", "min_dist"}
 METRICS |= {"personal_space_share", "jerk", "switching_rate"}
-METHODS = {"ORCA", "Linear", "learning", "random switching", "proposed (paper)", "proposed (calibrated)"}
-METHODS |= {"proposed (calibrated_fa1)"}
+METHODS = {"ORCA", "Linear", "learning", "proposed (paper)", "proposed (calibrated)", "proposed (local)"}
+METHODS |= {"random switching (paper rate)", "random switching (local rate)"}
 
 
 def _episode(seed: int, outcome: str) -> Episode:

@@ -11,14 +11,20 @@ from typing import Any
 import numpy as np
 import torch
 
-from sb3_crowdswitch.flows.data import FEATURE_MAPS, crowd_arrays, dataset_states, node_features
+from sb3_crowdswitch.flows.data import (
+    FEATURE_MAPS,
+    crowd_arrays,
+    dataset_states,
+    node_features,
+    obstacle_distances,
+)
 from sb3_crowdswitch.flows.flow import GraphFlow
 from sb3_crowdswitch.flows.graph import crowd_graph
 
 FILE_FORMAT = "sb3_crowdswitch.FlowAdministrator"
-FILE_VERSION = 1
+FILE_VERSION = 2  # 2: per-graph maxima of the node terms stored with the calibration scores
 SCORE_MODES = ("latent", "nll")
-NORMALIZATIONS = ("sum", "node", "zstat")
+NORMALIZATIONS = ("sum", "node", "zstat", "max")
 THRESHOLD_MODES = ("mean", "quantile")
 
 #: the decision settings of each named setting (the network and training options are shared)
@@ -43,8 +49,21 @@ SETTINGS: dict[str, dict[str, Any]] = {
         "exit_false_alarm": 0.2,
         "min_dwell": 4,
     },
+    # a local judge: only pedestrians within 4 m of the robot are nodes (a sensor's range; the crowd beyond
+    # it cannot make the robot collide within the fallback's reaction time), and the state is as unfamiliar
+    # as its least familiar pedestrian (max of the per-node NLL, which the GATv2 couplings condition on the
+    # others); a sparser switch that stays safe (docs/shield.md has the study that chose it)
+    "local": {
+        "score_mode": "nll",
+        "normalize": "max",
+        "threshold_mode": "quantile",
+        "false_alarm": 0.1,
+        "exit_false_alarm": 0.3,
+        "min_dwell": 4,
+        "sensing_radius": 4.0,
+    },
 }
-DECISION_KEYS = tuple(SETTINGS["paper"]) + ("empty_score",)
+DECISION_KEYS = tuple(SETTINGS["paper"]) + ("empty_score", "obstacle_score")
 _PRESET: Any = object()  # "take the setting's value" (None is a meaningful exit_false_alarm: no hysteresis)
 
 
@@ -70,12 +89,21 @@ class FlowAdministrator:
     Scores (``score_mode``): ``"latent"`` is eq. 10, ``-log p_Z(f(s))``; ``"nll"`` is the full
     ``-log p_X(s)`` (eq. 10 plus the flow's and the standardisation's log-determinants).  Both are sums over
     pedestrians, so they grow with the crowd; ``normalize`` makes them comparable across crowd sizes:
-    ``"sum"`` (the paper), ``"node"`` (mean per pedestrian) or ``"zstat"`` (``(tau - N m) / (sqrt(N) s)``
+    ``"sum"`` (the paper), ``"node"`` (mean per pedestrian), ``"zstat"`` (``(tau - N m) / (sqrt(N) s)``
     with the per-pedestrian mean ``m`` and spread ``s`` of the training scores, which equalises the mean and
-    the spread across N -- for the latent score under the model it is the chi-square z-statistic).
+    the spread across N -- for the latent score under the model it is the chi-square z-statistic) or
+    ``"max"`` (the largest per-pedestrian term: the state is as unfamiliar as its least familiar pedestrian,
+    judged in the context of the others through the GATv2 couplings; one odd pedestrian is not averaged away
+    by a familiar rest of the crowd).  ``sensing_radius`` limits the graph to pedestrians within that distance
+    of the robot, for fitting and scoring alike -- the range of a real robot's pedestrian detector, and the
+    part of the crowd that can reach the robot before the fallback reacts.
     An empty crowd has no density to speak of; it scores ``empty_score`` (default ``-inf``: always
     familiar, so the learned policy keeps control when nobody is around; pass ``+inf`` to hand empty scenes
     to the fallback instead).  A state with a non-finite pedestrian feature scores NaN (shields fail safe).
+    The flow models pedestrians only, and the training crowds had no static obstacles: a state with a real
+    obstacle edge within ``sensing_radius`` (anywhere, without one) scores at least ``obstacle_score``
+    (default ``+inf``: the fallback drives near walls and pillars the learned policy never saw; ``-inf``
+    ignores obstacles); a non-finite obstacle edge scores NaN.
 
     Thresholds (``threshold_mode``), set by :meth:`fit`: ``"mean"`` of the training scores (the paper; it
     flags about half of familiar states) or ``"quantile"``: the split-conformal ``1 - false_alarm`` quantile
@@ -84,18 +112,23 @@ class FlowAdministrator:
     ``min_dwell`` are the hysteresis defaults shields take from the administrator.
 
     ``setting`` picks the decision options: ``"paper"`` (latent score summed over pedestrians, mean
-    threshold, memoryless switch) or ``"calibrated"`` (NLL z-statistic, 5 % held-out quantile, exit at the
-    80th percentile, 4-step dwell); explicit arguments override it.
+    threshold, memoryless switch), ``"calibrated"`` (NLL z-statistic, 5 % held-out quantile, exit at the
+    80th percentile, 4-step dwell) or ``"local"`` (pedestrians within 4 m, the largest per-pedestrian NLL,
+    10 % held-out quantile, exit at the 70th percentile, 4-step dwell); explicit arguments override it.
 
-    :param setting: ``"calibrated"`` (default) or ``"paper"``.
+    :param setting: ``"calibrated"`` (default), ``"paper"`` or ``"local"``.
     :param score_mode: ``"latent"`` (eq. 10) or ``"nll"``.
-    :param normalize: ``"sum"``, ``"node"`` or ``"zstat"``.
+    :param normalize: ``"sum"``, ``"node"``, ``"zstat"`` or ``"max"``.
     :param threshold_mode: ``"mean"`` or ``"quantile"``.
     :param false_alarm: target share of familiar states above ``threshold`` (quantile mode).
     :param exit_false_alarm: share of familiar states above ``exit_threshold`` (>= ``false_alarm``); None
         for no hysteresis.
     :param min_dwell: steps a shield stays on the fallback once it takes over (1 = memoryless).
-    :param empty_score: score of a crowd without pedestrians.
+    :param empty_score: score of a crowd without pedestrians (within ``sensing_radius``).
+    :param obstacle_score: score floor of a state with a static obstacle edge in range (obstacle scenarios).
+    :param sensing_radius: only pedestrians whose centre is within this distance (m) of the robot's are
+        nodes; None (the ``paper`` and ``calibrated`` settings) takes the whole crowd. Part of the fit: the
+        flow learns the density of the crowd within the radius.
     :param features: node features, ``"logpolar"`` (default) or ``"cartesian"`` (px, py, vx, vy). Both are
         bijections of position and velocity: constant columns (radius) or functions of others (dist) would
         make the density degenerate. The ``nll`` score is the density of these features.
@@ -135,6 +168,8 @@ class FlowAdministrator:
         exit_false_alarm: float | None = _PRESET,
         min_dwell: int | None = None,
         empty_score: float = float("-inf"),
+        obstacle_score: float = float("inf"),
+        sensing_radius: float | None = _PRESET,
         features: str = "logpolar",
         depth: int = 2,
         hidden: int = 64,
@@ -167,6 +202,12 @@ class FlowAdministrator:
         )
         self.min_dwell = preset["min_dwell"] if min_dwell is None else int(min_dwell)
         self.empty_score = float(empty_score)
+        self.obstacle_score = float(obstacle_score)
+        if sensing_radius is _PRESET:
+            sensing_radius = preset.get("sensing_radius")
+        if sensing_radius is not None and not (math.isfinite(sensing_radius) and sensing_radius > 0):
+            raise ValueError(f"sensing_radius must be a positive distance or None, got {sensing_radius!r}")
+        self.sensing_radius = None if sensing_radius is None else float(sensing_radius)
         if features not in FEATURE_MAPS:
             raise ValueError(f"features must be one of {sorted(FEATURE_MAPS)}, got {features!r}")
         self.features = features
@@ -230,8 +271,8 @@ class FlowAdministrator:
             )
         if self.min_dwell < 1:
             raise ValueError(f"min_dwell must be >= 1, got {self.min_dwell}")
-        if math.isnan(self.empty_score):
-            raise ValueError("empty_score must not be NaN")
+        if math.isnan(self.empty_score) or math.isnan(self.obstacle_score):
+            raise ValueError("empty_score and obstacle_score must not be NaN")
 
     def _build(self) -> GraphFlow:
         # the initialisation is seeded without touching the global RNG of the caller
@@ -258,7 +299,7 @@ class FlowAdministrator:
         """Constructor arguments that rebuild this administrator (saved with it)."""
         keys = (
             "setting score_mode normalize threshold_mode false_alarm exit_false_alarm min_dwell empty_score "
-            "features depth hidden heads conv_layers scale_clamp share_conditioner noise_std learning_rate weight_decay "
+            "obstacle_score sensing_radius features depth hidden heads conv_layers scale_clamp share_conditioner noise_std learning_rate weight_decay "
             "batch_size max_epochs patience val_fraction max_grad_norm seed backend"
         ).split()
         hparams = {k: getattr(self, k) for k in keys}
@@ -269,12 +310,21 @@ class FlowAdministrator:
         return bool(self.calibration_)
 
     # -------------------------------------------------------------------------------------- features
+    def _valid(self, humans: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        """(B, n) nodes of the graph: real pedestrians, within ``sensing_radius`` when one is set."""
+        valid = mask > 0.5
+        if self.sensing_radius is not None:
+            with np.errstate(invalid="ignore"):  # a NaN position stays a node, so its state scores NaN
+                far = np.hypot(humans[..., 0], humans[..., 1]) > self.sensing_radius
+            valid &= ~far
+        return valid
+
     def _node_features(
         self, humans: np.ndarray, mask: np.ndarray
     ) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
         """Standardised (B, n, d) features, (B, n) validity and (B,) finiteness of each state."""
         feats = node_features(humans, self.features)
-        valid = mask > 0.5
+        valid = self._valid(humans, mask)
         finite = np.isfinite(feats).all(axis=2) | ~valid
         ok = finite.all(axis=1)
         # padded and broken rows are zeroed so nothing non-finite reaches the network (broken states score NaN)
@@ -282,35 +332,50 @@ class FlowAdministrator:
         x = (torch.from_numpy(feats).to(self.device) - self._mean_t) / self._std_t
         return x, torch.from_numpy(valid).to(self.device), ok
 
-    def _graph_terms(self, x: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Per-graph sums of the latent and nll node terms, (B,) each, on the chosen backend."""
+    def _node_terms(self, x: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, n) latent and nll terms per node (0 on padding), on the chosen backend."""
         if self.backend == "dense":
-            latent, nll = self.flow.node_terms(x, valid)
-            return latent.sum(dim=1), nll.sum(dim=1)
-        nodes, edge_index, batch = crowd_graph(x, valid)
+            return self.flow.node_terms(x, valid)
+        nodes, edge_index, _ = crowd_graph(x, valid)  # nodes are x[valid], in row-major order
         latent, nll = self.flow.node_terms(nodes, edge_index)
-        zeros = torch.zeros(len(x), device=x.device, dtype=latent.dtype)
-        return zeros.index_add(0, batch, latent), zeros.index_add(0, batch, nll)
+        dense = torch.zeros((2, *valid.shape), device=x.device, dtype=latent.dtype)
+        dense[0][valid], dense[1][valid] = latent, nll
+        return dense[0], dense[1]
+
+    def _graph_terms(self, x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """(4, B): per-graph sums and maxima of the latent and nll node terms (maxima -inf without nodes)."""
+        latent, nll = self._node_terms(x, valid)
+        terms = torch.stack([latent, nll])
+        peaks = terms.masked_fill(~valid, float("-inf")).amax(dim=2)
+        return torch.cat([terms.sum(dim=2), peaks])
 
     @torch.inference_mode()
     def _graph_sums(self, x: torch.Tensor, valid: torch.Tensor, chunk: int = 4096) -> dict[str, np.ndarray]:
-        """Per-graph sums of the latent and nll node terms and the node counts."""
+        """Per-graph sums and maxima of the latent and nll node terms, and the node counts."""
         if len(x) <= chunk:  # one call (always, when scoring online)
-            latent, nll = self._graph_terms(x, valid)
+            terms = self._graph_terms(x, valid)
         else:
-            parts = [
-                self._graph_terms(x[k : k + chunk], valid[k : k + chunk]) for k in range(0, len(x), chunk)
-            ]
-            latent, nll = (torch.cat(column) for column in zip(*parts, strict=True))
-        both = torch.stack([latent, nll]).cpu().numpy().astype(np.float64)
+            terms = torch.cat(
+                [self._graph_terms(x[k : k + chunk], valid[k : k + chunk]) for k in range(0, len(x), chunk)],
+                dim=1,
+            )
+        terms = terms.cpu().numpy().astype(np.float64)
         counts = valid.sum(dim=1).cpu().numpy().astype(np.float64)
-        return {"latent": both[0], "nll": both[1] + counts * self._log_std, "count": counts}
+        return {
+            "latent": terms[0],
+            "nll": terms[1] + counts * self._log_std,
+            "latent_max": terms[2],
+            "nll_max": terms[3] + self._log_std,
+            "count": counts,
+        }
 
     def _normalised(self, sums: dict[str, np.ndarray], score_mode: str, normalize: str) -> np.ndarray:
         total, count = sums[score_mode], sums["count"]
         with np.errstate(divide="ignore", invalid="ignore"):
             if normalize == "sum":
                 out = total.copy()
+            elif normalize == "max":
+                out = sums[f"{score_mode}_max"].copy()
             elif normalize == "node":
                 out = total / count
             else:
@@ -337,6 +402,12 @@ class FlowAdministrator:
         x, valid, ok = self._node_features(humans, mask)
         scores = self._normalised(self._graph_sums(x, valid), score_mode, normalize)
         scores = np.where(ok, scores, np.nan)
+        if self.obstacle_score > -math.inf:
+            reach = math.inf if self.sensing_radius is None else self.sensing_radius
+            gap = obstacle_distances(observation, len(scores))
+            near = np.isfinite(gap) & (gap <= reach)  # inf: no obstacle at all
+            scores = np.where(near, np.maximum(scores, self.obstacle_score), scores)
+            scores = np.where(np.isnan(gap), np.nan, scores)
         return np.float64(scores[0]) if single else scores
 
     # --------------------------------------------------------------------------------------- fitting
@@ -344,24 +415,26 @@ class FlowAdministrator:
         """Fit the flow by maximum likelihood, then set the normalisation statistics and the thresholds.
 
         :param data: a Minari dataset of crowd observations, a stacked observation dict (leading batch axis)
-            or a list of observations. States without pedestrians carry no density and are skipped.
+            or a list of observations. States without pedestrians (within ``sensing_radius``) carry no
+            density and are skipped.
         :param progress_bar: show a tqdm bar over epochs with the training and held-out losses.
         :return: self
         """
         started = time.perf_counter()
         humans, mask, groups = dataset_states(data)
-        nonempty = (mask > 0.5).any(axis=1)
+        valid = self._valid(humans, mask)
         feats = node_features(humans, self.features)
-        finite = (np.isfinite(feats).all(axis=2) | (mask <= 0.5)).all(axis=1)
-        keep = nonempty & finite
+        finite = (np.isfinite(feats).all(axis=2) | ~valid).all(axis=1)
+        keep = valid.any(axis=1) & finite
         if keep.sum() < 2:
-            raise ValueError("need at least 2 finite crowd states with pedestrians to fit the flow")
-        humans, mask, feats = humans[keep], mask[keep], feats[keep]
+            where = "" if self.sensing_radius is None else f" within {self.sensing_radius} m of the robot"
+            raise ValueError(f"need at least 2 finite crowd states with pedestrians{where} to fit the flow")
+        humans, mask, feats, valid = humans[keep], mask[keep], feats[keep], valid[keep]
         groups = groups[keep] if groups is not None else None
         train, val = self._split(len(humans), groups)
 
-        # standardisation from the training split's real pedestrians
-        rows = feats[train][mask[train] > 0.5]
+        # standardisation from the training split's pedestrians (the graph's nodes)
+        rows = feats[train][valid[train]]
         std = rows.std(axis=0)
         constant = [self.feature_names[k] for k in np.flatnonzero(std < 1e-6)]
         if constant:
@@ -412,7 +485,7 @@ class FlowAdministrator:
 
     def _loss(self, x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
         """Full negative log-likelihood per node (the flow's own training objective)."""
-        _, nll = self._graph_terms(x, valid)
+        _, nll = self._node_terms(x, valid)
         return nll.sum() / valid.sum()
 
     def _train(self, x_tr, v_tr, x_val, v_val, progress_bar: bool) -> tuple[int, float]:

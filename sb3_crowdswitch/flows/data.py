@@ -56,6 +56,29 @@ def crowd_arrays(observation) -> tuple[np.ndarray, np.ndarray, bool]:
     return humans, mask, single
 
 
+def obstacle_distances(observation, batch: int) -> np.ndarray:
+    """(B,) distance from the robot (the frame's origin) to the nearest real obstacle edge of each state.
+
+    ``inf`` where there is none (or the observation has no obstacle keys), NaN where a real edge is not finite.
+    """
+    if isinstance(observation, (list, tuple)):
+        if not all("obstacles" in o for o in observation):
+            return np.full(batch, np.inf)
+        observation = {k: np.stack([o[k] for o in observation]) for k in ("obstacles", "obstacle_mask")}
+    if "obstacles" not in observation:
+        return np.full(batch, np.inf)
+    edges = np.asarray(observation["obstacles"], dtype=np.float64).reshape(batch, -1, 4)
+    real = np.asarray(observation["obstacle_mask"], dtype=np.float64).reshape(batch, -1) > 0.5
+    start, direction = edges[..., :2], edges[..., 2:] - edges[..., :2]
+    length2 = (direction**2).sum(axis=-1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        along = np.clip(-(start * direction).sum(axis=-1) / np.where(length2 > 0, length2, 1.0), 0.0, 1.0)
+        gap = np.hypot(*np.moveaxis(start + along[..., None] * direction, -1, 0))
+    gap = np.where(real, np.where(np.isfinite(edges).all(axis=-1), gap, np.nan), np.inf)
+    nearest = gap.min(axis=1, initial=np.inf)
+    return np.where(np.isnan(gap).any(axis=1), np.nan, nearest)
+
+
 def dataset_states(data) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """``(humans, mask, groups)`` for fitting; ``groups`` holds each state's episode for Minari data (else None).
 

@@ -1,7 +1,9 @@
 # The switching administrator's recipe, keyed by the env id of its training data.
 # `dataset` names the same Minari dataset as the AWAC recipe (the paper fits both on the same 200 episodes).
 # Each entry under `settings` is a FlowAdministrator setting: `paper` reproduces the paper's decision rule
-# (eq. 10 summed over pedestrians, mean training threshold, memoryless); `calibrated` is our better-posed one.
+# (eq. 10 summed over pedestrians, mean training threshold, memoryless); `calibrated` is our better-posed one
+# (full NLL z-statistic, 5 % false alarms, hysteresis); `local` judges the pedestrians within 4 m by the least
+# familiar of them, which gives the paper's trade-off (docs/shield.md, "a sparser switch").
 crowdsim/SquareCrossing-v0:
   dataset:
     n_episodes: 200
@@ -17,5 +19,4 @@ crowdsim/SquareCrossing-v0:
   settings:
     paper: {setting: paper}
     calibrated: {setting: calibrated}
-    # a sparser switch: 1 % false alarms on familiar states, memoryless (trades safety for speed)
-    calibrated_fa1: {setting: calibrated, false_alarm: 0.01, exit_false_alarm: null, min_dwell: 1}
+    local: {setting: local}
