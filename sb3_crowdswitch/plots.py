@@ -93,13 +93,20 @@ def switching_heatmap(
 def score_histograms(
     scores: Mapping[str, np.ndarray], thresholds: Mapping[str, float], path: Path, title: str
 ) -> Path:
-    """Administrator scores of visited states per scenario, with the threshold(s) as vertical lines."""
+    """Administrator scores of visited states per scenario, with the threshold(s) as vertical lines.
+
+    Infinite scores (empty crowds, obstacles in range) have no place on the axis: each label gives the share
+    of its scenario's states they are, and a scenario with no finite score is left out of the plot."""
     fig, ax = plt.subplots(figsize=(6.5, 4))
-    finite = [s[np.isfinite(s)] for s in scores.values()]
-    low, high = np.percentile(np.concatenate(finite), [0.5, 99.5])
+    finite = {name: s[np.isfinite(s)] for name, s in scores.items() if np.isfinite(s).any()}
+    if not finite:
+        raise ValueError("no finite administrator score to plot")
+    low, high = np.percentile(np.concatenate(list(finite.values())), [0.5, 99.5])
     bins = np.linspace(low, high, 60)
-    for (name, _), values in zip(scores.items(), finite, strict=True):
-        ax.hist(np.clip(values, low, high), bins=bins, alpha=0.5, density=True, label=name)
+    for name, values in finite.items():
+        off_axis = 1.0 - len(values) / len(scores[name])
+        label = name + (f" ({off_axis:.0%} not finite)" if off_axis else "")
+        ax.hist(np.clip(values, low, high), bins=bins, alpha=0.5, density=True, label=label)
     for name, value in thresholds.items():
         ax.axvline(value, color="k", linestyle="--" if "exit" in name else "-", lw=1, label=name)
     ax.set_xlabel("score (higher = less familiar)")

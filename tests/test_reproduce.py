@@ -103,3 +103,22 @@ def test_quick_preset_end_to_end_and_cached_rerun(tmp_path, monkeypatch):
     assert _file_stamps(out / "cache", tmp_path / "datasets") == before
     rerun = json.loads((out / "results.json").read_text())  # JSON: NaN metrics became null, comparable
     assert rerun["circle_crossing"] == results["circle_crossing"]
+
+
+def test_score_histograms_leave_infinite_scores_off_the_axis(tmp_path):
+    import warnings
+
+    from sb3_crowdswitch import plots
+
+    rng = np.random.default_rng(0)
+    scores = {
+        "square": rng.normal(0, 1, 200),
+        "circle": np.concatenate([rng.normal(2, 1, 150), np.full(50, np.inf)]),
+        "pillar": np.full(40, np.inf),  # obstacles always in range: nothing to draw
+    }
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no NaN densities from an all-infinite scenario
+        path = plots.score_histograms(scores, {"threshold": 1.5}, tmp_path / "s.png", "scores")
+    assert path.stat().st_size > 10_000
+    with pytest.raises(ValueError, match="no finite"):
+        plots.score_histograms({"pillar": np.full(3, np.inf)}, {}, tmp_path / "t.png", "scores")
