@@ -13,8 +13,11 @@ pedestrian's NLL); each at a few held-out false-alarm rates, exit at the 70th pe
 Each administrator is fitted with several flow seeds (``--seeds``): a rule is only as good as its worst
 seed, since the fit's randomness moves the thresholds. Per rule it prints the mean over seeds and the range.
 
+``--members 3`` studies :class:`~sb3_crowdswitch.FlowEnsemble` s of three flows instead (ensemble seeds 100
+apart, so no two share a member).
+
 Usage: ``python benchmarks/switch_study.py [--results results/paper] [--cases 500] [--radii none 3 4]
-[--seeds 0 1 2]``
+[--seeds 0 1 2] [--members 1]``
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ import numpy as np
 
 from crowdsim.policies import ORCAPolicy
 from sb3_crowdswitch.evaluation import metrics, run_method
-from sb3_crowdswitch.flows import FlowAdministrator
+from sb3_crowdswitch.flows import make_administrator
 from sb3_crowdswitch.observations import SpaceFitted
 from sb3_crowdswitch.recipes import load_recipe, preset
 from sb3_crowdswitch.reproduce import Cache, trained_model
@@ -67,6 +70,9 @@ def main() -> None:
     parser.add_argument("--cases", type=int, default=500)
     parser.add_argument("--radii", nargs="+", default=["none", "3", "4"])
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument(
+        "--members", type=int, default=1, help="flows per administrator (FlowEnsemble if > 1)"
+    )
     args = parser.parse_args()
     out = Path(args.results)
     os.environ.setdefault("MINARI_DATASETS_PATH", str((out / "datasets").resolve()))
@@ -89,8 +95,15 @@ def main() -> None:
     for radius in args.radii:
         sensing = None if radius.lower() == "none" else float(radius)
         start = time.perf_counter()
+        # ensembles get seeds 100 apart, so that no two of them share a member
         admins = [
-            FlowAdministrator(setting="local", sensing_radius=sensing, seed=seed, **network).fit(dataset)
+            make_administrator(
+                members=args.members,
+                setting="local",
+                sensing_radius=sensing,
+                seed=seed if args.members == 1 else seed * 100,
+                **network,
+            ).fit(dataset)
             for seed in args.seeds
         ]
         print(f"-- sensing radius {sensing} m ({len(admins)} fits, {time.perf_counter() - start:.0f} s)")

@@ -86,7 +86,7 @@ def switching_heatmap(
     fig.colorbar(image, ax=ax, label="share of visits on the fallback")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
-    ax.set_title(title)
+    ax.set_title(title, fontsize=10)  # long method names must fit beside the colour bar
     return _save(fig, path)
 
 
@@ -105,7 +105,9 @@ def score_histograms(
     bins = np.linspace(low, high, 60)
     for name, values in finite.items():
         off_axis = 1.0 - len(values) / len(scores[name])
-        label = name + (f" ({off_axis:.0%} not finite)" if off_axis else "")
+        label = name + (
+            f" ({off_axis:.0%} at +-inf: nobody or an obstacle in range)" if off_axis >= 0.005 else ""
+        )
         ax.hist(np.clip(values, low, high), bins=bins, alpha=0.5, density=True, label=label)
     for name, value in thresholds.items():
         ax.axvline(value, color="k", linestyle="--" if "exit" in name else "-", lw=1, label=name)

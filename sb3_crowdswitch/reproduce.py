@@ -30,8 +30,9 @@ from crowdsim.rollout import Episode, case_seeds
 from sb3_crowdswitch import plots
 from sb3_crowdswitch.awac import AWAC
 from sb3_crowdswitch.evaluation import metrics, outcome_changes, random_switching, run_method
-from sb3_crowdswitch.flows import FlowAdministrator
+from sb3_crowdswitch.flows import FlowAdministrator, FlowEnsemble, load_administrator, make_administrator
 from sb3_crowdswitch.flows.administrator import FILE_VERSION as FLOW_FILE_VERSION
+from sb3_crowdswitch.flows.ensemble import FILE_VERSION as ENSEMBLE_FILE_VERSION
 from sb3_crowdswitch.observations import SpaceFitted
 from sb3_crowdswitch.recipes import load_recipe
 from sb3_crowdswitch.recipes import preset as load_preset
@@ -110,7 +111,9 @@ def trained_model(settings: dict, cache: Cache, progress: bool) -> tuple[AWAC, s
     return model, key, report
 
 
-def _fit_flows(settings: dict, cache: Cache, progress: bool) -> dict[str, tuple[FlowAdministrator, str]]:
+def _fit_flows(
+    settings: dict, cache: Cache, progress: bool
+) -> dict[str, tuple[FlowAdministrator | FlowEnsemble, str]]:
     env_id = settings["train_env"]
     recipe = load_recipe("hyperparams/flow.yml")
     if env_id not in recipe:
@@ -120,12 +123,13 @@ def _fit_flows(settings: dict, cache: Cache, progress: bool) -> dict[str, tuple[
     flows = {}
     for name, setting in entry["settings"].items():
         hparams = {**entry.get("network", {}), **settings.get("flow_overrides", {}), **setting}
-        key = Cache.key("flow", hparams, dataset.spec.dataset_id, crowdsim.__version__, FLOW_FILE_VERSION)
+        versions = (FLOW_FILE_VERSION,) + ((ENSEMBLE_FILE_VERSION,) if hparams.get("members", 1) > 1 else ())
+        key = Cache.key("flow", hparams, dataset.spec.dataset_id, crowdsim.__version__, *versions)
         path = cache.path(f"flow-{name}", key, ".pt")
         if path.is_file():
-            admin = FlowAdministrator.load(path)
+            admin = load_administrator(path)
         else:
-            admin = FlowAdministrator(**hparams).fit(dataset, progress_bar=progress)
+            admin = make_administrator(**hparams).fit(dataset, progress_bar=progress)
             admin.save(path)
         flows[name] = (admin, key)
         print(f"  flow {name}: threshold {admin.threshold:.3f}", flush=True)
@@ -191,7 +195,7 @@ def _evaluate_in_worker(scenario, options, settings, model_file, model_key, flow
 
     torch.set_num_threads(1)
     model = AWAC.load(model_file, device="cpu")
-    flows = {name: (FlowAdministrator.load(path), key) for name, (path, key) in flow_files.items()}
+    flows = {name: (load_administrator(path), key) for name, (path, key) in flow_files.items()}
     return _evaluate_scenario(
         scenario, options, settings, model, model_key, flows, Cache(Path(cache_root)), False
     )

@@ -15,7 +15,7 @@
   training (the env is never stepped, so VecNormalize statistics would stay at their initial values and extra
   envs would only rescale rl_zoo3's per-env eval/save frequencies);
 - ``--shield-flow PATH`` (enjoy / record_video): every env is wrapped in
-  ``SwitchingShield(env, FlowAdministrator.load(PATH))`` through rl_zoo3's own ``env_wrapper`` mechanism, as the
+  ``SwitchingShield(env, load_administrator(PATH))`` through rl_zoo3's own ``env_wrapper`` mechanism, as the
   innermost wrapper (the shield reads the crowd ``Dict`` observation). The same wrapper can be named in a recipe:
   ``env_wrapper: [{sb3_crowdswitch.zoo.flow_shield: {flow: path/to/flow.pt}}]``.
 
@@ -253,20 +253,20 @@ def flow_shield(
     fallback: str | None = None,
     verbose: int = 1,
 ) -> gym.Env:
-    """``SwitchingShield(env, FlowAdministrator.load(flow), ...)`` for rl_zoo3's ``env_wrapper`` hyperparameter.
+    """``SwitchingShield(env, load_administrator(flow), ...)`` for rl_zoo3's ``env_wrapper`` hyperparameter.
 
     rl_zoo3 builds wrappers from YAML as ``wrapper(env, **kwargs)``, so everything is a plain value here: the
-    administrator is a file written by ``FlowAdministrator.save`` and ``fallback`` a dotted class path
+    administrator is a file written by ``FlowAdministrator.save`` or ``FlowEnsemble.save`` and ``fallback`` a dotted class path
     (instantiated without arguments; default: the shield's own, ``ORCAPolicy``). The shield must be the
     innermost wrapper (first in an ``env_wrapper`` list): it reads the crowd ``Dict`` observation.
 
     :return: the shield inside a :class:`ShieldLog`, which prints how often the fallback drove on ``close()``.
     """
     # imported here: the shield and the flows are optional for train-only use of this module
-    from sb3_crowdswitch.flows import FlowAdministrator
+    from sb3_crowdswitch.flows import load_administrator
     from sb3_crowdswitch.shield import SwitchingShield
 
-    administrator = FlowAdministrator.load(flow)
+    administrator = load_administrator(flow)
     fallback_policy = _import_object(fallback)() if fallback else None
     shield = SwitchingShield(
         env,
@@ -374,7 +374,7 @@ SHIELD_OPTIONS = argparse.ArgumentParser(
 SHIELD_OPTIONS.add_argument(
     "--shield-flow",
     metavar="PATH",
-    help="wrap the env in SwitchingShield(env, FlowAdministrator.load(PATH)) (a FlowAdministrator.save file)",
+    help="wrap the env in SwitchingShield(env, load_administrator(PATH)) (a FlowAdministrator or FlowEnsemble file)",
 )
 SHIELD_OPTIONS.add_argument("--shield-threshold", type=float, help="enter the fallback above this score")
 SHIELD_OPTIONS.add_argument(
@@ -405,7 +405,7 @@ def _split_shield_options(args: Sequence[str]) -> tuple[dict[str, Any] | None, l
         return None, rest
     flow = Path(options.shield_flow).expanduser().resolve()
     if not flow.is_file():
-        raise FileNotFoundError(f"--shield-flow: no FlowAdministrator file at {str(flow)!r}")
+        raise FileNotFoundError(f"--shield-flow: no administrator file at {str(flow)!r}")
     return {"flow": str(flow), **{k: v for k, v in extra.items() if v is not None}}, rest
 
 

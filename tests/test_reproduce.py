@@ -15,7 +15,11 @@ from sb3_crowdswitch.reproduce import Cache, run
 METRICS = {"success", "collision", "timeout", "nav_time_mean", "nav_time_std", "path_length", "min_dist"}
 METRICS |= {"personal_space_share", "jerk", "switching_rate"}
 METHODS = {"ORCA", "Linear", "learning", "proposed (paper)", "proposed (calibrated)", "proposed (local)"}
-METHODS |= {"random switching (paper rate)", "random switching (local rate)"}
+METHODS |= {
+    "proposed (local_ensemble)",
+    "random switching (paper rate)",
+    "random switching (local_ensemble rate)",
+}
 
 
 def _episode(seed: int, outcome: str) -> Episode:

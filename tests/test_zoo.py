@@ -177,7 +177,7 @@ def test_command_line_errors(tmp_path, capsys):
     assert "train,enjoy,record_video" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         zoo.main(["enjoy", "--shield-threshold", "1.0"])  # without --shield-flow
-    with pytest.raises(FileNotFoundError, match="no FlowAdministrator file"):
+    with pytest.raises(FileNotFoundError, match="no administrator file"):
         zoo.main(["enjoy", "--shield-flow", str(tmp_path / "missing.pt")])
 
 

@@ -411,17 +411,25 @@ class FlowAdministrator:
         return np.float64(scores[0]) if single else scores
 
     # --------------------------------------------------------------------------------------- fitting
-    def fit(self, data, progress_bar: bool = False) -> FlowAdministrator:
+    def fit(self, data, progress_bar: bool = False, groups: np.ndarray | None = None) -> FlowAdministrator:
         """Fit the flow by maximum likelihood, then set the normalisation statistics and the thresholds.
 
         :param data: a Minari dataset of crowd observations, a stacked observation dict (leading batch axis)
             or a list of observations. States without pedestrians (within ``sensing_radius``) carry no
             density and are skipped.
         :param progress_bar: show a tqdm bar over epochs with the training and held-out losses.
+        :param groups: (B,) episode of each state of stacked observations, so that whole episodes are held
+            out (Minari data carries its own).
         :return: self
         """
         started = time.perf_counter()
-        humans, mask, groups = dataset_states(data)
+        humans, mask, found = dataset_states(data)
+        if groups is not None:
+            groups = np.asarray(groups).reshape(-1)
+            if len(groups) != len(humans):
+                raise ValueError(f"groups has {len(groups)} entries for {len(humans)} states")
+        else:
+            groups = found
         valid = self._valid(humans, mask)
         feats = node_features(humans, self.features)
         finite = (np.isfinite(feats).all(axis=2) | ~valid).all(axis=1)
@@ -546,10 +554,10 @@ class FlowAdministrator:
             return
         val = self._normalised(self.calibration_["val"], self.score_mode, self.normalize)
         val = val[np.isfinite(val)]
-        self.threshold = _conformal_quantile(val, self.false_alarm)
+        self.threshold = conformal_quantile(val, self.false_alarm)
         fa = self.exit_false_alarm
         self.exit_threshold = (
-            self.threshold if fa is None else min(self.threshold, _conformal_quantile(val, fa))
+            self.threshold if fa is None else min(self.threshold, conformal_quantile(val, fa))
         )
 
     def calibrate(self, data) -> FlowAdministrator:
@@ -584,9 +592,13 @@ class FlowAdministrator:
     def save(self, path: str | Path) -> None:
         """Write weights, hyperparameters, normalisation statistics, calibration scores and thresholds to one
         file (``torch.save``; reload with :meth:`load`, which reads it with ``weights_only=True``)."""
+        torch.save(self.to_blob(), Path(path))
+
+    def to_blob(self) -> dict[str, Any]:
+        """Everything :meth:`save` writes, as a dict of tensors, lists and numbers (``weights_only`` safe)."""
         if not self.fitted:
             raise RuntimeError("fit the administrator before saving it")
-        blob = {
+        return {
             "format": FILE_FORMAT,
             "version": FILE_VERSION,
             "hparams": self.get_hparams(),
@@ -602,7 +614,6 @@ class FlowAdministrator:
             "exit_threshold": self.exit_threshold,
             "fit_info": {k: v for k, v in self.fit_info_.items() if isinstance(v, (int, float, str))},
         }
-        torch.save(blob, Path(path))
 
     @classmethod
     def load(cls, path: str | Path, device: str = "cpu") -> FlowAdministrator:
@@ -611,19 +622,11 @@ class FlowAdministrator:
         :raises FileNotFoundError: no file at ``path``.
         :raises ValueError: the file is corrupted or is not a FlowAdministrator file.
         """
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"no FlowAdministrator file at {str(path)!r}")
-        try:
-            blob = torch.load(path, map_location=device, weights_only=True)
-        except Exception as err:  # torch raises several types for truncated or foreign files
-            raise ValueError(f"{str(path)!r} is not a readable FlowAdministrator file: {err}") from err
-        if not isinstance(blob, dict) or blob.get("format") != FILE_FORMAT:
-            raise ValueError(f"{str(path)!r} is not a FlowAdministrator file")
-        if blob.get("version") != FILE_VERSION:
-            raise ValueError(
-                f"{str(path)!r} has file version {blob.get('version')}, this code reads {FILE_VERSION}"
-            )
+        return cls.from_blob(read_blob(path, FILE_FORMAT, FILE_VERSION, device), str(path), device)
+
+    @classmethod
+    def from_blob(cls, blob: dict[str, Any], source: str = "blob", device: str = "cpu") -> FlowAdministrator:
+        """Rebuild an administrator from :meth:`to_blob`'s dict; ``source`` names it in errors."""
         try:
             adm = cls(**blob["hparams"], device=device)
             adm.flow.load_state_dict(blob["state_dict"])
@@ -636,7 +639,7 @@ class FlowAdministrator:
             adm.threshold, adm.exit_threshold = float(blob["threshold"]), float(blob["exit_threshold"])
             adm.fit_info_ = dict(blob.get("fit_info", {}))
         except (KeyError, TypeError, RuntimeError, ValueError) as err:
-            raise ValueError(f"{str(path)!r} is a damaged FlowAdministrator file: {err}") from err
+            raise ValueError(f"{source!r} is a damaged FlowAdministrator file: {err}") from err
         adm._setup_tensors()
         adm.flow.eval()
         return adm
@@ -649,7 +652,28 @@ class FlowAdministrator:
         )
 
 
-def _conformal_quantile(scores: np.ndarray, alpha: float) -> float:
+def read_blob(path: str | Path, file_format: str, version: int, device: str = "cpu") -> dict[str, Any]:
+    """The dict in a ``torch.save`` file of ``file_format`` / ``version``, read with ``weights_only=True``.
+
+    :raises FileNotFoundError: no file at ``path``.
+    :raises ValueError: the file is unreadable, of another format, or of another version.
+    """
+    path = Path(path)
+    kind = file_format.rsplit(".", 1)[-1]
+    if not path.is_file():
+        raise FileNotFoundError(f"no {kind} file at {str(path)!r}")
+    try:
+        blob = torch.load(path, map_location=device, weights_only=True)
+    except Exception as err:  # torch raises several types for truncated or foreign files
+        raise ValueError(f"{str(path)!r} is not a readable {kind} file: {err}") from err
+    if not isinstance(blob, dict) or blob.get("format") != file_format:
+        raise ValueError(f"{str(path)!r} is not a {kind} file")
+    if blob.get("version") != version:
+        raise ValueError(f"{str(path)!r} has file version {blob.get('version')}, this code reads {version}")
+    return blob
+
+
+def conformal_quantile(scores: np.ndarray, alpha: float) -> float:
     """Split-conformal threshold: a fresh familiar score exceeds it with probability <= alpha."""
     n = len(scores)
     if n == 0:

@@ -10,7 +10,7 @@ presets:
     n_timesteps: null     # null: the AWAC recipe's n_timesteps (zoo/hyperparams/awac.yml)
     flow_overrides: {}    # on top of zoo/hyperparams/flow.yml
     random_switch_seeds: {circle_crossing: 100, default: 10}   # the paper averages 100 seeds (circle)
-    random_switch_match: [paper, local]   # random switching at each of these settings' measured rates
+    random_switch_match: [paper, local_ensemble]   # random switching at each of these settings' measured rates
     trajectory_examples: 4
     workers: auto         # scenarios evaluated in parallel processes, one per core
   quick:
@@ -22,7 +22,7 @@ presets:
     n_timesteps: 200
     flow_overrides: {max_epochs: 3, hidden: 32}
     random_switch_seeds: {default: 2}
-    random_switch_match: [paper, local]
+    random_switch_match: [paper, local_ensemble]
     trajectory_examples: 4
     workers: auto
 

@@ -3,7 +3,8 @@
 # Each entry under `settings` is a FlowAdministrator setting: `paper` reproduces the paper's decision rule
 # (eq. 10 summed over pedestrians, mean training threshold, memoryless); `calibrated` is our better-posed one
 # (full NLL z-statistic, 5 % false alarms, hysteresis); `local` judges the pedestrians within 4 m by the least
-# familiar of them, which gives the paper's trade-off (docs/shield.md, "a sparser switch").
+# familiar of them, which gives the paper's trade-off (docs/shield.md, "a sparser switch"). An entry with
+# `members: K` is a FlowEnsemble of K such flows (seeds seed .. seed + K - 1).
 crowdsim/SquareCrossing-v0:
   dataset:
     n_episodes: 200
@@ -20,3 +21,6 @@ crowdsim/SquareCrossing-v0:
     paper: {setting: paper}
     calibrated: {setting: calibrated}
     local: {setting: local}
+    # three `local` flows (seeds 0, 1, 2) scoring together: the fit's randomness averages out; 8 % false
+    # alarms, chosen on validation cases (docs/shield.md, "FlowEnsemble")
+    local_ensemble: {setting: local, members: 3, false_alarm: 0.08}
