@@ -25,3 +25,13 @@ def crowd_states(n: int, max_humans: int = 6, seed: int = 0, min_humans: int = 1
 
 def row(obs: dict, b: int) -> dict:
     return {k: v[b] for k, v in obs.items()}
+
+
+def assert_round_trip(admin, load, path, probe: dict):
+    """``admin.save(path)`` then ``load(path)`` gives the same scores, thresholds and hyperparameters."""
+    admin.save(path)
+    loaded = load(path)
+    np.testing.assert_array_equal(loaded.score(probe), admin.score(probe))
+    assert (loaded.threshold, loaded.exit_threshold) == (admin.threshold, admin.exit_threshold)
+    assert loaded.get_hparams() == admin.get_hparams()
+    return loaded

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from crowds import TINY, crowd_states, row
+from crowds import TINY, assert_round_trip, crowd_states, row
 
 from sb3_crowdswitch import FlowAdministrator, FlowEnsemble, SwitchingPolicy
 from sb3_crowdswitch.flows import load_administrator, make_administrator
@@ -66,12 +66,7 @@ def test_configure_shares_the_flows_and_moves_the_thresholds(ensemble):
 
 def test_save_load_and_load_administrator(ensemble, tmp_path):
     path = tmp_path / "ensemble.pt"
-    ensemble.save(path)
-    loaded = FlowEnsemble.load(path)
-    probe = crowd_states(8, seed=4)
-    np.testing.assert_array_equal(loaded.score(probe), ensemble.score(probe))
-    assert (loaded.threshold, loaded.exit_threshold) == (ensemble.threshold, ensemble.exit_threshold)
-    assert loaded.get_hparams() == ensemble.get_hparams()
+    assert_round_trip(ensemble, FlowEnsemble.load, path, crowd_states(8, seed=4))
     assert isinstance(load_administrator(path), FlowEnsemble)
     single = tmp_path / "single.pt"
     ensemble.flows[0].save(single)

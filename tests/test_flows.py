@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from crowds import TINY, crowd_states, row
+from crowds import TINY, assert_round_trip, crowd_states, row
 
 from sb3_crowdswitch import FlowAdministrator
 from sb3_crowdswitch.flows import GraphFlow, block_masks, crowd_graph
@@ -331,12 +331,8 @@ def test_fit_is_seeded_and_deterministic():
 
 def test_save_load_gives_identical_scores(adm, tmp_path):
     path = tmp_path / "flow.pt"
-    adm.save(path)
-    loaded = FlowAdministrator.load(path)
     obs = crowd_states(15, seed=13)
-    np.testing.assert_array_equal(loaded.score(obs), adm.score(obs))
-    assert loaded.threshold == adm.threshold and loaded.exit_threshold == adm.exit_threshold
-    assert loaded.get_hparams() == adm.get_hparams()
+    loaded = assert_round_trip(adm, FlowAdministrator.load, path, obs)
     # the stored calibration scores let a loaded administrator switch threshold mode without data
     assert loaded.configure(threshold_mode="mean").threshold == adm.configure(threshold_mode="mean").threshold
     assert loaded.configure(normalize="max").threshold == adm.configure(normalize="max").threshold
