@@ -3,8 +3,9 @@
 Stages: collect the 200-episode square-crossing dataset -> train AWAC -> fit the flow administrators
 (every setting of ``zoo/hyperparams/flow.yml``: the paper's and ours) -> evaluate every method over the test
 cases of every scenario (ORCA, straight line, learning-only, the proposed method in each setting, random
-switching at the measured rate of each setting the preset's ``random_switch_match`` names) -> figures.  Every stage's product is cached under ``DIR/cache`` by a hash of its
-inputs, so a rerun skips what is done; each stage prints its wall time.  All numbers come from the preset in
+switching at the measured rate of each setting the preset's ``random_switch_match`` names) -> figures.
+Every stage's product is cached under ``DIR/cache`` by a hash of its inputs, so a rerun skips what is done;
+each stage prints its wall time.  All numbers come from the preset in
 ``zoo/experiments/reproduce.yml`` and the recipes in ``zoo/hyperparams``.
 """
 
@@ -119,6 +120,11 @@ def _fit_flows(
     if env_id not in recipe:
         raise ValueError(f"zoo/hyperparams/flow.yml has no entry for {env_id!r}")
     entry = recipe[env_id]
+    unmatched = set(settings["random_switch_match"]) - set(entry["settings"])
+    if unmatched:  # before any fit: a typo in the preset should not cost the flows' training time
+        raise ValueError(
+            f"random_switch_match names setting(s) {sorted(unmatched)} that zoo/hyperparams/flow.yml lacks"
+        )
     dataset = recipe_dataset(env_id, entry["dataset"])
     flows = {}
     for name, setting in entry["settings"].items():
@@ -336,11 +342,6 @@ def run(out: str | Path, preset: str = "paper", progress: bool = True) -> dict:
     )
     model, model_key, train_report = stages.run("train", lambda: trained_model(settings, cache, progress))
     flows = stages.run("flow", lambda: _fit_flows(settings, cache, progress))
-    unmatched = set(settings["random_switch_match"]) - set(flows)
-    if unmatched:
-        raise ValueError(
-            f"random_switch_match names setting(s) {sorted(unmatched)} that zoo/hyperparams/flow.yml lacks"
-        )
 
     results: dict[str, dict] = {}
     changes: dict[str, dict] = {}

@@ -1,6 +1,7 @@
 """`crowdswitch reproduce`: the quick preset end to end (same code path as the paper preset), and its parts."""
 
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -8,6 +9,7 @@ import pytest
 import torch
 
 from crowdsim.rollout import Episode
+from sb3_crowdswitch import plots
 from sb3_crowdswitch.evaluation import outcome_changes
 from sb3_crowdswitch.recipes import preset
 from sb3_crowdswitch.reproduce import Cache, run
@@ -110,10 +112,6 @@ def test_quick_preset_end_to_end_and_cached_rerun(tmp_path, monkeypatch):
 
 
 def test_score_histograms_leave_infinite_scores_off_the_axis(tmp_path):
-    import warnings
-
-    from sb3_crowdswitch import plots
-
     rng = np.random.default_rng(0)
     scores = {
         "square": rng.normal(0, 1, 200),

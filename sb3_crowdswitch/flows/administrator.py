@@ -477,19 +477,10 @@ class FlowAdministrator:
         return self
 
     def _split(self, n: int, groups: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-        """Train / held-out indices; whole episodes are held out when they are known (states within an
-        episode are strongly correlated, so a state-level split would make the held-out loss optimistic)."""
-        rng = np.random.default_rng(self.seed)
+        """Train / held-out indices for early stopping and the quantile thresholds."""
         if self.val_fraction == 0:
             return np.arange(n), np.zeros(0, dtype=np.int64)
-        if groups is not None and len(np.unique(groups)) >= 2:
-            ids = rng.permutation(np.unique(groups))
-            n_val = min(len(ids) - 1, max(1, round(self.val_fraction * len(ids))))
-            is_val = np.isin(groups, ids[:n_val])
-            return np.flatnonzero(~is_val), np.flatnonzero(is_val)
-        order = rng.permutation(n)
-        n_val = min(n - 1, max(1, round(self.val_fraction * n)))
-        return np.sort(order[n_val:]), np.sort(order[:n_val])
+        return held_out_split(n, groups, self.val_fraction, self.seed)
 
     def _loss(self, x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
         """Full negative log-likelihood per node (the flow's own training objective)."""
@@ -553,12 +544,15 @@ class FlowAdministrator:
             self.exit_threshold = self.threshold
             return
         val = self._normalised(self.calibration_["val"], self.score_mode, self.normalize)
-        val = val[np.isfinite(val)]
-        self.threshold = conformal_quantile(val, self.false_alarm)
-        fa = self.exit_false_alarm
-        self.exit_threshold = (
-            self.threshold if fa is None else min(self.threshold, conformal_quantile(val, fa))
+        self.threshold, self.exit_threshold = quantile_thresholds(
+            val, self.false_alarm, self.exit_false_alarm
         )
+
+    def _state_sums(self, data) -> dict[str, np.ndarray]:
+        """:meth:`_graph_sums` of the finite states of ``data`` (what calibration scores are made of)."""
+        humans, mask, _ = dataset_states(data)
+        x, valid, ok = self._node_features(humans, mask)
+        return self._graph_sums(x[ok], valid[ok])
 
     def calibrate(self, data) -> FlowAdministrator:
         """Recompute the quantile thresholds on another held-out set of familiar states (split conformal).
@@ -566,9 +560,7 @@ class FlowAdministrator:
         :param data: a Minari dataset, stacked observations or a list of observations of familiar states.
         :return: self
         """
-        humans, mask, _ = dataset_states(data)
-        x, valid, ok = self._node_features(humans, mask)
-        sums = self._graph_sums(x[ok], valid[ok])
+        sums = self._state_sums(data)
         self.calibration_ = {"train": self.calibration_.get("train", sums), "val": sums}
         self._set_thresholds()
         return self
@@ -671,6 +663,37 @@ def read_blob(path: str | Path, file_format: str, version: int, device: str = "c
     if blob.get("version") != version:
         raise ValueError(f"{str(path)!r} has file version {blob.get('version')}, this code reads {version}")
     return blob
+
+
+def held_out_split(
+    n: int, groups: np.ndarray | None, fraction: float, seed: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Kept / held-out indices of ``n`` states, about ``fraction`` held out (at least one, never all).
+
+    Whole episodes are held out when ``groups`` (each state's episode) is known: states within an episode
+    are strongly correlated, so a state-level split would make held-out scores optimistic.
+    """
+    rng = np.random.default_rng(seed)
+    if groups is not None and len(np.unique(groups)) >= 2:
+        ids = rng.permutation(np.unique(groups))
+        n_held = min(len(ids) - 1, max(1, round(fraction * len(ids))))
+        held = np.isin(groups, ids[:n_held])
+        return np.flatnonzero(~held), np.flatnonzero(held)
+    order = rng.permutation(n)
+    n_held = min(n - 1, max(1, round(fraction * n)))
+    return np.sort(order[n_held:]), np.sort(order[:n_held])
+
+
+def quantile_thresholds(
+    scores: np.ndarray, false_alarm: float, exit_false_alarm: float | None
+) -> tuple[float, float]:
+    """Enter and exit thresholds at the split-conformal quantiles of held-out familiar ``scores``
+    (non-finite ones, e.g. empty crowds, are not part of the calibration); no hysteresis for None."""
+    scores = scores[np.isfinite(scores)]
+    threshold = conformal_quantile(scores, false_alarm)
+    if exit_false_alarm is None:
+        return threshold, threshold
+    return threshold, min(threshold, conformal_quantile(scores, exit_false_alarm))
 
 
 def conformal_quantile(scores: np.ndarray, alpha: float) -> float:

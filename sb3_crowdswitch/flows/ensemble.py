@@ -9,7 +9,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from sb3_crowdswitch.flows.administrator import FlowAdministrator, conformal_quantile, read_blob
+from sb3_crowdswitch.flows.administrator import (
+    FlowAdministrator,
+    held_out_split,
+    quantile_thresholds,
+    read_blob,
+)
 from sb3_crowdswitch.flows.data import dataset_states
 
 FILE_FORMAT = "sb3_crowdswitch.FlowEnsemble"
@@ -88,18 +93,6 @@ class FlowEnsemble:
             **shared,
         }
 
-    def _split(self, n: int, groups: np.ndarray | None) -> np.ndarray:
-        """(n,) True for the held-out calibration states: whole episodes when they are known."""
-        rng = np.random.default_rng(self.seed)
-        if groups is not None and len(np.unique(groups)) >= 2:
-            ids = rng.permutation(np.unique(groups))
-            n_cal = min(len(ids) - 1, max(1, round(self.calibration_fraction * len(ids))))
-            return np.isin(groups, ids[:n_cal])
-        n_cal = min(n - 1, max(1, round(self.calibration_fraction * n)))
-        held = np.zeros(n, dtype=bool)
-        held[rng.permutation(n)[:n_cal]] = True
-        return held
-
     def fit(self, data, progress_bar: bool = False) -> FlowEnsemble:
         """Fit every member on the same states, less a held-out calibration split, then set the thresholds.
 
@@ -112,9 +105,9 @@ class FlowEnsemble:
             raise ValueError(
                 f"need at least 4 crowd states to fit and calibrate an ensemble, got {len(humans)}"
             )
-        held = self._split(len(humans), groups)
-        fit_part = {"humans": humans[~held], "mask": mask[~held]}
-        member_groups = groups[~held] if groups is not None else None
+        kept, held = held_out_split(len(humans), groups, self.calibration_fraction, self.seed)
+        fit_part = {"humans": humans[kept], "mask": mask[kept]}
+        member_groups = groups[kept] if groups is not None else None
         for flow in self.flows:
             flow.fit(fit_part, progress_bar=progress_bar, groups=member_groups)
         self.calibrate({"humans": humans[held], "mask": mask[held]})
@@ -126,11 +119,8 @@ class FlowEnsemble:
         :param data: a Minari dataset, stacked observations or a list of observations of familiar states.
         :return: self
         """
-        humans, mask, _ = dataset_states(data)
-        self.calibration_ = []
-        for flow in self.flows:
-            x, valid, ok = flow._node_features(humans, mask)
-            self.calibration_.append(flow._graph_sums(x[ok], valid[ok]))
+        humans, mask, _ = dataset_states(data)  # read once, for every member
+        self.calibration_ = [flow._state_sums({"humans": humans, "mask": mask}) for flow in self.flows]
         self._set_thresholds()
         return self
 
@@ -142,14 +132,11 @@ class FlowEnsemble:
             ],
             axis=0,
         )
-        scores = scores[np.isfinite(scores)]  # empty crowds score -inf: not part of the calibration
         if self.flows[0].threshold_mode == "mean":
-            self.threshold = self.exit_threshold = float(np.mean(scores))
+            self.threshold = self.exit_threshold = float(np.mean(scores[np.isfinite(scores)]))
             return
-        self.threshold = conformal_quantile(scores, self.false_alarm)
-        fa = self.exit_false_alarm
-        self.exit_threshold = (
-            self.threshold if fa is None else min(self.threshold, conformal_quantile(scores, fa))
+        self.threshold, self.exit_threshold = quantile_thresholds(
+            scores, self.false_alarm, self.exit_false_alarm
         )
 
     def configure(self, **settings: Any) -> FlowEnsemble:
