@@ -1,0 +1,306 @@
+"""Person detectors: what a robot's perception reports each step, from the world's true state.
+
+Two models, both seeded and deterministic (all draws come from the generator passed in):
+
+* :class:`ParametricDetector` -- each pedestrian inside the sensor's range and field of view is detected
+  with probability ``1 - miss_prob`` at its true position plus Gaussian noise; false positives come as
+  per-frame clutter (a Poisson number, uniform over the sensed sector) and as persistent clutter sites
+  (fixed per episode, firing with a probability each frame), the kind a learned detector produces on
+  furniture and which, unlike per-frame clutter, survives a tracker's birth rule.
+* :class:`LidarDetector` -- a planar laser scanner: rays cast in the world's pymunk space
+  (``segment_query_first``), so pedestrians hide each other and walls and pillars, range noise per ray;
+  returns are split into clusters at range jumps and every cluster of person-like width is a detection
+  (a DR-SPAAM-like classifier reduced to its geometry), so pillar corners and broken-up wall pieces give
+  the false positives.
+
+A detection's ``source`` is the index of the pedestrian it came from, or -1 for clutter; it is bookkeeping
+for ``info["perception"]`` and never reaches the tracker or the observation.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+import pymunk
+
+#: a query posing as a sensor sees agents (category 01) and obstacles (category 10) alike
+_SENSOR_FILTER = pymunk.ShapeFilter(categories=0b11, mask=0b11)
+#: rays start this far outside the robot's disc so that they never report the robot itself (m)
+_RAY_START_MARGIN = 1e-3
+
+
+class Detections(NamedTuple):
+    """One frame of detections in the world frame."""
+
+    positions: np.ndarray  # (K, 2)
+    sources: np.ndarray  # (K,) index of the true pedestrian, -1 for clutter
+
+    @staticmethod
+    def empty() -> Detections:
+        return Detections(np.zeros((0, 2)), np.zeros(0, dtype=np.int64))
+
+
+def _check_probability(name: str, value: float) -> float:
+    value = float(value)
+    if not 0.0 <= value <= 1.0:
+        raise ValueError(f"{name} must be a probability in [0, 1], got {value}")
+    return value
+
+
+def _check_non_negative(name: str, value: float) -> float:
+    value = float(value)
+    if not value >= 0.0:  # also refuses NaN
+        raise ValueError(f"{name} must be >= 0, got {value}")
+    return value
+
+
+def _check_positive(name: str, value: float) -> float:
+    value = float(value)
+    if not value > 0.0:
+        raise ValueError(f"{name} must be > 0, got {value}")
+    return value
+
+
+def _check_fov(fov_deg: float) -> float:
+    fov_deg = float(fov_deg)
+    if not 0.0 < fov_deg <= 360.0:
+        raise ValueError(f"fov_deg must be in (0, 360], got {fov_deg}")
+    return fov_deg
+
+
+def in_view(offsets: np.ndarray, heading: float, max_range: float, fov_deg: float) -> np.ndarray:
+    """(K,) whether world offsets (K, 2) from the sensor lie within its range and field of view.
+
+    :param heading: direction the sensor faces (rad, world frame); the field of view is centred on it.
+    """
+    dist = np.hypot(offsets[:, 0], offsets[:, 1])
+    inside = dist <= max_range
+    if fov_deg < 360.0:
+        bearing = np.arctan2(offsets[:, 1], offsets[:, 0]) - heading
+        bearing = (bearing + np.pi) % (2 * np.pi) - np.pi
+        inside &= np.abs(bearing) <= math.radians(fov_deg) / 2
+    return inside
+
+
+def _sample_sector(rng: np.random.Generator, count: int, max_range: float, fov_deg: float) -> np.ndarray:
+    """``count`` points uniform over the sensed sector (area-uniform), as offsets for heading 0."""
+    half = math.radians(fov_deg) / 2
+    radius = max_range * np.sqrt(rng.random(count))
+    angle = rng.uniform(-half, half, count)
+    return np.stack([radius * np.cos(angle), radius * np.sin(angle)], axis=1)
+
+
+def _rotate(offsets: np.ndarray, angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    return np.stack([offsets[:, 0] * c - offsets[:, 1] * s, offsets[:, 0] * s + offsets[:, 1] * c], axis=1)
+
+
+@dataclass(frozen=True)
+class ParametricDetector:
+    """Detections drawn from a noise model around the true positions.
+
+    :param position_std: standard deviation of the Gaussian position noise per axis (m).
+    :param miss_prob: probability that a visible pedestrian is not detected in a frame.
+    :param clutter_rate: mean number of per-frame false positives (Poisson) over the sensed sector.
+    :param static_clutter: number of persistent clutter sites per episode, placed uniformly in the
+        sector around the robot's start and fixed in the world.
+    :param static_clutter_prob: probability that a site inside the field of view fires in a frame.
+    :param max_range: sensing range (m).
+    :param fov_deg: field of view (degrees), centred on the robot's heading (the goal direction).
+    """
+
+    position_std: float = 0.0
+    miss_prob: float = 0.0
+    clutter_rate: float = 0.0
+    static_clutter: int = 0
+    static_clutter_prob: float = 0.0
+    max_range: float = math.inf
+    fov_deg: float = 360.0
+
+    def __post_init__(self) -> None:
+        _check_non_negative("position_std", self.position_std)
+        _check_probability("miss_prob", self.miss_prob)
+        _check_non_negative("clutter_rate", self.clutter_rate)
+        if int(self.static_clutter) != self.static_clutter or self.static_clutter < 0:
+            raise ValueError(f"static_clutter must be a non-negative integer, got {self.static_clutter}")
+        _check_probability("static_clutter_prob", self.static_clutter_prob)
+        _check_positive("max_range", self.max_range)
+        _check_fov(self.fov_deg)
+        if (self.clutter_rate > 0 or self.static_clutter > 0) and not math.isfinite(self.max_range):
+            raise ValueError("clutter needs a finite max_range: false positives are spread over the sector")
+
+    def start(self, rng: np.random.Generator, robot_position: np.ndarray, heading: float) -> np.ndarray:
+        """Draw this episode's persistent clutter sites (world frame, (S, 2))."""
+        if self.static_clutter == 0:
+            return np.zeros((0, 2))
+        offsets = _sample_sector(rng, int(self.static_clutter), self.max_range, 360.0)
+        return np.asarray(robot_position, dtype=np.float64) + offsets
+
+    def detect(
+        self,
+        rng: np.random.Generator,
+        robot_position: np.ndarray,
+        heading: float,
+        human_positions: np.ndarray,
+        sites: np.ndarray,
+        world=None,
+    ) -> Detections:
+        """One frame of detections.
+
+        :param rng: the perception's generator (all randomness is drawn from it).
+        :param robot_position: (2,) sensor position (world frame).
+        :param heading: sensor heading (rad).
+        :param human_positions: (n, 2) true pedestrian positions.
+        :param sites: (S, 2) this episode's persistent clutter sites (from :meth:`start`).
+        :param world: unused (the LiDAR needs it); accepted so both detectors share one call.
+        """
+        robot_position = np.asarray(robot_position, dtype=np.float64)
+        visible = in_view(human_positions - robot_position, heading, self.max_range, self.fov_deg)
+        detected = visible & (rng.random(len(human_positions)) >= self.miss_prob)
+        sources = np.flatnonzero(detected)
+        positions = human_positions[sources] + rng.normal(0.0, 1.0, (len(sources), 2)) * self.position_std
+        parts, labels = [positions], [sources]
+        if self.clutter_rate > 0:
+            count = int(rng.poisson(self.clutter_rate))
+            offsets = _rotate(_sample_sector(rng, count, self.max_range, self.fov_deg), heading)
+            parts.append(robot_position + offsets)
+            labels.append(np.full(count, -1))
+        if len(sites):
+            seen = in_view(sites - robot_position, heading, self.max_range, self.fov_deg)
+            fire = seen & (rng.random(len(sites)) < self.static_clutter_prob)
+            noise = rng.normal(0.0, 1.0, (int(fire.sum()), 2)) * self.position_std
+            parts.append(sites[fire] + noise)
+            labels.append(np.full(int(fire.sum()), -1))
+        return Detections(np.concatenate(parts).reshape(-1, 2), np.concatenate(labels).astype(np.int64))
+
+
+@dataclass(frozen=True)
+class LidarDetector:
+    """A planar LiDAR whose returns are clustered into person detections.
+
+    :param n_rays: rays per scan, evenly spread over the field of view.
+    :param max_range: range of a ray (m); rays that hit nothing return nothing.
+    :param fov_deg: field of view (degrees), centred on the robot's heading.
+    :param range_std: Gaussian noise on each ray's measured range (m).
+    :param cluster_gap: consecutive returns further apart than this start a new cluster (m).
+    :param min_points: clusters with fewer returns are dropped (too few points to classify).
+    :param min_width: narrowest cluster taken for a person (m): clusters are at least one return wide.
+    :param max_width: widest cluster taken for a person (m); walls give wider clusters.
+    :param person_radius: radius assumed when pushing a cluster's centroid back to a person's centre (m).
+    :param miss_prob: probability that the classifier rejects a person-like cluster.
+    """
+
+    n_rays: int = 360
+    max_range: float = 10.0
+    fov_deg: float = 360.0
+    range_std: float = 0.02
+    cluster_gap: float = 0.25
+    min_points: int = 2
+    min_width: float = 0.0
+    max_width: float = 0.9
+    person_radius: float = 0.3
+    miss_prob: float = 0.0
+
+    def __post_init__(self) -> None:
+        if int(self.n_rays) != self.n_rays or self.n_rays < 1:
+            raise ValueError(f"n_rays must be a positive integer, got {self.n_rays}")
+        if int(self.min_points) != self.min_points or self.min_points < 1:
+            raise ValueError(f"min_points must be a positive integer, got {self.min_points}")
+        _check_positive("max_range", self.max_range)
+        if not math.isfinite(self.max_range):
+            raise ValueError("a LiDAR needs a finite max_range")
+        _check_fov(self.fov_deg)
+        _check_non_negative("range_std", self.range_std)
+        _check_positive("cluster_gap", self.cluster_gap)
+        _check_non_negative("min_width", self.min_width)
+        _check_positive("max_width", self.max_width)
+        if self.min_width > self.max_width:
+            raise ValueError(f"min_width ({self.min_width}) must not exceed max_width ({self.max_width})")
+        _check_non_negative("person_radius", self.person_radius)
+        _check_probability("miss_prob", self.miss_prob)
+
+    def start(self, rng: np.random.Generator, robot_position: np.ndarray, heading: float) -> np.ndarray:
+        """No per-episode state: clutter comes from the map."""
+        return np.zeros((0, 2))
+
+    def ray_angles(self, heading: float) -> np.ndarray:
+        """World-frame directions of the scan's rays, in scan order."""
+        fov = math.radians(self.fov_deg)
+        if self.fov_deg >= 360.0:
+            return heading - math.pi + fov * np.arange(self.n_rays) / self.n_rays
+        return heading - fov / 2 + fov * (np.arange(self.n_rays) + 0.5) / self.n_rays
+
+    def scan(
+        self, world, rng: np.random.Generator, heading: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Cast the rays: (ranges (R,), inf where nothing was hit; hit agent index (R,), -1 for obstacles
+        and misses; ray angles (R,)). The robot is agent 0 and its own disc is never reported."""
+        robot = world.bodies[0].position
+        start_dist = world.agent_shapes[0].radius + _RAY_START_MARGIN
+        angles = self.ray_angles(heading)
+        ranges = np.full(len(angles), np.inf)
+        hits = np.full(len(angles), -1, dtype=np.int64)
+        query = world.space.segment_query_first
+        x0, y0 = float(robot[0]), float(robot[1])
+        for k, (c, s) in enumerate(zip(np.cos(angles).tolist(), np.sin(angles).tolist(), strict=True)):
+            start = (x0 + start_dist * c, y0 + start_dist * s)
+            info = query(start, (x0 + self.max_range * c, y0 + self.max_range * s), 0.0, _SENSOR_FILTER)
+            if info is None:
+                continue
+            ranges[k] = start_dist + info.alpha * (self.max_range - start_dist)
+            hits[k] = getattr(info.shape, "agent_index", -1)
+        hit = np.isfinite(ranges)
+        ranges[hit] += rng.normal(0.0, self.range_std, int(hit.sum())) if self.range_std > 0 else 0.0
+        return ranges, hits, angles
+
+    def detect(
+        self,
+        rng: np.random.Generator,
+        robot_position: np.ndarray,
+        heading: float,
+        human_positions: np.ndarray,
+        sites: np.ndarray,
+        world=None,
+    ) -> Detections:
+        """One scan's person detections (see :meth:`ParametricDetector.detect` for the arguments); needs
+        the pymunk ``world``, whose agent 0 is the robot."""
+        if world is None:
+            raise ValueError("the LiDAR detector casts rays in the world: pass world=env.unwrapped.world")
+        ranges, hits, angles = self.scan(world, rng, heading)
+        robot_position = np.asarray(robot_position, dtype=np.float64)
+        points = robot_position + ranges[:, None] * np.stack([np.cos(angles), np.sin(angles)], axis=1)
+        positions, sources = [], []
+        for rays in self._clusters(points, np.isfinite(ranges)):
+            cluster = points[rays]
+            width = float(np.hypot(*(cluster[-1] - cluster[0])))
+            if len(rays) < self.min_points or not self.min_width <= width <= self.max_width:
+                continue
+            centroid = cluster.mean(axis=0)
+            away = centroid - robot_position
+            # the returns lie on the near side of the body: its centre is one radius further away
+            centre = centroid + away / max(float(np.hypot(*away)), 1e-9) * self.person_radius
+            labels = hits[rays]
+            people = labels[labels > 0]
+            positions.append(centre)
+            sources.append(int(np.bincount(people).argmax()) - 1 if len(people) * 2 > len(labels) else -1)
+        if not positions:
+            return Detections.empty()
+        keep = rng.random(len(positions)) >= self.miss_prob
+        return Detections(np.asarray(positions)[keep], np.asarray(sources, dtype=np.int64)[keep])
+
+    def _clusters(self, points: np.ndarray, valid: np.ndarray) -> list[np.ndarray]:
+        """Runs of consecutive valid returns whose neighbours are closer than ``cluster_gap``; a full
+        circle scan joins its last run to its first."""
+        index = np.flatnonzero(valid)
+        if len(index) == 0:
+            return []
+        gaps = np.hypot(*(points[index[1:]] - points[index[:-1]]).T)
+        breaks = (gaps > self.cluster_gap) | (np.diff(index) > 1)
+        runs = np.split(index, np.flatnonzero(breaks) + 1)
+        wraps = self.fov_deg >= 360.0 and len(runs) > 1 and index[0] == 0 and index[-1] == self.n_rays - 1
+        if wraps and np.hypot(*(points[index[0]] - points[index[-1]])) <= self.cluster_gap:
+            runs = [np.concatenate([runs[-1], runs[0]])] + runs[1:-1]
+        return runs

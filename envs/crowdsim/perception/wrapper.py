@@ -1,0 +1,186 @@
+"""``PerceivedCrowd``: the robot sees its tracked crowd instead of the simulator's true one."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields, replace
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from crowdsim.observation import build_observation
+from crowdsim.perception.detector import Detections
+from crowdsim.perception.presets import PerceptionConfig, perception_config
+from crowdsim.perception.tracker import MultiObjectTracker, Tracks
+
+
+@dataclass(frozen=True, eq=False)
+class PerceptionInfo:
+    """What perception did this step (world frame), in ``info["perception"]``.
+
+    ``missed`` counts true pedestrians no confirmed track follows; ``false_tracks`` counts confirmed tracks
+    whose last detection was clutter.
+    """
+
+    detections: np.ndarray  # (K, 2)
+    detection_sources: np.ndarray  # (K,) pedestrian index, -1 for clutter
+    track_ids: np.ndarray  # (N,)
+    track_positions: np.ndarray  # (N, 2)
+    track_velocities: np.ndarray  # (N, 2)
+    track_sources: np.ndarray  # (N,)
+    missed: int
+    false_tracks: int
+
+    def __eq__(self, other: object) -> bool:
+        # value equality over the arrays (gymnasium's checker compares infos of identical resets)
+        if not isinstance(other, PerceptionInfo):
+            return NotImplemented
+        return all(np.array_equal(getattr(self, f.name), getattr(other, f.name)) for f in fields(self))
+
+    __hash__ = None
+
+    @property
+    def n_detections(self) -> int:
+        return len(self.detections)
+
+    @property
+    def n_tracks(self) -> int:
+        return len(self.track_ids)
+
+
+def _truth_tracks(state: dict) -> tuple[Detections, Tracks]:
+    n = len(state["human_positions"])
+    index = np.arange(n)
+    detections = Detections(state["human_positions"].copy(), index)
+    tracks = Tracks(
+        index, state["human_positions"].copy(), state["human_velocities"].copy(), np.zeros(n, np.int64), index
+    )
+    return detections, tracks
+
+
+class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
+    """Replace the true crowd in a crowdsim observation by the crowd a detector and tracker report.
+
+    Each step the detector looks at the world (true positions, or LiDAR rays in the pymunk space), the
+    tracker updates its tracks, and the ``humans`` rows are rebuilt from the confirmed tracks with
+    :func:`crowdsim.observation.build_observation` -- the nearest ``max_humans`` of them; fewer tracks leave
+    padded rows. The robot's own state and the static map stay exact (odometry and a known map). The
+    observation space is the wrapped env's.
+
+    Perception draws from its own generator, seeded by ``seed`` and the episode's case seed, so a case is
+    perceived the same way whatever ran before it.
+
+    :param env: a crowdsim environment (``env.unwrapped`` has ``state()`` and ``world``).
+    :param level: a preset of :data:`crowdsim.perception.PRESETS` or a :class:`PerceptionConfig`.
+    :param seed: seed of the perception noise.
+    :param params: overrides of the level's detector and tracker fields (``miss_prob=0.2``, ``birth_hits=2``).
+
+    Example::
+
+        env = PerceivedCrowd(gym.make("crowdsim/CircleCrossing-v0"), level="paper", miss_prob=0.2)
+        obs, info = env.reset(seed=1000)
+        obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+        info["perception"].n_tracks
+    """
+
+    def __init__(
+        self, env: gym.Env, level: str | PerceptionConfig = "paper", seed: int = 0, **params: Any
+    ) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self, level=level, seed=seed, **params)
+        gym.ObservationWrapper.__init__(self, env)
+        base = env.unwrapped
+        if not (hasattr(base, "state") and hasattr(base, "config")):
+            raise TypeError(f"PerceivedCrowd needs a crowdsim environment, got {type(base).__name__}")
+        if int(seed) != seed or seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+        config = perception_config(level, **params)
+        dt = float(base.config.time_step)
+        self.config = replace(config, tracker=replace(config.tracker, dt=dt))
+        self.level = level if isinstance(level, str) else "custom"
+        self.seed = int(seed)
+        self.max_humans = int(base.config.max_humans)
+        self.tracker = MultiObjectTracker(self.config.tracker)
+        self.last: PerceptionInfo | None = None
+        self._rng = np.random.default_rng(self.seed)
+        self._sites = np.zeros((0, 2))
+        self._episodes = 0
+
+    # -- gymnasium ----------------------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        case_seed = info.get("case_seed")
+        # a layout reset has no case seed: count episodes instead, still deterministic per wrapper seed
+        key = [self.seed, 0, int(case_seed)] if case_seed is not None else [self.seed, 1, self._episodes]
+        self._episodes += 1
+        self._rng = np.random.default_rng(key)
+        self.tracker.reset()
+        state = self.env.unwrapped.state()
+        if self.config.detector is not None:
+            self._sites = self.config.detector.start(self._rng, state["robot_position"], _heading(state))
+            for _ in range(self.config.warmup):
+                self.perceive(state)
+        return self.observation(obs), {**info, "perception": self.last}
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return self.observation(obs), reward, terminated, truncated, {**info, "perception": self.last}
+
+    def observation(self, observation: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Perceive the current world and rebuild the crowd rows of ``observation`` from the tracks."""
+        state = self.env.unwrapped.state()
+        detections, tracks = self.perceive(state)
+        self.last = _info(detections, tracks, len(state["human_positions"]))
+        return self.crowd_observation(observation, state, tracks)
+
+    # -- perception ---------------------------------------------------------------------------------------
+    def perceive(self, state: dict) -> tuple[Detections, Tracks]:
+        """Detect and track one frame of the world ``state`` (``env.unwrapped.state()``)."""
+        if self.config.detector is None:
+            return _truth_tracks(state)
+        world = self.env.unwrapped.world if hasattr(self.env.unwrapped, "world") else None
+        detections = self.config.detector.detect(
+            self._rng, state["robot_position"], _heading(state), state["human_positions"], self._sites, world
+        )
+        return detections, self.tracker.step(detections.positions, detections.sources)
+
+    def crowd_observation(self, observation: dict, state: dict, tracks: Tracks) -> dict[str, np.ndarray]:
+        """``observation`` with its ``humans`` and ``mask`` built from ``tracks`` (nearest first if too many)."""
+        positions, velocities = tracks.positions, tracks.velocities
+        if len(positions) > self.max_humans:
+            keep = np.argsort(np.hypot(*(positions - state["robot_position"]).T), kind="stable")[
+                : self.max_humans
+            ]
+            positions, velocities = positions[keep], velocities[keep]
+        radii = np.full(len(positions), self.config.track_radius)
+        if self.config.detector is None:
+            radii = state["human_radii"]
+        built = build_observation(
+            np.concatenate([state["robot_position"][None], positions])[None],
+            np.concatenate([state["robot_velocity"][None], velocities])[None],
+            np.concatenate([[state["robot_radius"]], radii])[None],
+            state["robot_goal"][None],
+            np.asarray([observation["robot"][1]], dtype=np.float64),
+            self.max_humans,
+        )
+        return {**observation, "humans": built["humans"][0], "mask": built["mask"][0]}
+
+
+def _heading(state: dict) -> float:
+    """The robot faces its goal (the observation's x axis): the sensor's field of view is centred there."""
+    delta = state["robot_goal"] - state["robot_position"]
+    return math.atan2(float(delta[1]), float(delta[0]))
+
+
+def _info(detections: Detections, tracks: Tracks, n_humans: int) -> PerceptionInfo:
+    followed = np.unique(tracks.sources[tracks.sources >= 0])
+    return PerceptionInfo(
+        detections=detections.positions,
+        detection_sources=detections.sources,
+        track_ids=tracks.ids,
+        track_positions=tracks.positions,
+        track_velocities=tracks.velocities,
+        track_sources=tracks.sources,
+        missed=int(n_humans - len(followed)),
+        false_tracks=int((tracks.sources < 0).sum()),
+    )

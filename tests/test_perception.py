@@ -1,0 +1,244 @@
+"""crowdsim.perception: the tracker's guarantees, the detectors, the wrapper's contract and its errors."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import crowdsim  # noqa: F401  (registers the environments)
+from crowdsim import ORCAPolicy
+from crowdsim.perception import (
+    PRESETS,
+    LidarDetector,
+    MultiObjectTracker,
+    ParametricDetector,
+    PerceivedCrowd,
+    TrackerConfig,
+    perceived_rollout,
+)
+from crowdsim.rollout import summarize
+
+DT = 0.25
+
+
+def _walkers(steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """Three pedestrians at constant velocity: positions (steps, 3, 2) and their velocities (3, 2)."""
+    start = np.array([[0.0, 0.0], [3.0, 1.0], [-2.0, 4.0]])
+    velocity = np.array([[1.0, 0.0], [-0.5, 0.7], [0.2, -0.9]])
+    return start + DT * np.arange(steps)[:, None, None] * velocity, velocity
+
+
+def _matched(tracks, truth: np.ndarray) -> np.ndarray:
+    """Track indices ordered like the true pedestrians (nearest track to each)."""
+    distance = np.hypot(*(tracks.positions[:, None] - truth[None]).transpose(2, 0, 1))
+    return distance.argmin(axis=0)
+
+
+def test_tracker_recovers_positions_and_velocities_on_clean_input():
+    positions, velocity = _walkers(20)
+    tracker = MultiObjectTracker(dt=DT, measurement_std=0.05, birth_hits=3, death_misses=2)
+    for frame in positions:
+        tracks = tracker.step(frame)
+    assert len(tracks.ids) == 3
+    order = _matched(tracks, positions[-1])
+    # stated tolerances after 20 clean frames: 1 cm in position, 5 cm/s in velocity
+    np.testing.assert_allclose(tracks.positions[order], positions[-1], atol=0.01)
+    np.testing.assert_allclose(tracks.velocities[order], velocity, atol=0.05)
+
+
+def test_tracks_are_confirmed_after_k_hits_only():
+    positions, _ = _walkers(5)
+    tracker = MultiObjectTracker(dt=DT, birth_hits=3)
+    counts = [len(tracker.step(frame).ids) for frame in positions]
+    assert counts == [0, 0, 3, 3, 3]
+
+
+def test_false_positives_shorter_than_k_frames_never_become_tracks():
+    positions, _ = _walkers(30)
+    rng = np.random.default_rng(0)
+    k = 3
+    tracker = MultiObjectTracker(dt=DT, birth_hits=k, death_misses=3)
+    ghost = None
+    for t, frame in enumerate(positions):
+        # a ghost appears at a fresh place, stays k - 1 frames, then jumps elsewhere
+        if t % (k - 1) == 0:
+            ghost = rng.uniform(10.0, 20.0, 2) * rng.choice([-1, 1], 2)
+        tracks = tracker.step(np.vstack([frame, ghost]), np.array([0, 1, 2, -1]))
+        assert (tracks.sources >= 0).all(), f"a clutter detection became a track at frame {t}"
+    assert len(tracks.ids) == 3
+
+
+def test_missed_pedestrian_is_carried_by_prediction_for_m_frames():
+    m = 4
+    positions, velocity = _walkers(30)
+    tracker = MultiObjectTracker(dt=DT, measurement_std=0.05, birth_hits=2, death_misses=m)
+    for frame in positions[:15]:
+        tracks = tracker.step(frame)
+    lost_id = tracks.ids[_matched(tracks, positions[14])[0]]
+    for t in range(15, 15 + m):
+        tracks = tracker.step(positions[t, 1:])  # pedestrian 0 is not detected
+        assert lost_id in tracks.ids, f"track dropped after {t - 14} misses (m = {m})"
+        carried = tracks.positions[list(tracks.ids).index(lost_id)]
+        np.testing.assert_allclose(carried, positions[t, 0], atol=0.05)  # predicted along its velocity
+    tracks = tracker.step(positions[15 + m, 1:])
+    assert lost_id not in tracks.ids
+
+
+def test_parametric_detector_is_deterministic_per_seed():
+    detector = PRESETS["harsh"].detector
+    humans = _walkers(1)[0][0]
+
+    def frames(seed):
+        rng = np.random.default_rng(seed)
+        sites = detector.start(rng, np.zeros(2), 0.0)
+        return [detector.detect(rng, np.zeros(2), 0.0, humans, sites) for _ in range(5)]
+
+    first, again, other = frames(3), frames(3), frames(4)
+    for a, b in zip(first, again, strict=True):
+        np.testing.assert_array_equal(a.positions, b.positions)
+    assert any(
+        len(a.positions) != len(b.positions) or not np.allclose(a.positions, b.positions)
+        for a, b in zip(first, other, strict=True)
+    )
+
+
+def test_parametric_detector_respects_range_and_field_of_view():
+    detector = ParametricDetector(max_range=5.0, fov_deg=90.0)
+    humans = np.array([[3.0, 0.0], [0.0, 3.0], [-3.0, 0.0], [6.0, 0.0], [2.0, 1.0]])
+    found = detector.detect(np.random.default_rng(0), np.zeros(2), 0.0, humans, np.zeros((0, 2)))
+    assert sorted(found.sources.tolist()) == [0, 4]
+
+
+@pytest.mark.parametrize("level", ["none", "paper", "lidar"])
+def test_wrapper_passes_check_env_and_keeps_the_space(level):
+    base = gym.make("crowdsim/CircleCrossing-v0")
+    env = PerceivedCrowd(base, level=level)
+    assert env.observation_space == base.observation_space
+    check_env(env.unwrapped)
+    check_env(env, skip_render_check=True)
+    obs, info = env.reset(seed=1000)
+    assert env.observation_space.contains(obs)
+    assert info["perception"].n_tracks == obs["mask"].sum()
+
+
+def test_none_level_is_the_true_observation():
+    env = PerceivedCrowd(gym.make("crowdsim/CircleCrossing-v0"), level="none")
+    obs, _ = env.reset(seed=1003)
+    for _ in range(5):
+        obs, *_ = env.step(np.array([0.7, 0.1]))
+    truth = {k: v[0] for k, v in env.unwrapped.sim.observe().items()}
+    for key in truth:
+        np.testing.assert_array_equal(obs[key], truth[key])
+
+
+def test_wrapper_is_deterministic_per_seed_and_differs_across_seeds():
+    def run(seed):
+        env = PerceivedCrowd(gym.make("crowdsim/CircleCrossing-v0"), level="harsh", seed=seed)
+        obs, _ = env.reset(seed=1001)
+        out = [obs["humans"].copy()]
+        for _ in range(8):
+            obs, *_ = env.step(np.array([0.8, 0.0]))
+            out.append(obs["humans"].copy())
+        return np.stack(out)
+
+    np.testing.assert_array_equal(run(0), run(0))
+    assert not np.array_equal(run(0), run(1))
+
+
+def test_ideal_tracks_follow_the_true_crowd():
+    env = PerceivedCrowd(gym.make("crowdsim/CircleCrossing-v0"), level="ideal")
+    env.reset(seed=1002)
+    for _ in range(12):
+        _, _, terminated, truncated, info = env.step(np.array([0.5, 0.0]))
+    state = env.unwrapped.state()
+    perception = info["perception"]
+    assert perception.missed == 0 and perception.false_tracks == 0
+    order = perception.track_sources.argsort()
+    np.testing.assert_allclose(perception.track_positions[order], state["human_positions"], atol=0.05)
+    np.testing.assert_allclose(perception.track_velocities[order], state["human_velocities"], atol=0.25)
+
+
+def test_lidar_sees_people_and_turns_a_pillar_into_clutter_or_nothing():
+    env = PerceivedCrowd(gym.make("crowdsim/PillarCrossing-v0"), level="lidar")
+    _, info = env.reset(seed=1000)
+    detections = info["perception"]
+    assert detections.n_detections > 0
+    detector = env.config.detector
+    ranges, hits, _ = detector.scan(env.unwrapped.world, np.random.default_rng(0), 0.0)
+    assert (hits == -1).any() and (hits > 0).any()  # the pillar and pedestrians both reflect rays
+    assert np.nanmin(ranges) > env.unwrapped.state()["robot_radius"]  # never the robot itself
+
+
+def test_lidar_occlusion_hides_a_pedestrian_behind_another():
+    from crowdsim.scenarios import Layout
+
+    layout = Layout(
+        robot_start=np.array([0.0, -4.0]),
+        robot_goal=np.array([0.0, 4.0]),
+        robot_radius=0.3,
+        robot_v_pref=1.0,
+        human_starts=np.array([[0.0, -2.0], [0.0, 0.0]]),
+        human_goals=np.array([[0.0, -2.0], [0.0, 0.0]]),
+        human_radii=np.array([0.3, 0.3]),
+        human_v_prefs=np.array([1.0, 1.0]),
+    )
+    env = PerceivedCrowd(gym.make("crowdsim/CircleCrossing-v0", human_num=2), level="lidar", range_std=0.0)
+    _, info = env.reset(options={"layout": layout})
+    assert info["perception"].detection_sources.tolist() == [0]  # the far one is in the near one's shadow
+
+
+def test_perceived_rollout_gives_episodes_with_tracks():
+    episodes = perceived_rollout(
+        ORCAPolicy(), [1000, 1001], env_kwargs={"scenario": "circle_crossing"}, level="paper"
+    )
+    assert [e.case_seed for e in episodes] == [1000, 1001]
+    summary = summarize(episodes)
+    assert summary["episodes"] == 2
+    for episode in episodes:
+        steps = len(episode.rewards)
+        assert episode.robot.shape == (steps + 1, 2)
+        assert episode.extras["tracks"].shape == (steps, 5, 2)
+    none = perceived_rollout(ORCAPolicy(), [1000], env_kwargs={"scenario": "circle_crossing"}, level="none")
+    from crowdsim.rollout import rollout
+
+    clean = rollout(ORCAPolicy(), [1000], env_kwargs={"scenario": "circle_crossing"})
+    np.testing.assert_allclose(none[0].robot, clean[0].robot)
+
+
+@pytest.mark.parametrize(
+    ("params", "message"),
+    [
+        ({"miss_prob": 1.5}, "miss_prob"),
+        ({"miss_prob": -0.1}, "miss_prob"),
+        ({"clutter_rate": -1.0}, "clutter_rate"),
+        ({"position_std": -0.1}, "position_std"),
+        ({"static_clutter_prob": 2.0}, "static_clutter_prob"),
+        ({"fov_deg": 0.0}, "fov_deg"),
+        ({"birth_hits": 0}, "birth_hits"),
+        ({"death_misses": -1}, "death_misses"),
+        ({"measurement_std": 0.0}, "measurement_std"),
+        ({"warmup_frames": -1}, "warmup_frames"),
+        ({"bogus": 1}, "bogus"),
+    ],
+)
+def test_bad_parameters_are_clear_errors(params, message):
+    with pytest.raises(ValueError, match=message):
+        PerceivedCrowd(gym.make("crowdsim/CircleCrossing-v0"), level="paper", **params)
+
+
+def test_bad_levels_and_detector_arguments():
+    env = gym.make("crowdsim/CircleCrossing-v0")
+    with pytest.raises(ValueError, match="unknown perception level"):
+        PerceivedCrowd(env, level="foggy")
+    with pytest.raises(ValueError, match="takes no parameters"):
+        PerceivedCrowd(env, level="none", miss_prob=0.1)
+    with pytest.raises(TypeError, match="crowdsim environment"):
+        PerceivedCrowd(gym.make("CartPole-v1"))
+    with pytest.raises(ValueError, match="max_width"):
+        LidarDetector(min_width=1.0, max_width=0.5)
+    with pytest.raises(ValueError, match="finite max_range"):
+        ParametricDetector(clutter_rate=1.0)
+    with pytest.raises(ValueError, match="finite"):
+        MultiObjectTracker(TrackerConfig()).step(np.array([[np.nan, 0.0]]))
