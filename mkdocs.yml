@@ -57,6 +57,7 @@ nav:
       - AWAC: awac.md
       - Datasets: datasets.md
       - Administrator and shield: shield.md
+      - Perceived crowds: perception.md
   - Reproduction:
       - Running it: reproduce.md
       - Results: results.md
