@@ -1,59 +1,198 @@
-"""Simulator throughput: single-env steps/s, vector-env steps/s at B = 1, 64, 512, 500-case evaluation time.
+"""Simulator throughput against a CrowdNav-semantics reference loop on RVO2 (pyrvo), measured in the same run.
 
-Run: ``python benchmarks/bench_env.py``.  The vector figures are env-steps/s (B sub-env steps per call);
-the ratio column compares each with the single environment measured in the same run.
+The reference is what a CrowdNav-style environment does per step, in plain Python: every agent (robot and 5
+humans) owns a persistent RVO2 simulator (CrowdNav's ``policy/orca.py``) whose agents' positions, velocities
+and preferred velocities are overwritten every step before ``doStep``; the robot is driven by ORCA too; the
+episode logic (swept robot-human collision check, goal test, timeout, CrowdNav's reward) runs on Python
+floats. Its episodes start from the same test cases as ours.
+
+Rows (env-steps per second; ratio = against the reference loop):
+
+- one ``CrowdNavEnv`` driven by ``ORCAPolicy`` (observation -> predict -> step, as a user's loop does);
+- ``CrowdNavVectorEnv`` at B = 1, 64, 512 driven by ``ORCAPolicy`` on the batched observation;
+- a 500-case ORCA evaluation of circle crossing (``crowdsim.rollout.rollout``) against the reference loop
+  over the same 500 cases.
+
+Run: ``python benchmarks/bench_env.py [--seconds 3] [--cases 500]``.
 """
 
 from __future__ import annotations
 
+import argparse
+import math
 import time
 
-import numpy as np
-
-from crowdsim import CrowdNavEnv, CrowdNavVectorEnv, LinearPolicy, ORCAPolicy
+from crowdsim import CrowdNavEnv, CrowdNavVectorEnv, ORCAPolicy
+from crowdsim.batch import CrowdBatch
+from crowdsim.env import build_config
 from crowdsim.rollout import case_seeds, rollout
 
+# CrowdNav's ORCA settings (policy/orca.py) and episode constants (crowd_sim.py)
+NEIGHBOR_DIST, MAX_NEIGHBORS, TIME_HORIZON, TIME_HORIZON_OBST = 10.0, 10, 5.0, 5.0
+PADDING = 0.01
+TIME_STEP, TIME_LIMIT = 0.25, 30.0
+DISCOMFORT_DIST, SUCCESS_REWARD, COLLISION_PENALTY = 0.2, 1.0, -0.25
 
-def _single_env_rate(n_steps: int = 2000) -> float:
-    env = CrowdNavEnv()
-    env.reset(seed=1000)
-    action = np.array([0.6, 0.2])
+
+class ReferenceEpisode:
+    """One CrowdNav circle-crossing episode on pyrvo, all logic in Python (robot = agent 0, ORCA-driven)."""
+
+    def __init__(self, case_seed: int) -> None:
+        import pyrvo
+
+        layout = CrowdBatch(build_config("circle_crossing")).generate(case_seed)
+        self.pos = [tuple(map(float, layout.robot_start))] + [
+            tuple(map(float, p)) for p in layout.human_starts
+        ]
+        self.goals = [tuple(map(float, layout.robot_goal))] + [
+            tuple(map(float, g)) for g in layout.human_goals
+        ]
+        self.radii = [float(layout.robot_radius)] + [float(r) for r in layout.human_radii]
+        self.v_prefs = [float(layout.robot_v_pref)] + [float(v) for v in layout.human_v_prefs]
+        self.vel = [(0.0, 0.0)] * len(self.pos)
+        self.time = 0.0
+        # one persistent simulator per agent: itself first, then the others (CrowdNav's per-agent ORCA)
+        self.sims = []
+        n = len(self.pos)
+        for me in range(n):
+            sim = pyrvo.RVOSimulator(
+                TIME_STEP, NEIGHBOR_DIST, MAX_NEIGHBORS, TIME_HORIZON, TIME_HORIZON_OBST, 0.3, 1.0
+            )
+            order = [me] + [j for j in range(n) if j != me]
+            for k, j in enumerate(order):
+                speed = self.v_prefs[me] if k == 0 else 1.0
+                sim.add_agent(
+                    self.pos[j], NEIGHBOR_DIST, MAX_NEIGHBORS, TIME_HORIZON, TIME_HORIZON_OBST,
+                    self.radii[j] + PADDING, speed, self.vel[j],
+                )  # fmt: skip
+            self.sims.append((sim, order))
+
+    def _orca_velocity(self, me: int) -> tuple[float, float]:
+        sim, order = self.sims[me]
+        for k, j in enumerate(order):
+            sim.set_agent_position(k, self.pos[j])
+            sim.set_agent_velocity(k, self.vel[j])
+            sim.set_agent_pref_velocity(k, (0.0, 0.0))
+        gx, gy = self.goals[me][0] - self.pos[me][0], self.goals[me][1] - self.pos[me][1]
+        norm = math.hypot(gx, gy)
+        sim.set_agent_pref_velocity(0, (gx / norm, gy / norm) if norm > 1.0 else (gx, gy))
+        sim.do_step()
+        return sim.get_agent_velocity(0).to_tuple()
+
+    def step(self) -> tuple[float, bool, str]:
+        """One env step; returns (reward, done, outcome)."""
+        actions = [self._orca_velocity(i) for i in range(len(self.pos))]
+        (rx, ry), (vx, vy) = self.pos[0], actions[0]
+        dmin = math.inf
+        collision = False
+        for j in range(1, len(self.pos)):
+            px, py = self.pos[j][0] - rx, self.pos[j][1] - ry
+            ex = px + (self.vel[j][0] - vx) * TIME_STEP
+            ey = py + (self.vel[j][1] - vy) * TIME_STEP
+            sx, sy = ex - px, ey - py
+            length_sq = sx * sx + sy * sy
+            t = 0.0 if length_sq == 0 else max(0.0, min(1.0, -(px * sx + py * sy) / length_sq))
+            closest = math.hypot(px + t * sx, py + t * sy) - self.radii[j] - self.radii[0]
+            collision |= closest < 0
+            dmin = min(dmin, closest)
+        nx, ny = rx + vx * TIME_STEP, ry + vy * TIME_STEP
+        reached = math.hypot(nx - self.goals[0][0], ny - self.goals[0][1]) < self.radii[0]
+        if self.time >= TIME_LIMIT - 1:
+            reward, done, outcome = 0.0, True, "timeout"
+        elif collision:
+            reward, done, outcome = COLLISION_PENALTY, True, "collision"
+        elif reached:
+            reward, done, outcome = SUCCESS_REWARD, True, "success"
+        elif dmin < DISCOMFORT_DIST:
+            reward, done, outcome = (dmin - DISCOMFORT_DIST) * 0.5 * TIME_STEP, False, "running"
+        else:
+            reward, done, outcome = 0.0, False, "running"
+        self.pos = [(p[0] + a[0] * TIME_STEP, p[1] + a[1] * TIME_STEP) for p, a in zip(self.pos, actions)]
+        self.vel = actions
+        self.time += TIME_STEP
+        return reward, done, outcome
+
+
+def reference_rate(seconds: float) -> float:
+    """Reference env-steps/s over consecutive test cases."""
+    steps, case = 0, 1000
+    episode = ReferenceEpisode(case)
     start = time.perf_counter()
-    for _ in range(n_steps):
-        _, _, terminated, truncated, _ = env.step(action)
+    while time.perf_counter() - start < seconds:
+        _, done, _ = episode.step()
+        steps += 1
+        if done:
+            case += 1
+            episode = ReferenceEpisode(case)
+    return steps / (time.perf_counter() - start)
+
+
+def reference_evaluation(n_cases: int) -> tuple[float, list[str], list[float]]:
+    start = time.perf_counter()
+    outcomes, times = [], []
+    for seed in case_seeds(n_cases):
+        episode = ReferenceEpisode(seed)
+        done = False
+        while not done:
+            _, done, outcome = episode.step()
+        outcomes.append(outcome)
+        times.append(episode.time)
+    return time.perf_counter() - start, outcomes, times
+
+
+def single_env_rate(seconds: float) -> float:
+    env, policy = CrowdNavEnv(), ORCAPolicy()
+    obs, _ = env.reset(seed=1000)
+    steps = 0
+    start = time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        action, _ = policy.predict(obs)
+        obs, _, terminated, truncated, _ = env.step(action)
+        steps += 1
         if terminated or truncated:
-            env.reset()
-    return n_steps / (time.perf_counter() - start)
+            obs, _ = env.reset()
+    return steps / (time.perf_counter() - start)
 
 
-def _vector_env_rate(num_envs: int, n_calls: int) -> float:
-    venv = CrowdNavVectorEnv(num_envs)
-    venv.reset(seed=1000)
-    actions = np.tile([0.6, 0.2], (num_envs, 1))
+def vector_env_rate(num_envs: int, seconds: float) -> float:
+    venv, policy = CrowdNavVectorEnv(num_envs), ORCAPolicy()
+    obs, _ = venv.reset(seed=1000)
+    calls = 0
     start = time.perf_counter()
-    for _ in range(n_calls):
-        venv.step(actions)
-    return num_envs * n_calls / (time.perf_counter() - start)
-
-
-def _evaluation_time(policy, scenario: str) -> float:
-    start = time.perf_counter()
-    rollout(policy, case_seeds(500), env_kwargs={"scenario": scenario})
-    return time.perf_counter() - start
+    while time.perf_counter() - start < seconds:
+        actions, _ = policy.predict(obs)
+        obs, *_ = venv.step(actions)
+        calls += 1
+    return num_envs * calls / (time.perf_counter() - start)
 
 
 def main() -> None:
-    single = _single_env_rate()
-    print(f"single env (5 humans, ORCA humans):      {single:10.0f} steps/s   1.00x")
-    for num_envs, calls in ((1, 1000), (64, 200), (512, 40)):
-        rate = _vector_env_rate(num_envs, calls)
-        print(f"vector env B={num_envs:<4d}                      {rate:10.0f} steps/s {rate / single:6.2f}x")
-    for scenario in ("circle_crossing", "square_crossing"):
-        for policy in (ORCAPolicy(), LinearPolicy()):
-            seconds = _evaluation_time(policy, scenario)
-            print(
-                f"500-case evaluation {scenario:16s} {type(policy).__name__:12s} {seconds:6.2f} s (target < 5 s)"
-            )
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=3.0, help="timing budget per throughput row")
+    ap.add_argument("--cases", type=int, default=500, help="cases of the evaluation rows")
+    args = ap.parse_args()
+    single_env_rate(0.2)  # warm-up: loads the compiled kernels
+    ref = reference_rate(args.seconds)
+    print(f"{'':44s} {'env-steps/s':>12s} {'ratio':>7s}")
+    print(f"{'reference loop (CrowdNav logic on pyrvo)':44s} {ref:12.0f} {1.0:7.2f}x")
+    single = single_env_rate(args.seconds)
+    print(f"{'CrowdNavEnv + ORCAPolicy':44s} {single:12.0f} {single / ref:7.2f}x")
+    for num_envs in (1, 64, 512):
+        rate = vector_env_rate(num_envs, args.seconds)
+        label = f"CrowdNavVectorEnv B={num_envs} + ORCAPolicy"
+        print(f"{label:44s} {rate:12.0f} {rate / ref:7.2f}x")
+    ref_s, ref_outcomes, ref_times = reference_evaluation(args.cases)
+    start = time.perf_counter()
+    episodes = rollout(ORCAPolicy(), case_seeds(args.cases), env_kwargs={"scenario": "circle_crossing"})
+    ours_s = time.perf_counter() - start
+    same = sum(
+        a == e.outcome and abs(t - e.time) < 1e-6
+        for a, t, e in zip(ref_outcomes, ref_times, episodes, strict=True)
+    )
+    print(
+        f"{args.cases}-case ORCA evaluation, circle crossing: reference {ref_s:.2f} s, rollout {ours_s:.2f} s,"
+        f" {ref_s / ours_s:.2f}x; same outcome and time in {same}/{args.cases} cases"
+    )
 
 
 if __name__ == "__main__":

@@ -47,7 +47,7 @@ def _solve(scene: dict, **kw) -> np.ndarray:
 
 
 def _lines(scene: dict, **kw) -> dict:
-    return orca._orca_lines(
+    return orca.orca_lines(
         scene["positions"],
         scene["velocities"],
         scene["radii"],
@@ -113,19 +113,19 @@ def test_feasible_solutions_satisfy_all_lines_and_are_optimal():
     for _ in range(60):
         scene = _random_scene(rng, int(rng.integers(2, 7)), spread=4.0)
         d = _lines(scene)
-        n_slots = d["valid"].shape[1]
-        for row, agent in enumerate(d["rows"]):
-            if d["lp2_fail"][row] < n_slots:
+        n_slots = d.valid.shape[1]
+        for row, agent in enumerate(d.rows):
+            if d.lp2_fail[row] < n_slots:
                 continue
             n_feasible += 1
-            v = d["velocities"][row]
-            pen = _penetration(d["directions"][row], d["points"][row], v)[d["valid"][row]]
+            v = d.velocities[row]
+            pen = _penetration(d.directions[row], d.points[row], v)[d.valid[row]]
             assert (pen <= 1e-9).all()
             # optimality: no sampled feasible velocity is closer to the preferred one
             samples = disk * scene["max_speeds"][agent]
             samples = samples[np.hypot(*samples.T) <= scene["max_speeds"][agent]]
-            pen_s = _penetration(d["directions"][row][None], d["points"][row][None], samples[:, None])[
-                :, d["valid"][row]
+            pen_s = _penetration(d.directions[row][None], d.points[row][None], samples[:, None])[
+                :, d.valid[row]
             ]
             ok = samples[(pen_s <= 0).all(1)]
             pref = scene["pref_velocities"][agent]
@@ -141,8 +141,8 @@ def test_reciprocal_safety_of_feasible_pairs():
     for _ in range(80):
         scene = _random_scene(rng, int(rng.integers(2, 6)), spread=4.0)
         d = _lines(scene)
-        v = d["velocities"]
-        feasible = d["lp2_fail"] == d["valid"].shape[1]
+        v = d.velocities
+        feasible = d.lp2_fail == d.valid.shape[1]
         p, r = scene["positions"], scene["radii"]
         for a in range(len(p)):
             for b in range(a + 1, len(p)):
@@ -642,25 +642,25 @@ def _compare_with_rvo2(scene, d, rvo_vel, rvo_lines, stats, line_tol=1e-4):
     float32 than in float64. Those are accepted only when RVO2's own LP, transliterated sequentially in
     float64, gives our answer on our lines and differs by > 1e-4 from RVO2's float32 answer (on RVO2's lines
     or ours): i.e. the result is not determined to 1e-4 by float32 arithmetic. They are counted."""
-    n_slots = d["valid"].shape[1]
-    for row, i in enumerate(d["rows"]):
-        ours_lines = np.concatenate([d["directions"][row], d["points"][row]], 1)[d["valid"][row]]
+    n_slots = d.valid.shape[1]
+    for row, i in enumerate(d.rows):
+        ours_lines = np.concatenate([d.directions[row], d.points[row]], 1)[d.valid[row]]
         assert ours_lines.shape == rvo_lines[i].shape, (
             f"agent {i}: {len(ours_lines)} vs {len(rvo_lines[i])} lines"
         )
         if len(ours_lines):
             assert np.abs(ours_lines - rvo_lines[i]).max() <= line_tol
         stats["solves"] += 1
-        stats["lp3"] += int(d["lp2_fail"][row] < n_slots)
-        err = np.abs(d["velocities"][row] - rvo_vel[i]).max()
+        stats["lp3"] += int(d.lp2_fail[row] < n_slots)
+        err = np.abs(d.velocities[row] - rvo_vel[i]).max()
         if err <= 1e-4:
             stats["max_err"] = max(stats["max_err"], err)
             continue
-        n_obst = int(d["valid"][row][: d["n_obst"]].sum())
+        n_obst = int(d.valid[row][: d.n_obst].sum())
         radius, pref = scene["max_speeds"][i], scene["pref_velocities"][i]
         ref_ours = _reference_lp(ours_lines, n_obst, radius, pref)
         ref_rvo = _reference_lp(rvo_lines[i], n_obst, radius, pref)
-        assert np.abs(ref_ours - d["velocities"][row]).max() <= 1e-6, f"agent {i}: |dv| = {err:.2e}"
+        assert np.abs(ref_ours - d.velocities[row]).max() <= 1e-6, f"agent {i}: |dv| = {err:.2e}"
         assert max(np.abs(ref_ours - ref_rvo).max(), np.abs(ref_rvo - rvo_vel[i]).max()) > 1e-4
         stats["precision_cases"] += 1
 
@@ -739,7 +739,7 @@ def test_agrees_with_rvo2_with_obstacles():
         tau, tau_obst = float(_f32(rng.uniform(1, 6))), float(_f32(rng.uniform(0.5, 3)))
         rvo_vel, rvo_lines, _ = _rvo2(scene, 0.25, tau, 10.0, 10, tau_obst, _POLYGONS)
         d = _lines(scene, time_horizon=tau, obstacles=obstacles, time_horizon_obst=tau_obst)
-        n_obst_lines += int(d["valid"][:, : d["n_obst"]].sum())
+        n_obst_lines += int(d.valid[:, : d.n_obst].sum())
         _compare_with_rvo2(scene, d, rvo_vel, rvo_lines, stats)
     assert n_obst_lines > 800 and stats["lp3"] > 20
     assert stats["max_err"] <= 1e-4
@@ -805,7 +805,7 @@ def test_agrees_with_rvo2_at_obstacle_corners_and_segment_ends():
         )
         rvo_vel, rvo_lines, _ = _rvo2(scene, 0.25, 5.0, 10.0, 10, 5.0, seg)
         d = _lines(scene, obstacles=Obstacles(seg))
-        assert np.isfinite(d["velocities"]).all()
+        assert np.isfinite(d.velocities).all()
         _compare_with_rvo2(scene, d, rvo_vel, rvo_lines, stats)
     assert stats["max_err"] <= 1e-4 and stats["precision_cases"] == 0
 
@@ -822,12 +822,12 @@ def test_agrees_with_rvo2_on_exact_degenerate_lp():
         max_speeds=np.ones(3),
     )
     d = _lines(scene)
-    assert d["lp2_fail"][0] < d["valid"].shape[1]
+    assert d.lp2_fail[0] < d.valid.shape[1]
     rvo_vel, rvo_lines, _ = _rvo2(scene, 0.25, 5.0, 10.0, 10, 5.0)
     stats = dict(solves=0, lp3=0, precision_cases=0, max_err=0.0)
     _compare_with_rvo2(scene, d, rvo_vel, rvo_lines, stats)
     assert stats["precision_cases"] == 0
-    np.testing.assert_allclose(d["velocities"][0], [0.0, -1.0], atol=1e-12)
+    np.testing.assert_allclose(d.velocities[0], [0.0, -1.0], atol=1e-12)
 
 
 def test_multi_step_trajectory_matches_rvo2():

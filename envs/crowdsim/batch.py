@@ -24,7 +24,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from crowdsim import orca
+from crowdsim.actions import check_actions, limit_norm
 from crowdsim.observation import build_observation, goal_frame, to_world_frame
+from crowdsim.outcomes import COLLISION, OUTCOMES, RUNNING, SUCCESS, TIMEOUT, judge_step
 from crowdsim.policies import ORCA_RADIUS_PADDING
 from crowdsim.scenarios import DISCOMFORT_DIST, AgentSpec, Layout, Scenario
 from crowdsim.world import World
@@ -80,10 +82,69 @@ class CrowdConfig:
 
 @dataclass
 class StepResult:
-    rewards: np.ndarray  # (B,)
-    terminated: np.ndarray  # (B,) bool
-    truncated: np.ndarray  # (B,) bool
-    infos: list[dict]
+    """What one :meth:`CrowdBatch.step` did, as (B,) arrays; :meth:`info` gives env b's info dict."""
+
+    rewards: np.ndarray
+    terminated: np.ndarray  # bool
+    truncated: np.ndarray  # bool
+    active: np.ndarray  # bool: envs that were stepped (the others get an empty info)
+    outcome: np.ndarray  # int8 codes into crowdsim.outcomes.OUTCOMES
+    hit_human: np.ndarray  # bool
+    discomfort: np.ndarray  # bool
+    min_dist: np.ndarray  # closest robot-human gap during the step (inf without humans)
+    time: np.ndarray  # episode time after the step
+    human_overlaps: np.ndarray  # int
+    obstacle_contacts: np.ndarray  # int
+
+    def info(self, b: int) -> dict:
+        """Env b's info dict (empty for an env that was not stepped)."""
+        if not self.active[b]:
+            return {}
+        outcome = OUTCOMES[self.outcome[b]]
+        collision = outcome == "collision"
+        return {
+            "is_success": outcome == "success",
+            "collision": collision,
+            "timeout": outcome == "timeout",
+            "outcome": outcome,
+            "collision_with": ("human" if self.hit_human[b] else "obstacle") if collision else "",
+            "min_dist": float(self.min_dist[b]),
+            "discomfort": bool(self.discomfort[b]),
+            "time": float(self.time[b]),
+            "human_overlaps": int(self.human_overlaps[b]),
+            "obstacle_contacts": int(self.obstacle_contacts[b]),
+        }
+
+    @property
+    def infos(self) -> list[dict]:
+        return [self.info(b) for b in range(len(self.rewards))]
+
+    def batched_infos(self) -> dict:
+        """The infos of the stepped envs as a vector env reports them: key -> (B,) array, plus a "_key" mask
+        (what gymnasium's ``VectorEnv._add_info`` builds from the dicts, without building them)."""
+        mask = self.active
+        if not mask.any():
+            return {}
+        names = np.array(OUTCOMES, dtype=object)[self.outcome]
+        collision = (self.outcome == COLLISION) & mask
+        with_what = np.where(self.hit_human, "human", "obstacle").astype(object)
+        values = {
+            "is_success": (self.outcome == SUCCESS) & mask,
+            "collision": collision,
+            "timeout": (self.outcome == TIMEOUT) & mask,
+            "outcome": np.where(mask, names, None),
+            "collision_with": np.where(mask, np.where(collision, with_what, ""), None),
+            "min_dist": np.where(mask, self.min_dist, 0.0),
+            "discomfort": self.discomfort & mask,
+            "time": np.where(mask, self.time, 0.0),
+            "human_overlaps": np.where(mask, self.human_overlaps, 0).astype(np.int64),
+            "obstacle_contacts": np.where(mask, self.obstacle_contacts, 0).astype(np.int64),
+        }
+        infos: dict = {}
+        for key, value in values.items():
+            infos[key] = value
+            infos["_" + key] = mask.copy()
+        return infos
 
 
 class CrowdBatch:
@@ -162,17 +223,9 @@ class CrowdBatch:
     # -- actions ------------------------------------------------------------------------------------------
     def action_to_velocity(self, actions: np.ndarray, active: np.ndarray) -> np.ndarray:
         """Goal-frame actions (B, 2) in units of v_pref -> world velocities; longer than 1 is scaled to 1."""
-        actions = np.asarray(actions, dtype=np.float64)
-        if actions.shape != (self.num_envs, 2):
-            raise ValueError(f"actions must have shape {(self.num_envs, 2)}, got {actions.shape}")
-        actions = np.where(active[:, None], actions, 0.0)  # rows being reset may hold anything
-        if not np.all(np.isfinite(actions)):
-            bad = np.flatnonzero(~np.isfinite(actions).all(axis=1)).tolist()
-            raise ValueError(f"actions must be finite; got non-finite actions for env(s) {bad}")
-        norms = np.hypot(actions[:, 0], actions[:, 1])
-        scale = np.where(norms > 1.0, 1.0 / np.maximum(norms, 1e-12), 1.0)
+        actions = check_actions(actions, self.num_envs, ignore=~active)  # rows being reset may hold anything
         cos, sin = goal_frame(self.positions[:, 0], self.goals[:, 0])
-        return to_world_frame(actions * scale[:, None], cos, sin) * self.v_prefs[:, :1]
+        return to_world_frame(limit_norm(actions), cos, sin) * self.v_prefs[:, :1]
 
     def human_velocities(self, active: np.ndarray) -> np.ndarray:
         """Every human's ORCA velocity from the current snapshot, all envs in one call."""
@@ -205,66 +258,47 @@ class CrowdBatch:
         """
         cfg = self.config
         dt = cfg.time_step
-        active = np.ones(self.num_envs, dtype=bool) if active is None else np.asarray(active, dtype=bool)
+        n_envs = self.num_envs
+        active = np.ones(n_envs, dtype=bool) if active is None else np.asarray(active, dtype=bool)
         robot_vel = self.action_to_velocity(actions, active)
         new_vel = self.human_velocities(active)
         new_vel[:, 0] = robot_vel
+        hit_obstacle = np.zeros(n_envs, dtype=bool)
+        contacts = np.zeros(n_envs, dtype=np.int64)
+        if self.orca_obstacles is not None:
+            for b in np.flatnonzero(active):
+                hit_obstacle[b] = self.worlds[b].swept_hit(0, robot_vel[b] * dt)
 
-        dmin = _swept_min_separation(self.positions, self.velocities, self.radii, robot_vel, dt)
-        hit_human = dmin < 0
-        hit_obstacle = np.array(
-            [bool(active[b]) and world.swept_hit(0, robot_vel[b] * dt) for b, world in enumerate(self.worlds)]
-        )
-        next_robot = self.positions[:, 0] + robot_vel * dt
-        reached = np.hypot(*(next_robot - self.goals[:, 0]).T) < self.radii[:, 0]
-        timeout = self.time >= cfg.time_limit - 1
-        collision = ~timeout & (hit_human | hit_obstacle)
-        success = ~timeout & ~collision & reached
-        discomfort = ~timeout & ~collision & ~success & (dmin < cfg.discomfort_dist)
-
-        rewards = np.zeros(self.num_envs)
-        rewards[collision] = cfg.collision_penalty
-        rewards[success] = cfg.success_reward
-        penalty = (dmin - cfg.discomfort_dist) * cfg.discomfort_penalty_factor
-        if cfg.reward == "crowdnav":
-            penalty = penalty * dt  # CrowdNav's code scales the discomfort term by the time step
-        rewards[discomfort] = penalty[discomfort]
-        human_overlaps = _human_overlaps(self.positions, self.radii)
+        outcome = np.empty(n_envs, dtype=np.int8)
+        hit_human = np.empty(n_envs, dtype=bool)
+        discomfort = np.empty(n_envs, dtype=bool)
+        min_dist = np.empty(n_envs)
+        rewards = np.empty(n_envs)
+        overlaps = np.empty(n_envs, dtype=np.int64)
+        judge_step(
+            self.positions, self.velocities, self.radii, self.goals[:, 0], robot_vel, self.time, active,
+            hit_obstacle, dt, cfg.time_limit - 1, cfg.discomfort_dist, cfg.discomfort_penalty_factor,
+            cfg.reward == "crowdnav", cfg.success_reward, cfg.collision_penalty, outcome, hit_human, discomfort,
+            min_dist, rewards, overlaps,
+        )  # fmt: skip
 
         # everybody moves, also on terminal steps (CrowdNav), then time advances
-        infos: list[dict] = []
-        for b, world in enumerate(self.worlds):
-            if not active[b]:
-                infos.append({})
-                continue
-            self.positions[b] = world.step(new_vel[b])
-            self.velocities[b] = new_vel[b]
-            self.time[b] += dt
-            outcome = (
-                "timeout"
-                if timeout[b]
-                else "collision"
-                if collision[b]
-                else "success"
-                if success[b]
-                else "running"
-            )
-            infos.append(
-                {
-                    "is_success": bool(success[b]),
-                    "collision": bool(collision[b]),
-                    "timeout": bool(timeout[b]),
-                    "outcome": outcome,
-                    "collision_with": ("human" if hit_human[b] else "obstacle") if collision[b] else "",
-                    "min_dist": float(dmin[b]),
-                    "discomfort": bool(discomfort[b]),
-                    "time": float(self.time[b]),
-                    "human_overlaps": int(human_overlaps[b]),
-                    "obstacle_contacts": int(world.contact_counts.sum()),
-                }
-            )
-        rewards[~active] = 0.0
-        return StepResult(rewards, (collision | success) & active, timeout & active, infos)
+        if self.orca_obstacles is None:  # nothing to touch: p <- p + v dt in place (= every world's step)
+            moving = active[:, None, None]
+            np.add(self.positions, new_vel * dt, out=self.positions, where=moving)
+            np.copyto(self.velocities, new_vel, where=moving)
+        else:
+            for b in np.flatnonzero(active):
+                world = self.worlds[b]
+                world.step(new_vel[b])
+                self.velocities[b] = new_vel[b]
+                contacts[b] = world.contact_counts.sum()
+        np.add(self.time, dt, out=self.time, where=active)
+        done = outcome != RUNNING
+        return StepResult(
+            rewards, (done & (outcome != TIMEOUT)) & active, (outcome == TIMEOUT) & active, active, outcome,
+            hit_human, discomfort, min_dist, self.time.copy(), overlaps, contacts,
+        )  # fmt: skip
 
     def state(self, index: int) -> dict[str, np.ndarray]:
         """World-frame state of env ``index`` (for plotting and analysis)."""
@@ -279,42 +313,6 @@ class CrowdBatch:
             "human_radii": self.radii[index, 1:].copy(),
             "time": float(self.time[index]),
         }
-
-
-def _swept_min_separation(positions, velocities, radii, robot_vel, dt) -> np.ndarray:
-    """CrowdNav's collision test: closest approach of each human to the robot over the step, minus radii.
-
-    Relative motion uses the human's current (previous-step) velocity and the robot's action; the
-    minimum over humans is returned (B,), +inf without humans.
-    """
-    if positions.shape[1] == 1:
-        return np.full(len(positions), np.inf)
-    start = positions[:, 1:] - positions[:, :1]  # (B, n, 2)
-    end = start + (velocities[:, 1:] - robot_vel[:, None]) * dt
-    closest = _point_to_segment_distance(start, end)
-    return (closest - radii[:, 1:] - radii[:, :1]).min(axis=1)
-
-
-def _point_to_segment_distance(start: np.ndarray, end: np.ndarray) -> np.ndarray:
-    """Distance from the origin to segments start->end (CrowdNav's ``point_to_segment_dist``)."""
-    seg = end - start
-    length_sq = seg[..., 0] ** 2 + seg[..., 1] ** 2
-    t = np.where(length_sq > 0, -(start * seg).sum(axis=-1) / np.where(length_sq > 0, length_sq, 1.0), 0.0)
-    t = np.clip(t, 0.0, 1.0)
-    closest = start + t[..., None] * seg
-    return np.hypot(closest[..., 0], closest[..., 1])
-
-
-def _human_overlaps(positions: np.ndarray, radii: np.ndarray) -> np.ndarray:
-    """Number of overlapping human pairs per env (CrowdNav only logs these)."""
-    humans = positions[:, 1:]
-    if humans.shape[1] < 2:
-        return np.zeros(len(positions), dtype=np.int64)
-    diff = humans[:, :, None] - humans[:, None]
-    dist = np.hypot(diff[..., 0], diff[..., 1])
-    limit = radii[:, 1:, None] + radii[:, None, 1:]
-    upper = np.triu(np.ones(dist.shape[1:], dtype=bool), k=1)
-    return ((dist < limit) & upper).sum(axis=(1, 2))
 
 
 def polygon_edges(polygons: list[np.ndarray]) -> np.ndarray:

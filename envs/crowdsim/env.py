@@ -9,6 +9,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from crowdsim.actions import check_actions
 from crowdsim.batch import CrowdBatch, CrowdConfig, ORCAParams
 from crowdsim.observation import observation_space
 from crowdsim.scenarios import AgentSpec, Layout, make_scenario
@@ -149,15 +150,13 @@ class CrowdNavEnv(gym.Env):
     def step(self, action):
         if self._needs_reset:
             raise RuntimeError("call reset() before step() (and after an episode ends)")
-        action = np.asarray(action, dtype=np.float64)
-        if action.shape != (2,):
-            raise ValueError(f"action must have shape (2,), got {action.shape}")
+        action = check_actions(action)
         result = self.sim.step(action[None])
         terminated, truncated = bool(result.terminated[0]), bool(result.truncated[0])
         self._needs_reset = terminated or truncated
         if self.render_mode == "human":
             self.render()
-        return self._observation(), float(result.rewards[0]), terminated, truncated, result.infos[0]
+        return self._observation(), float(result.rewards[0]), terminated, truncated, result.info(0)
 
     def _observation(self) -> dict[str, np.ndarray]:
         return {key: value[0] for key, value in self.sim.observe().items()}

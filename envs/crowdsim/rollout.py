@@ -15,6 +15,7 @@ import numpy as np
 
 from crowdsim.batch import CrowdBatch, polygon_edges
 from crowdsim.env import build_config
+from crowdsim.outcomes import OUTCOMES
 
 #: test case i has seed 1000 + i (CrowdNav's case offset for the test phase)
 TEST_SEED_OFFSET = 1000
@@ -143,11 +144,11 @@ def _run_chunk(act: PolicyFn, seeds: list[int], config, on_step, record: bool, b
         result = sim.step(actions, active=active)
         positions.append(sim.positions.copy())
         rewards.append(result.rewards)
-        separations.append(np.array([info.get("min_dist", np.nan) for info in result.infos]))
+        separations.append(np.where(active, result.min_dist, np.nan))
         step += 1
         done = (result.terminated | result.truncated) & active
         for b in np.flatnonzero(done):
-            outcomes[b] = result.infos[b]["outcome"]
+            outcomes[b] = OUTCOMES[result.outcome[b]]
             end_step[b] = step
         active &= ~done
         if bar is not None and done.any():

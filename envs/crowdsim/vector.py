@@ -97,15 +97,14 @@ class CrowdNavVectorEnv(VectorEnv):
             raise ValueError(f"actions must have shape ({self.num_envs}, 2), got {np.shape(actions)}")
         resetting = self._pending_reset.copy()
         result = self.sim.step(actions, active=~resetting)
-        infos: dict = {}
-        for i in range(self.num_envs):
-            info = self._reset_slot(i, None) if resetting[i] else result.infos[i]
-            infos = self._add_info(infos, info, i)
+        infos = result.batched_infos()
+        for i in np.flatnonzero(resetting):
+            infos = self._add_info(infos, self._reset_slot(i, None), i)
         done = result.terminated | result.truncated
         if self.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP and done.any():
             final_obs = self.sim.observe()
             for i in np.flatnonzero(done):
-                final = {"final_obs": {k: v[i] for k, v in final_obs.items()}, "final_info": result.infos[i]}
+                final = {"final_obs": {k: v[i] for k, v in final_obs.items()}, "final_info": result.info(i)}
                 infos = self._add_info(infos, final, i)
                 self._reset_slot(i, None)
             self._pending_reset[:] = False

@@ -2,7 +2,10 @@
 
 Agents (robot = index 0, then humans) are kinematic circles: their motion is dictated by their commanded
 velocities (ORCA or the policy), which pymunk integrates exactly (p <- p + v dt, CrowdNav's holonomic
-update).  Static obstacles (pillars, walls) are static shapes.  From the space come
+update).  Static obstacles (pillars, walls) are static shapes.  In a world without obstacles nothing can
+touch (agents only collide with obstacles), so the step is that same update done on the positions array
+(bit-identical to pymunk's) and the bodies are moved there only when someone reads the space.  From the
+space come
 
 * the agents' positions (the space is the state; arrays are read back after each step),
 * clearance queries: signed distance from an agent's disc to the nearest obstacle,
@@ -32,7 +35,8 @@ WALL_RADIUS = 0.0
 class World:
     """Agents and static obstacles of one episode.
 
-    :param positions: (n_agents, 2) initial positions, robot first.
+    :param positions: (n_agents, 2) float64 positions, robot first. The world keeps this array as its state
+        and updates it in place on every step (a row of a batch's positions array stays that row).
     :param radii: (n_agents,) agent radii.
     :param obstacles: polygons (K, 2) counter-clockwise; K == 2 is a wall segment.
     :param dt: integration step (s).
@@ -40,10 +44,10 @@ class World:
 
     def __init__(self, positions: np.ndarray, radii: np.ndarray, obstacles: list[np.ndarray], dt: float):
         self.dt = float(dt)
-        self.space = pymunk.Space()
+        self._space = pymunk.Space()
         # metres, not pixels: pymunk's default slop of 0.1 would hide 10 cm overlaps
-        self.space.collision_slop = 1e-3
-        self.bodies: list[pymunk.Body] = []
+        self._space.collision_slop = 1e-3
+        self._bodies: list[pymunk.Body] = []
         self.agent_shapes: list[pymunk.Circle] = []
         self.obstacle_shapes: list[pymunk.Shape] = []
         self.contact_counts = np.zeros(len(positions), dtype=np.int64)
@@ -54,23 +58,40 @@ class World:
             shape.collision_type = AGENT_TYPE
             shape.filter = _AGENT_FILTER
             shape.agent_index = i
-            self.space.add(body, shape)
-            self.bodies.append(body)
+            self._space.add(body, shape)
+            self._bodies.append(body)
             self.agent_shapes.append(shape)
         for polygon in obstacles:
             self._add_obstacle(np.asarray(polygon, dtype=np.float64))
-        self.space.on_collision(AGENT_TYPE, OBSTACLE_TYPE, begin=self._on_agent_obstacle_contact)
-        self.positions = np.array(positions, dtype=np.float64)
+        self._space.on_collision(AGENT_TYPE, OBSTACLE_TYPE, begin=self._on_agent_obstacle_contact)
+        self.positions = positions if _is_float_rows(positions) else np.array(positions, dtype=np.float64)
+
+    @property
+    def space(self) -> pymunk.Space:
+        """The pymunk space, its bodies at the current positions."""
+        self._move_bodies()
+        return self._space
+
+    @property
+    def bodies(self) -> list[pymunk.Body]:
+        """The agents' kinematic bodies (robot first), at the current positions."""
+        self._move_bodies()
+        return self._bodies
+
+    def _move_bodies(self) -> None:
+        if not self.obstacle_shapes:  # the positions array leads, the bodies follow
+            for body, (x, y) in zip(self._bodies, self.positions.tolist(), strict=True):
+                body.position = (x, y)
 
     def _add_obstacle(self, polygon: np.ndarray) -> None:
-        body = self.space.static_body
+        body = self._space.static_body
         if len(polygon) == 2:
             shape: pymunk.Shape = pymunk.Segment(body, tuple(polygon[0]), tuple(polygon[1]), WALL_RADIUS)
         else:
             shape = pymunk.Poly(body, [tuple(v) for v in polygon], radius=0.0)
         shape.collision_type = OBSTACLE_TYPE
         shape.filter = _OBSTACLE_FILTER
-        self.space.add(shape)
+        self._space.add(shape)
         self.obstacle_shapes.append(shape)
 
     def _on_agent_obstacle_contact(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data) -> None:
@@ -86,11 +107,21 @@ class World:
 
     def step(self, velocities: np.ndarray) -> np.ndarray:
         """Move every agent with its velocity for one ``dt``; returns the new positions (n_agents, 2)."""
-        for body, velocity in zip(self.bodies, velocities.tolist(), strict=True):
+        if not self.obstacle_shapes:
+            self.advance(velocities)
+            return self.positions
+        for body, velocity in zip(self._bodies, velocities.tolist(), strict=True):
             body.velocity = velocity
-        self.space.step(self.dt)
-        self.positions = np.array([body.position for body in self.bodies], dtype=np.float64)
+        self._space.step(self.dt)
+        self.positions[:] = [body.position for body in self._bodies]
         return self.positions
+
+    def advance(self, velocities: np.ndarray) -> None:
+        """The step of a world without obstacles: ``p <- p + v dt`` on the positions (what pymunk computes
+        for kinematic bodies, to the bit); the bodies follow when the space is next read."""
+        if self.obstacle_shapes:
+            raise RuntimeError("a world with obstacles steps in pymunk (contacts): call step()")
+        self.positions += velocities * self.dt
 
     def clearance(self, index: int) -> float:
         """Signed gap between agent ``index``'s disc and the nearest obstacle (inf without obstacles)."""
@@ -113,3 +144,7 @@ class World:
         if start == end:
             return self.clearance(index) < 0
         return self.space.segment_query_first(start, end, radius, _OBSTACLES_ONLY) is not None
+
+
+def _is_float_rows(positions: np.ndarray) -> bool:
+    return isinstance(positions, np.ndarray) and positions.dtype == np.float64 and positions.ndim == 2

@@ -1,0 +1,100 @@
+"""CrowdNav's per-step episode rules (``crowd_sim.py::step``), compiled, for every environment of a batch.
+
+For each active environment: the swept robot-human collision check (closest approach over the step, with the
+humans' previous velocities and the robot's new one), the goal test on the robot's next position, the timeout
+(checked first), the discomfort penalty, the reward, and the number of overlapping human pairs (CrowdNav only
+logs these). Outcome codes index :data:`OUTCOMES`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+__all__ = ["OUTCOMES", "RUNNING", "SUCCESS", "COLLISION", "TIMEOUT", "judge_step"]
+
+OUTCOMES = ("running", "success", "collision", "timeout")
+RUNNING, SUCCESS, COLLISION, TIMEOUT = range(4)
+
+
+@njit(cache=True, error_model="numpy")
+def _closest_approach(sx: float, sy: float, ex: float, ey: float) -> float:
+    """Distance from the origin to the segment start -> end (CrowdNav's ``point_to_segment_dist``)."""
+    gx, gy = ex - sx, ey - sy
+    length_sq = gx * gx + gy * gy
+    t = -(sx * gx + sy * gy) / length_sq if length_sq > 0 else 0.0
+    t = min(max(t, 0.0), 1.0)
+    return math.hypot(sx + t * gx, sy + t * gy)
+
+
+@njit(cache=True, error_model="numpy")
+def judge_step(
+    positions: np.ndarray,
+    velocities: np.ndarray,
+    radii: np.ndarray,
+    robot_goals: np.ndarray,
+    robot_vel: np.ndarray,
+    time: np.ndarray,
+    active: np.ndarray,
+    hit_obstacle: np.ndarray,
+    dt: float,
+    timeout_at: float,
+    discomfort_dist: float,
+    discomfort_factor: float,
+    scale_by_dt: bool,
+    success_reward: float,
+    collision_penalty: float,
+    outcome: np.ndarray,
+    hit_human: np.ndarray,
+    discomfort: np.ndarray,
+    min_dist: np.ndarray,
+    rewards: np.ndarray,
+    overlaps: np.ndarray,
+) -> None:
+    """Judge one step of every active env before anyone moves (arrays (B, 1 + n, ...), robot first); writes
+    ``outcome``, ``hit_human``, ``discomfort``, ``min_dist``, ``rewards`` and ``overlaps`` (B,).
+
+    The discomfort penalty is ``(d - discomfort_dist) * discomfort_factor``, times ``dt`` when ``scale_by_dt``
+    (CrowdNav's code; the paper's eq. 1 has no dt). Inactive envs get RUNNING and reward 0."""
+    n_agents = positions.shape[1]
+    for b in range(positions.shape[0]):
+        dmin = math.inf
+        rx, ry, r0 = positions[b, 0, 0], positions[b, 0, 1], radii[b, 0]
+        vx, vy = robot_vel[b, 0], robot_vel[b, 1]
+        for j in range(1, n_agents):
+            sx, sy = positions[b, j, 0] - rx, positions[b, j, 1] - ry
+            ex = sx + (velocities[b, j, 0] - vx) * dt
+            ey = sy + (velocities[b, j, 1] - vy) * dt
+            gap = _closest_approach(sx, sy, ex, ey) - radii[b, j] - r0
+            dmin = min(dmin, gap)
+        count = 0
+        for i in range(1, n_agents):
+            for j in range(i + 1, n_agents):
+                dx, dy = positions[b, i, 0] - positions[b, j, 0], positions[b, i, 1] - positions[b, j, 1]
+                count += math.hypot(dx, dy) < radii[b, i] + radii[b, j]
+        overlaps[b] = count
+        min_dist[b] = dmin
+        hit_human[b] = dmin < 0
+        discomfort[b] = False
+        rewards[b] = 0.0
+        if not active[b]:
+            outcome[b] = RUNNING
+            continue
+        nx, ny = rx + vx * dt, ry + vy * dt
+        reached = math.hypot(nx - robot_goals[b, 0], ny - robot_goals[b, 1]) < r0
+        if time[b] >= timeout_at:
+            outcome[b] = TIMEOUT
+        elif hit_human[b] or hit_obstacle[b]:
+            outcome[b] = COLLISION
+            rewards[b] = collision_penalty
+        elif reached:
+            outcome[b] = SUCCESS
+            rewards[b] = success_reward
+        else:
+            outcome[b] = RUNNING
+            if dmin < discomfort_dist:
+                discomfort[b] = True
+                penalty = (dmin - discomfort_dist) * discomfort_factor
+                rewards[b] = penalty * dt if scale_by_dt else penalty
