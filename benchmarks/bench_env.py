@@ -107,7 +107,9 @@ class ReferenceEpisode:
             reward, done, outcome = (dmin - DISCOMFORT_DIST) * 0.5 * TIME_STEP, False, "running"
         else:
             reward, done, outcome = 0.0, False, "running"
-        self.pos = [(p[0] + a[0] * TIME_STEP, p[1] + a[1] * TIME_STEP) for p, a in zip(self.pos, actions)]
+        self.pos = [
+            (p[0] + a[0] * TIME_STEP, p[1] + a[1] * TIME_STEP) for p, a in zip(self.pos, actions, strict=True)
+        ]
         self.vel = actions
         self.time += TIME_STEP
         return reward, done, outcome
