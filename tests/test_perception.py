@@ -242,3 +242,29 @@ def test_bad_levels_and_detector_arguments():
         ParametricDetector(clutter_rate=1.0)
     with pytest.raises(ValueError, match="finite"):
         MultiObjectTracker(TrackerConfig()).step(np.array([[np.nan, 0.0]]))
+
+
+def test_perception_does_not_import_torch():
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, crowdsim.perception, gymnasium as gym; "
+        "crowdsim.perception.PerceivedCrowd(gym.make('crowdsim/PillarCrossing-v0'), 'lidar').reset(seed=1000); "
+        "assert 'torch' not in sys.modules, 'torch imported'"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_study_replays_dataset_episodes_through_the_wrapper(tmp_path, monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    from sb3_crowdswitch.datasets import collect
+    from sb3_crowdswitch.perception_study import perceived_dataset_states
+
+    dataset = collect("crowdsim/SquareCrossing-v0", 2, dataset_id="test/perceived-v0")
+    episodes, deviation = perceived_dataset_states(dataset, {"scenario": "square_crossing"}, "paper")
+    assert deviation < 1e-4  # the replay is the recorded episode
+    recorded = list(dataset.iterate_episodes())
+    for replayed, original in zip(episodes.iterate_episodes(), recorded, strict=True):
+        assert replayed.observations["humans"].shape == original.observations["humans"].shape
+        assert not np.allclose(replayed.observations["humans"], original.observations["humans"])

@@ -75,21 +75,16 @@ class MultiObjectTracker:
         self.config = config if config is not None else TrackerConfig(**kwargs)
         if config is not None and kwargs:
             raise TypeError("pass either a TrackerConfig or keywords, not both")
-        dt = self.config.dt
-        self._F = np.eye(4)
-        self._F[0, 2] = self._F[1, 3] = dt
-        q = self.config.accel_std**2
-        block = np.array([[dt**4 / 4, dt**3 / 2], [dt**3 / 2, dt**2]]) * q
-        self._Q = np.zeros((4, 4))
-        self._Q[np.ix_([0, 2], [0, 2])] = block
-        self._Q[np.ix_([1, 3], [1, 3])] = block
-        self._R = np.eye(2) * self.config.measurement_std**2
+        # R and Q are isotropic and every track starts isotropic, so x and y keep identical covariances: one
+        # 2x2 (position, velocity) covariance per track, stored as (var_p, cov_pv, var_v), is exact
+        self._r = self.config.measurement_std**2
+        self._q = self.config.accel_std**2
         self.reset()
 
     def reset(self) -> None:
         """Forget every track (a new episode)."""
         self.x = np.zeros((0, 4))
-        self.P = np.zeros((0, 4, 4))
+        self.P = np.zeros((0, 3))
         self.ids = np.zeros(0, dtype=np.int64)
         self.hits = np.zeros(0, dtype=np.int64)
         self.misses = np.zeros(0, dtype=np.int64)
@@ -136,21 +131,24 @@ class MultiObjectTracker:
 
     # -- filter -------------------------------------------------------------------------------------------
     def _predict(self) -> None:
-        if len(self.x):
-            self.x = self.x @ self._F.T
-            self.P = self._F @ self.P @ self._F.T + self._Q
-
-    def _innovation_cov(self) -> np.ndarray:
-        return self.P[:, :2, :2] + self._R
+        if len(self.x) == 0:
+            return
+        dt, q = self.config.dt, self._q
+        self.x[:, :2] += self.x[:, 2:] * dt
+        pp, pv, vv = self.P.T
+        self.P = np.stack(
+            [pp + 2 * dt * pv + dt**2 * vv + q * dt**4 / 4, pv + dt * vv + q * dt**3 / 2, vv + q * dt**2],
+            axis=1,
+        )
 
     def _associate(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if len(self.x) == 0 or len(z) == 0:
             return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
         residual = z[None] - self.x[:, None, :2]  # (N, K, 2)
-        inverse = np.linalg.inv(self._innovation_cov())  # (N, 2, 2)
-        cost = np.einsum("nki,nij,nkj->nk", residual, inverse, residual)
-        # confirmed tracks first: a tentative track must not steal a detection from an established one
-        cost = cost + np.where(self.confirmed, 0.0, self.config.gate)[:, None] * 1e-3
+        # squared Mahalanobis distance: the innovation covariance is (var_p + r) I
+        cost = (residual**2).sum(axis=2) / (self.P[:, :1] + self._r)
+        # a small bias towards confirmed tracks: a tentative one must not steal an established track's detection
+        cost = cost + np.where(self.confirmed, 0.0, 1e-3 * self.config.gate)[:, None]
         gated = np.where(cost <= self.config.gate, cost, _INFEASIBLE)
         rows, cols = linear_sum_assignment(gated)
         ok = gated[rows, cols] < _INFEASIBLE
@@ -159,13 +157,12 @@ class MultiObjectTracker:
     def _update(self, rows: np.ndarray, z: np.ndarray) -> None:
         if len(rows) == 0:
             return
-        P = self.P[rows]
-        S = P[:, :2, :2] + self._R
-        K = P[:, :, :2] @ np.linalg.inv(S)  # (M, 4, 2)
-        self.x[rows] = self.x[rows] + np.einsum("mij,mj->mi", K, z - self.x[rows, :2])
-        KH = np.zeros((len(rows), 4, 4))
-        KH[:, :, :2] = K
-        self.P[rows] = (np.eye(4) - KH) @ P
+        pp, pv, vv = self.P[rows].T
+        gain_p, gain_v = pp / (pp + self._r), pv / (pp + self._r)
+        residual = z - self.x[rows, :2]
+        self.x[rows, :2] += gain_p[:, None] * residual
+        self.x[rows, 2:] += gain_v[:, None] * residual
+        self.P[rows] = np.stack([(1 - gain_p) * pp, (1 - gain_p) * pv, vv - gain_v * pv], axis=1)
 
     def _birth(self, z: np.ndarray, labels: np.ndarray) -> None:
         count = len(z)
@@ -173,9 +170,9 @@ class MultiObjectTracker:
             return
         x = np.zeros((count, 4))
         x[:, :2] = z
-        P = np.zeros((count, 4, 4))
-        P[:, 0, 0] = P[:, 1, 1] = self.config.measurement_std**2
-        P[:, 2, 2] = P[:, 3, 3] = self.config.initial_speed_std**2
+        P = np.zeros((count, 3))
+        P[:, 0] = self._r
+        P[:, 2] = self.config.initial_speed_std**2
         self.x = np.concatenate([self.x, x])
         self.P = np.concatenate([self.P, P])
         self.ids = np.concatenate([self.ids, self._next_id + np.arange(count)])
