@@ -268,3 +268,16 @@ def test_study_replays_dataset_episodes_through_the_wrapper(tmp_path, monkeypatc
     for replayed, original in zip(episodes.iterate_episodes(), recorded, strict=True):
         assert replayed.observations["humans"].shape == original.observations["humans"].shape
         assert not np.allclose(replayed.observations["humans"], original.observations["humans"])
+
+
+def test_lidar_detections_follow_the_moving_crowd():
+    env = PerceivedCrowd(gym.make("crowdsim/CircleCrossing-v0"), level="lidar", range_std=0.0)
+    env.reset(seed=1000)
+    for _ in range(16):
+        _, _, _, _, info = env.step(np.array([0.5, 0.0]))
+    detections, state = info["perception"], env.unwrapped.state()
+    people = detections.detection_sources >= 0
+    assert people.any()
+    truth = state["human_positions"][detections.detection_sources[people]]
+    # a cluster's centre estimate is within 10 cm of the body it came from
+    assert np.hypot(*(detections.detections[people] - truth).T).max() < 0.1

@@ -238,12 +238,16 @@ class LidarDetector:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Cast the rays: (ranges (R,), inf where nothing was hit; hit agent index (R,), -1 for obstacles
         and misses; ray angles (R,)). The robot is agent 0 and its own disc is never reported."""
-        robot = world.bodies[0].position
+        space, bodies = world.space, world.bodies
+        # bodies moved without a space step keep their shapes' cached geometry: refresh it before querying
+        for body in bodies:
+            space.reindex_shapes_for_body(body)
+        robot = bodies[0].position
         start_dist = world.agent_shapes[0].radius + _RAY_START_MARGIN
         angles = self.ray_angles(heading)
         ranges = np.full(len(angles), np.inf)
         hits = np.full(len(angles), -1, dtype=np.int64)
-        query = world.space.segment_query_first
+        query = space.segment_query_first
         x0, y0 = float(robot[0]), float(robot[1])
         for k, (c, s) in enumerate(zip(np.cos(angles).tolist(), np.sin(angles).tolist(), strict=True)):
             start = (x0 + start_dist * c, y0 + start_dist * s)
