@@ -4,6 +4,28 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
+
+from crowdsim import LinearPolicy, ORCAPolicy
+
+RULE_BASED = {"orca": ORCAPolicy, "linear": LinearPolicy}
+
+
+def load_policy(name: str, trust_zip: bool = False):
+    """``orca`` / ``linear``, a model file (``.safetensors``, loaded without unpickling) or, only with
+    ``trust_zip`` and then with a warning, an SB3 zip (trusted input only). Models are loaded on the CPU."""
+    if name.lower() in RULE_BASED:
+        return RULE_BASED[name.lower()]()
+    path = Path(name)
+    if not path.exists() and path.with_suffix(".zip").exists():
+        path = path.with_suffix(".zip")
+    if not path.is_file():
+        raise FileNotFoundError(f"policy {name!r} is neither {sorted(RULE_BASED)} nor an existing model file")
+    from sb3_crowdswitch.model_files import load_model, load_sb3_zip
+
+    if path.suffix == ".zip":
+        return load_sb3_zip(path, trust=trust_zip, device="cpu")
+    return load_model(path, device="cpu")
 
 
 def _reproduce(args: argparse.Namespace) -> int:
@@ -45,7 +67,7 @@ def _train(args: argparse.Namespace) -> int:
         progress_bar=not args.no_progress,
     )
     print(json.dumps(report, indent=2))
-    print(f"saved {args.out}")
+    print(f"saved {report['saved']}")
     return 0
 
 
@@ -55,9 +77,8 @@ def _evaluate(args: argparse.Namespace) -> int:
     import gymnasium as gym
 
     from crowdsim.rollout import case_seeds, rollout, summarize
-    from sb3_crowdswitch.policies_io import load_policy
 
-    policy = load_policy(args.policy)
+    policy = load_policy(args.policy, trust_zip=args.trust_zip)
     env_kwargs = dict(gym.spec(args.env).kwargs)
     summary = summarize(
         rollout(policy, case_seeds(args.cases), env_kwargs=env_kwargs, progress=not args.no_progress)
@@ -92,12 +113,26 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--env", default="crowdsim/SquareCrossing-v0")
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--n-timesteps", type=int, default=None, help="override the recipe's gradient steps")
-    train.add_argument("--out", default="awac_square_crossing.zip", help="where to save the model")
+    train.add_argument(
+        "--out",
+        default="awac_square_crossing.safetensors",
+        help="where to save the model: a .zip is SB3's format (loading it unpickles), any other name a model "
+        "file that loads without unpickling (.safetensors appended if missing)",
+    )
     train.add_argument("--no-progress", action="store_true")
     train.set_defaults(handler=_train)
 
     evaluate = commands.add_parser("evaluate", help="evaluate a policy over CrowdNav's test cases")
-    evaluate.add_argument("--policy", required=True, help="orca, linear, or the path of a saved AWAC model")
+    evaluate.add_argument(
+        "--policy",
+        required=True,
+        help="orca, linear, or a saved AWAC model: a .safetensors model file, or an SB3 .zip with --trust-zip",
+    )
+    evaluate.add_argument(
+        "--trust-zip",
+        action="store_true",
+        help="allow an SB3 .zip policy: loading it unpickles parts of the file, which can run code",
+    )
     evaluate.add_argument("--env", default="crowdsim/CircleCrossing-v0")
     evaluate.add_argument("--cases", type=int, default=500, help="test cases 0 .. N-1 (seeds 1000 + i)")
     evaluate.add_argument("--no-progress", action="store_true")

@@ -1,7 +1,7 @@
 """Offline datasets: roll a behaviour policy out in the batched crowd simulator and store a local Minari dataset.
 
 Nothing touches a hub: datasets are written under ``$MINARI_DATASETS_PATH`` (Minari's default
-``~/.minari/datasets`` otherwise) and read back with ``minari.load_dataset(dataset_id)``.
+``~/.minari/datasets`` otherwise) and read back with :func:`sb3_crowdswitch.dataset_files.open_dataset`.
 
 Behaviours (``behavior=``) are rule-based policies, optionally with Gaussian action noise and mixed per
 episode (each episode draws one policy).  The paper does not say which policy produced its 200
@@ -23,6 +23,7 @@ from minari.dataset.minari_dataset import parse_dataset_id
 import crowdsim
 from crowdsim import LinearPolicy, ORCAPolicy
 from crowdsim.rollout import TRAIN_SEED_OFFSET, Episode, rollout
+from sb3_crowdswitch.dataset_files import open_dataset
 
 RULE_POLICIES = {"orca": ORCAPolicy, "linear": LinearPolicy}
 
@@ -172,7 +173,7 @@ def collect(
     :param dataset_id: Minari id; default ``crowdswitch/<env>/<behavior>-n<N>-s<seed>-v0``.
     :param env_kwargs: extra ``CrowdNavEnv`` options on top of the registered ones.
     :param overwrite: replace an existing local dataset with the same id (else it is an error).
-    :return: the dataset, as ``minari.load_dataset(dataset_id)`` returns it.
+    :return: the dataset, as :func:`~sb3_crowdswitch.dataset_files.open_dataset` opens it.
     """
     if n_episodes < 1:
         raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
@@ -215,4 +216,4 @@ def collect(
             "crowdswitch_version": crowdsim.__version__,
         }
     )
-    return minari.load_dataset(dataset_id)
+    return open_dataset(dataset_id)[0]

@@ -5,7 +5,9 @@ Stages: collect the 200-episode square-crossing dataset -> train AWAC -> fit the
 cases of every scenario (ORCA, straight line, learning-only, the proposed method in each setting, random
 switching at the measured rate of each setting the preset's ``random_switch_match`` names) -> figures.
 Every stage's product is cached under ``DIR/cache`` by a hash of its inputs, so a rerun skips what is done;
-each stage prints its wall time.  All numbers come from the preset in
+each stage prints its wall time. Cache files load without unpickling: the model as a
+:mod:`~sb3_crowdswitch.model_files` file, episodes with their JSON summary as one checksummed ``.npz`` (read
+with ``allow_pickle=False``); a damaged entry is refused by name (delete it to recompute).  All numbers come from the preset in
 ``zoo/experiments/reproduce.yml`` and the recipes in ``zoo/hyperparams``.
 """
 
@@ -16,8 +18,8 @@ import json
 import math
 import multiprocessing
 import os
-import pickle
 import time
+import zipfile
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -34,6 +36,8 @@ from sb3_crowdswitch.evaluation import metrics, outcome_changes, random_switchin
 from sb3_crowdswitch.flows import FlowAdministrator, FlowEnsemble, load_administrator, make_administrator
 from sb3_crowdswitch.flows.administrator import FILE_VERSION as FLOW_FILE_VERSION
 from sb3_crowdswitch.flows.ensemble import FILE_VERSION as ENSEMBLE_FILE_VERSION
+from sb3_crowdswitch.model_files import FORMAT_VERSION as MODEL_FILE_VERSION
+from sb3_crowdswitch.model_files import content_digest, load_model, save_model
 from sb3_crowdswitch.observations import SpaceFitted
 from sb3_crowdswitch.recipes import load_recipe
 from sb3_crowdswitch.recipes import preset as load_preset
@@ -67,17 +71,120 @@ class Cache:
     def path(self, stage: str, key: str, suffix: str) -> Path:
         return self.root / f"{stage}-{key}{suffix}"
 
-    def pickled(self, stage: str, key: str, compute: Callable[[], Any]) -> Any:
-        path = self.path(stage, key, ".pkl")
-        if path.is_file():
-            with path.open("rb") as handle:
-                return pickle.load(handle)
-        value = compute()
-        tmp = path.with_suffix(".tmp")
-        with tmp.open("wb") as handle:
-            pickle.dump(value, handle)
-        tmp.replace(path)  # atomic: an interrupted run never leaves a half-written cache entry
-        return value
+    def stored(
+        self, stage: str, key: str, compute: Callable[[], tuple[Any, list[Episode]]]
+    ) -> tuple[Any, list]:
+        """``compute()``'s (JSON document, episodes), or the cached pair in ``<stage>-<key>.npz``."""
+        path = self.path(stage, key, ".npz")
+        if not path.is_file():
+            document, episodes = compute()
+            save_entry(path, document, episodes)
+        return load_entry(path)
+
+    def episodes(self, stage: str, key: str, compute: Callable[[], list[Episode]]) -> list[Episode]:
+        """``compute()``'s episodes, or the cached ones."""
+        return self.stored(stage, key, lambda: ({}, compute()))[1]
+
+
+#: Episode fields stored per episode as arrays (the rest are scalars, extras and observations dicts)
+EPISODE_ARRAYS = (
+    "robot",
+    "humans",
+    "robot_goal",
+    "human_goals",
+    "radii",
+    "rewards",
+    "separations",
+    "obstacles",
+)
+
+
+def save_entry(path: Path, document: Any, episodes: list[Episode]) -> None:
+    """A JSON document and episodes as one ``.npz`` of plain arrays (no object arrays, so no pickle), with a
+    checksum of its content."""
+    arrays: dict[str, np.ndarray] = {}
+    index = []
+    for i, episode in enumerate(episodes):
+        for name in EPISODE_ARRAYS:
+            arrays[f"{i}/{name}"] = np.asarray(getattr(episode, name))
+        if episode.actions is not None:
+            arrays[f"{i}/actions"] = np.asarray(episode.actions)
+        for group in ("extras", "observations"):
+            for name, value in (getattr(episode, group) or {}).items():
+                arrays[f"{i}/{group}/{name}"] = np.asarray(value)
+        index.append(
+            {
+                "case_seed": int(episode.case_seed),
+                "outcome": str(episode.outcome),
+                "time": float(episode.time),
+                "dt": float(episode.dt),
+                "extras": sorted(episode.extras),
+                "observations": None if episode.observations is None else sorted(episode.observations),
+                "actions": episode.actions is not None,
+            }
+        )
+    text = json.dumps({"document": _plain(document), "episodes": index})
+    arrays["entry"] = np.array(text)
+    arrays["sha256"] = np.array(content_digest(text, arrays))
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, **arrays)
+    tmp.replace(path)  # atomic: an interrupted run never leaves a half-written cache entry
+
+
+def load_entry(path: Path) -> tuple[Any, list[Episode]]:
+    """What :func:`save_entry` wrote; a damaged or foreign file is a ValueError naming it."""
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {name: data[name] for name in data.files}
+        checksum = str(arrays.pop("sha256"))
+        text = str(arrays["entry"])
+        if content_digest(text, arrays) != checksum:
+            raise ValueError("its checksum does not match its content")
+        entry = json.loads(text)
+        episodes = []
+        for i, meta in enumerate(entry["episodes"]):
+            observations = meta["observations"]
+            episodes.append(
+                Episode(
+                    case_seed=int(meta["case_seed"]),
+                    outcome=str(meta["outcome"]),
+                    time=float(meta["time"]),
+                    dt=float(meta["dt"]),
+                    **{name: arrays[f"{i}/{name}"] for name in EPISODE_ARRAYS},
+                    extras={name: arrays[f"{i}/extras/{name}"] for name in meta["extras"]},
+                    actions=arrays[f"{i}/actions"] if meta["actions"] else None,
+                    observations=None
+                    if observations is None
+                    else {name: arrays[f"{i}/observations/{name}"] for name in observations},
+                )
+            )
+    except (OSError, ValueError, KeyError, TypeError, zipfile.BadZipFile, EOFError) as error:
+        raise ValueError(
+            f"cache file {str(path)!r} is damaged or foreign ({error}); delete it to recompute"
+        ) from None
+    return entry["document"], episodes
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise ValueError(f"cache file {str(path)!r} is damaged ({error}); delete it to recompute") from None
+
+
+def _plain(value: Any) -> Any:
+    """JSON-ready copy: numpy scalars as Python numbers, NaN kept (``json`` writes it as ``NaN``)."""
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.bool_):
+        return bool(value)
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.floating):
+        return float(value)
+    return value
 
 
 class Stages:
@@ -99,15 +206,15 @@ def trained_model(settings: dict, cache: Cache, progress: bool) -> tuple[AWAC, s
     env_id = settings["train_env"]
     hyper = algo_recipe("awac", env_id)
     steps = settings["n_timesteps"] or hyper["n_timesteps"]
-    key = Cache.key("awac", hyper, steps, settings["train_seed"], crowdsim.__version__)
-    path = cache.path("awac", key, ".zip")
-    report_path = path.with_suffix(".json")
+    key = Cache.key("awac", hyper, steps, settings["train_seed"], crowdsim.__version__, MODEL_FILE_VERSION)
+    path = cache.path("awac", key, ".safetensors")
+    report_path = cache.path("awac", key, ".json")
     if path.is_file() and report_path.is_file():
-        return AWAC.load(path, device="cpu"), key, json.loads(report_path.read_text())
+        return load_model(path), key, _read_json(report_path)
     model, report = train(
         env_id, "awac", seed=settings["train_seed"], n_timesteps=steps, progress_bar=progress
     )
-    model.save(path)
+    save_model(model, path)
     report_path.write_text(json.dumps(_jsonable(report)))
     return model, key, report
 
@@ -157,7 +264,7 @@ def _evaluate_scenario(
     results, episodes = {}, {}
     for name, (policy, key) in methods.items():
         start = time.perf_counter()
-        runs = cache.pickled(
+        runs = cache.episodes(
             "eval",
             Cache.key(scenario, options, settings["n_cases"], name, key),
             lambda policy=policy: run_method(policy, seeds, options, batch, progress=progress),
@@ -175,16 +282,24 @@ def _evaluate_scenario(
         rate = results[f"proposed ({setting})"]["switching_rate"]
         name = f"random switching ({setting} rate)"
         start = time.perf_counter()
-        summary, mean_changes, first = cache.pickled(
+        document, first = cache.stored(
             "random",
             Cache.key(scenario, options, settings["n_cases"], model_key, rate, n_seeds),
-            lambda rate=rate: random_switching(
-                SpaceFitted(model), rate, n_seeds, seeds, options, episodes["learning"], batch
+            lambda rate=rate: _random_switching_entry(
+                random_switching(
+                    SpaceFitted(model), rate, n_seeds, seeds, options, episodes["learning"], batch
+                )
             ),
         )
+        summary, mean_changes = document["summary"], document["changes"]
         results[name], episodes[name], changes[name] = summary, first, mean_changes
         _report(scenario, f"random x{n_seeds} ({setting} rate)", summary, time.perf_counter() - start)
     return results, changes, episodes
+
+
+def _random_switching_entry(result: tuple[dict, dict, list[Episode]]) -> tuple[dict, list[Episode]]:
+    summary, mean_changes, first = result
+    return {"summary": summary, "changes": mean_changes}, first
 
 
 def _worker_count(requested, n_jobs: int) -> int:
@@ -200,7 +315,7 @@ def _evaluate_in_worker(scenario, options, settings, model_file, model_key, flow
     import torch
 
     torch.set_num_threads(1)
-    model = AWAC.load(model_file, device="cpu")
+    model = load_model(model_file)
     flows = {name: (load_administrator(path), key) for name, (path, key) in flow_files.items()}
     return _evaluate_scenario(
         scenario, options, settings, model, model_key, flows, Cache(Path(cache_root)), False
@@ -360,7 +475,7 @@ def run(out: str | Path, preset: str = "paper", progress: bool = True) -> dict:
             flow_files = {
                 name: (str(cache.path(f"flow-{name}", key, ".pt")), key) for name, (_, key) in flows.items()
             }
-            model_file = str(cache.path("awac", model_key, ".zip"))
+            model_file = str(cache.path("awac", model_key, ".safetensors"))
             context = multiprocessing.get_context("spawn")  # no fork after torch has started its threads
             with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
                 futures = [

@@ -16,7 +16,9 @@ import torch
 
 import crowdsim  # noqa: F401  (registers the environments)
 from sb3_crowdswitch.awac import AWAC
+from sb3_crowdswitch.dataset_files import open_dataset
 from sb3_crowdswitch.datasets import collect, default_dataset_id
+from sb3_crowdswitch.model_files import save_model
 from sb3_crowdswitch.recipes import load_recipe
 
 ALGOS = {"awac": AWAC}
@@ -47,7 +49,7 @@ def recipe_dataset(env_id: str, spec: dict, progress: bool = False) -> minari.Mi
             env_id, n_episodes, behavior=behavior, seed=seed, dataset_id=dataset_id, progress=progress
         )
     except FileExistsError:
-        return minari.load_dataset(dataset_id)
+        return open_dataset(dataset_id)[0]
 
 
 def train(
@@ -67,7 +69,9 @@ def train(
     :param seed: seed of the model (the dataset's own seed comes from the recipe).
     :param n_timesteps: override the recipe's number of gradient steps.
     :param overrides: override constructor hyperparameters of the recipe.
-    :param save_path: where to save the SB3 zip (optional).
+    :param save_path: where to save the model (optional): a ``.zip`` is SB3's format (trusted input only:
+        loading it unpickles), any other name a :mod:`~sb3_crowdswitch.model_files` file (``.safetensors``
+        appended if missing).
     """
     hyperparams = {**algo_recipe(algo, env_id), **(overrides or {})}
     steps = int(n_timesteps if n_timesteps is not None else hyperparams["n_timesteps"])
@@ -87,8 +91,9 @@ def train(
     start = time.perf_counter()
     model.learn(steps, callback=callback, progress_bar=progress_bar)
     train_time = time.perf_counter() - start
+    saved = None
     if save_path is not None:
-        model.save(save_path)
+        saved = str(_save(model, Path(save_path)))
     report = {
         "env_id": env_id,
         "algo": algo,
@@ -100,5 +105,13 @@ def train(
         "train_time_s": train_time,
         "gradient_steps_per_s": steps / train_time,
         "hyperparams": {k: v for k, v in hyperparams.items() if k != "dataset"},
+        "saved": saved,
     }
     return model, report
+
+
+def _save(model: AWAC, path: Path) -> Path:
+    if path.suffix == ".zip":
+        model.save(path)
+        return path
+    return save_model(model, path)

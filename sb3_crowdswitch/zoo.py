@@ -40,7 +40,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import functools
-import importlib
 import io
 import os
 import runpy
@@ -67,7 +66,9 @@ except ImportError as error:  # pragma: no cover - depends on the optional extra
         "sb3_crowdswitch.zoo needs rl_zoo3: pip install 'sb3-crowdswitch[zoo]' (or 'rl_zoo3>=2.4')"
     ) from error
 
+from crowdsim import LinearPolicy, ORCAPolicy
 from sb3_crowdswitch.awac import AWAC
+from sb3_crowdswitch.model_files import SUFFIX, load_model, load_sb3_zip, save_model
 from sb3_crowdswitch.recipes import zoo_dir
 from sb3_crowdswitch.training import recipe_dataset
 
@@ -75,6 +76,15 @@ ALGO_NAME = "awac"
 #: dotted path rl_zoo3's ``env_wrapper`` mechanism imports the shield from
 SHIELD_WRAPPER = "sb3_crowdswitch.zoo.flow_shield"
 COMMANDS = ("train", "enjoy", "record_video")
+#: the fallbacks ``flow_shield(fallback=...)`` may name (a recipe is a file: it names no class to import)
+FALLBACKS = {
+    "orca": ORCAPolicy,
+    "linear": LinearPolicy,
+    "crowdsim.ORCAPolicy": ORCAPolicy,
+    "crowdsim.LinearPolicy": LinearPolicy,
+    "crowdsim.policies.ORCAPolicy": ORCAPolicy,
+    "crowdsim.policies.LinearPolicy": LinearPolicy,
+}
 
 
 # ------------------------------------------------------------------------------------------ registration
@@ -184,6 +194,12 @@ class OfflineExperimentManager(ExperimentManager):
                 self.n_envs = 1
         return processed
 
+    def save_trained_model(self, model: Any) -> None:
+        """rl_zoo3's zip, plus the same model as a model file beside it (loads without unpickling)."""
+        super().save_trained_model(model)
+        if self._is_awac():
+            save_model(model, os.path.join(self.save_path, f"{self.env_name}{SUFFIX}"))
+
     def _load_pretrained_agent(self, hyperparams: dict[str, Any], env: Any) -> Any:
         # AWAC.load(**kwargs) would only set a `dataset` attribute: load the conf's dataset explicitly
         dataset = hyperparams.pop("dataset", None) if self._is_awac() else None
@@ -237,11 +253,10 @@ class ShieldLog(gym.Wrapper):
         super().close()
 
 
-def _import_object(dotted: str) -> Any:
-    module, _, name = dotted.rpartition(".")
-    if not module:
-        raise ValueError(f"expected a dotted path such as crowdsim.policies.ORCAPolicy, got {dotted!r}")
-    return getattr(importlib.import_module(module), name)
+def _fallback(name: str) -> Any:
+    if name not in FALLBACKS:
+        raise ValueError(f"unknown fallback {name!r}; known: {sorted(FALLBACKS)}")
+    return FALLBACKS[name]()
 
 
 def flow_shield(
@@ -256,8 +271,8 @@ def flow_shield(
     """``SwitchingShield(env, load_administrator(flow), ...)`` for rl_zoo3's ``env_wrapper`` hyperparameter.
 
     rl_zoo3 builds wrappers from YAML as ``wrapper(env, **kwargs)``, so everything is a plain value here: the
-    administrator is a file written by ``FlowAdministrator.save`` or ``FlowEnsemble.save`` and ``fallback`` a dotted class path
-    (instantiated without arguments; default: the shield's own, ``ORCAPolicy``). The shield must be the
+    administrator is a file written by ``FlowAdministrator.save`` or ``FlowEnsemble.save`` and ``fallback`` a name
+    of :data:`FALLBACKS` (``orca``, ``linear`` or their class paths; default: the shield's own, ``ORCAPolicy``). The shield must be the
     innermost wrapper (first in an ``env_wrapper`` list): it reads the crowd ``Dict`` observation.
 
     :return: the shield inside a :class:`ShieldLog`, which prints how often the fallback drove on ``close()``.
@@ -267,7 +282,7 @@ def flow_shield(
     from sb3_crowdswitch.shield import SwitchingShield
 
     administrator = load_administrator(flow)
-    fallback_policy = _import_object(fallback)() if fallback else None
+    fallback_policy = _fallback(fallback) if fallback else None
     shield = SwitchingShield(
         env,
         administrator,
@@ -315,6 +330,32 @@ def _patched(target: Any, name: str, value: Any) -> Iterator[None]:
         yield
     finally:
         setattr(target, name, old)
+
+
+@contextlib.contextmanager
+def _patched_item(mapping: dict, key: str, value: Any) -> Iterator[None]:
+    old = mapping[key]
+    mapping[key] = value
+    try:
+        yield
+    finally:
+        mapping[key] = old
+
+
+def model_file_loader(trust_zip: bool = False) -> type:
+    """What rl_zoo3's enjoy / record_video get as ``ALGOS["awac"]``: its ``load`` reads the model file saved
+    beside the run's zip (no unpickling); a zip without one (e.g. ``best_model.zip``) only with ``trust_zip``."""
+
+    class ModelFileLoader:
+        @staticmethod
+        def load(path: str | os.PathLike, env: Any = None, device: Any = "auto", **kwargs: Any) -> AWAC:
+            model_file = Path(path).with_suffix(SUFFIX)
+            if model_file.is_file():
+                print(f"Loading {model_file} (model file, no unpickling)")
+                return load_model(model_file, env=env, device="cpu" if device == "auto" else device)
+            return load_sb3_zip(path, trust=trust_zip, env=env, device=device, **kwargs)
+
+    return ModelFileLoader
 
 
 @contextlib.contextmanager
@@ -376,6 +417,11 @@ SHIELD_OPTIONS.add_argument(
     metavar="PATH",
     help="wrap the env in SwitchingShield(env, load_administrator(PATH)) (a FlowAdministrator or FlowEnsemble file)",
 )
+SHIELD_OPTIONS.add_argument(
+    "--trust-zip",
+    action="store_true",
+    help="load a run's SB3 zip when no .safetensors model file lies beside it (unpickles: trusted input only)",
+)
 SHIELD_OPTIONS.add_argument("--shield-threshold", type=float, help="enter the fallback above this score")
 SHIELD_OPTIONS.add_argument(
     "--shield-exit-threshold", type=float, help="leave the fallback at/below this score"
@@ -386,8 +432,9 @@ SHIELD_OPTIONS.add_argument(
 )
 
 
-def _split_shield_options(args: Sequence[str]) -> tuple[dict[str, Any] | None, list[str]]:
-    """Our ``--shield-*`` options as ``flow_shield`` kwargs (None without ``--shield-flow``), and the rest."""
+def _split_shield_options(args: Sequence[str]) -> tuple[dict[str, Any] | None, bool, list[str]]:
+    """Our ``--shield-*`` options as ``flow_shield`` kwargs (None without ``--shield-flow``), ``--trust-zip``,
+    and the rest."""
     if "-h" in args or "--help" in args:
         SHIELD_OPTIONS.print_help()
         print()
@@ -402,11 +449,11 @@ def _split_shield_options(args: Sequence[str]) -> tuple[dict[str, Any] | None, l
         given = [f"--shield-{k.replace('_', '-')}" for k, v in extra.items() if v is not None]
         if given:
             SHIELD_OPTIONS.error(f"{', '.join(given)} need(s) --shield-flow")
-        return None, rest
+        return None, options.trust_zip, rest
     flow = Path(options.shield_flow).expanduser().resolve()
     if not flow.is_file():
         raise FileNotFoundError(f"--shield-flow: no administrator file at {str(flow)!r}")
-    return {"flow": str(flow), **{k: v for k, v in extra.items() if v is not None}}, rest
+    return {"flow": str(flow), **{k: v for k, v in extra.items() if v is not None}}, options.trust_zip, rest
 
 
 @contextlib.contextmanager
@@ -426,9 +473,13 @@ def _shield_envs(shield: dict[str, Any] | None) -> Iterator[None]:
 
 def enjoy(args: Sequence[str]) -> None:
     """``rl_zoo3.enjoy.enjoy()`` with AWAC registered, ``-f logs`` by default and the optional shield."""
-    shield, rest = _split_shield_options(args)
+    shield, trust_zip, rest = _split_shield_options(args)
     full, _ = _defaults(rest, ("-f", "--folder"))
-    with _argv("python -m sb3_crowdswitch.zoo enjoy", full), _shield_envs(shield):
+    with (
+        _argv("python -m sb3_crowdswitch.zoo enjoy", full),
+        _shield_envs(shield),
+        _patched_item(rl_zoo3.utils.ALGOS, ALGO_NAME, model_file_loader(trust_zip)),
+    ):
         rl_zoo3.enjoy.enjoy()
 
 
@@ -460,13 +511,17 @@ def _video_folder(args: Sequence[str], seen: argparse.Namespace) -> str | None:
 
 def record_video(args: Sequence[str]) -> None:
     """rl_zoo3's ``record_video`` script (it only has a ``__main__`` block) with AWAC and the optional shield."""
-    shield, rest = _split_shield_options(args)
+    shield, trust_zip, rest = _split_shield_options(args)
     full, seen = _defaults(rest, ("-f", "--folder"))
     if shield is not None and _peek(rest, (("-o", "--output-folder"), {"dest": "out"})).out is None:
         folder = _video_folder(rest, seen)
         if folder is not None:
             full = ["-o", folder, *full]
-    with _argv("python -m sb3_crowdswitch.zoo record_video", full), _shield_envs(shield):
+    with (
+        _argv("python -m sb3_crowdswitch.zoo record_video", full),
+        _shield_envs(shield),
+        _patched_item(rl_zoo3.utils.ALGOS, ALGO_NAME, model_file_loader(trust_zip)),
+    ):
         runpy.run_module("rl_zoo3.record_video", run_name="__main__")
 
 

@@ -290,7 +290,7 @@ def test_offline_learning_needs_data_and_an_env():
     model = AWAC("MlpPolicy", MixedBanditEnv(), policy_kwargs=SMALL)
     with pytest.raises(ValueError, match="no data"):
         model.learn(10)
-    with pytest.raises(ValueError, match="needs an env"):  # this dataset stores no env spec to recover
+    with pytest.raises(ValueError, match="names no environment"):  # this dataset stores no env spec
         AWAC("MlpPolicy", None, dataset=BANDIT_ID)
 
 

@@ -62,10 +62,38 @@ def test_outcome_changes_count_each_case_once():
 def test_cache_keys_follow_inputs(tmp_path):
     cache = Cache(tmp_path)
     calls = []
-    assert cache.pickled("s", Cache.key("a", 1), lambda: calls.append(1) or 5) == 5
-    assert cache.pickled("s", Cache.key("a", 1), lambda: calls.append(1) or 6) == 5
-    assert cache.pickled("s", Cache.key("a", 2), lambda: calls.append(1) or 7) == 7
+
+    def entry(value):
+        return lambda: calls.append(1) or ({"value": value}, [_episode(1000 + value, "success")])
+
+    assert cache.stored("s", Cache.key("a", 1), entry(5))[0] == {"value": 5}
+    assert cache.stored("s", Cache.key("a", 1), entry(6))[0] == {"value": 5}
+    assert cache.stored("s", Cache.key("a", 2), entry(7))[0] == {"value": 7}
     assert len(calls) == 2
+    assert not list(tmp_path.glob("*.pkl"))
+
+
+def test_cached_episodes_round_trip_without_pickle(tmp_path):
+    cache = Cache(tmp_path)
+    episode = _episode(1003, "collision")
+    episode.extras = {"active": np.array([True, False]), "score": np.array([0.5, np.nan])}
+    episode.actions = np.ones((1, 2))
+    document, (loaded,) = cache.stored(
+        "eval", "k", lambda: ({"rate": float("nan"), "n": np.int64(3)}, [episode])
+    )
+    assert np.isnan(document["rate"]) and document["n"] == 3
+    assert (loaded.case_seed, loaded.outcome, loaded.success) == (1003, "collision", False)
+    np.testing.assert_array_equal(loaded.extras["active"], [True, False])
+    np.testing.assert_array_equal(loaded.extras["score"], [0.5, np.nan])
+    np.testing.assert_array_equal(loaded.actions, np.ones((1, 2)))
+    assert loaded.observations is None
+    # a damaged entry is refused by name, not half-loaded or recomputed silently
+    path = cache.path("eval", "k", ".npz")
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match="eval-k.npz"):
+        cache.episodes("eval", "k", lambda: [episode])
 
 
 def test_presets_come_from_the_recipe():

@@ -39,13 +39,22 @@ def test_same_seed_same_training_run(tmp_path):
 
 
 def test_cli_train_and_evaluate(tmp_path, capsys):
-    out = tmp_path / "awac.zip"
+    out = tmp_path / "awac.safetensors"
     assert cli_main(["train", "--n-timesteps", "10", "--out", str(out), "--no-progress"]) == 0
     assert out.exists()
     assert cli_main(["evaluate", "--policy", str(out), "--cases", "5", "--no-progress"]) == 0
     assert '"success"' in capsys.readouterr().out
     with pytest.raises(FileNotFoundError, match="neither"):
         cli_main(["evaluate", "--policy", str(tmp_path / "missing.zip")])
+
+
+def test_cli_loads_an_sb3_zip_only_when_trusted(tmp_path, capsys):
+    out = tmp_path / "awac.zip"
+    assert cli_main(["train", "--n-timesteps", "2", "--out", str(out), "--no-progress"]) == 0
+    with pytest.raises(ValueError, match="unpickles.*--trust-zip"):
+        cli_main(["evaluate", "--policy", str(out), "--cases", "2", "--no-progress"])
+    with pytest.warns(UserWarning, match="SB3 zip"):
+        assert cli_main(["evaluate", "--policy", str(out), "--trust-zip", "--cases", "2", "--no-progress"]) == 0
 
 
 @pytest.mark.slow

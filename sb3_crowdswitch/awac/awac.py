@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import math
-import os
 import warnings
-from pathlib import Path
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -20,6 +18,15 @@ from stable_baselines3.common.utils import get_parameters_by_name, polyak_update
 from torch.nn import functional as F
 
 from sb3_crowdswitch.awac.policies import Actor, AWACPolicy, Critic, MlpPolicy, MultiInputPolicy
+from sb3_crowdswitch.dataset_files import (
+    check_arrays,
+    check_env_id,
+    env_id_of,
+    make_dataset_env,
+    open_dataset,
+    space_differences,
+    transition_arrays,
+)
 from sb3_crowdswitch.extractors import is_crowd_observation_space
 
 SelfAWAC = TypeVar("SelfAWAC", bound="AWAC")
@@ -94,145 +101,8 @@ def awac_actor_loss(log_prob: th.Tensor, weights: th.Tensor) -> th.Tensor:
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# Minari datasets -> replay buffer
+# dataset transitions -> replay buffer
 # ---------------------------------------------------------------------------------------------------------------
-
-
-def _space_differences(expected: spaces.Space, got: spaces.Space, where: str) -> list[str]:
-    """Human-readable differences between two spaces (recursing into Dict spaces)."""
-    if isinstance(expected, spaces.Dict) and isinstance(got, spaces.Dict):
-        diffs: list[str] = []
-        missing, extra = (
-            sorted(set(expected.spaces) - set(got.spaces)),
-            sorted(set(got.spaces) - set(expected.spaces)),
-        )
-        if missing:
-            diffs.append(f"{where}: keys {missing} missing from the dataset")
-        if extra:
-            diffs.append(f"{where}: unexpected keys {extra} in the dataset")
-        for key in sorted(set(expected.spaces) & set(got.spaces)):
-            diffs += _space_differences(expected.spaces[key], got.spaces[key], f"{where}[{key!r}]")
-        return diffs
-    if type(expected) is not type(got):
-        return [f"{where}: env has {type(expected).__name__}, dataset has {type(got).__name__}"]
-    if isinstance(expected, spaces.Box):
-        if expected.shape != got.shape:
-            return [f"{where}: env shape {expected.shape}, dataset shape {got.shape}"]
-        diffs = []
-        if expected.dtype != got.dtype:
-            diffs.append(f"{where}: env dtype {expected.dtype}, dataset dtype {got.dtype}")
-        if not (np.allclose(expected.low, got.low) and np.allclose(expected.high, got.high)):
-            diffs.append(
-                f"{where}: env bounds [{expected.low}, {expected.high}], dataset [{got.low}, {got.high}]"
-            )
-        return diffs
-    return [] if expected == got else [f"{where}: env {expected}, dataset {got}"]
-
-
-def _dataset_reference(dataset: Any) -> str:
-    """The id of a Minari dataset when it lives under the datasets root by that id, else its data path."""
-    from minari.storage.datasets_root_dir import get_dataset_path
-
-    data_path = Path(dataset.storage.data_path).resolve()
-    by_id = (get_dataset_path(dataset.id) / "data").resolve()
-    return dataset.id if data_path == by_id else str(data_path)
-
-
-def open_dataset(dataset: Any) -> tuple[Any, str]:
-    """
-    Open a Minari dataset given as a ``minari.MinariDataset``, a local path (the dataset folder or its
-    ``data`` folder) or a local dataset id (``minari.load_dataset``, no download).
-
-    :return: the dataset and the reference to store in a saved model (its id, or an absolute path)
-    """
-    import minari
-
-    if isinstance(dataset, minari.MinariDataset):
-        return dataset, _dataset_reference(dataset)
-    if isinstance(dataset, os.PathLike) or (isinstance(dataset, str) and os.path.exists(dataset)):
-        path = Path(dataset)
-        data_dir = path / "data" if (path / "data").is_dir() else path
-        if not data_dir.exists():
-            raise FileNotFoundError(f"No Minari dataset at {str(path)!r}: no such file or directory")
-        try:
-            opened = minari.MinariDataset(data_dir)
-        except Exception as error:  # minari raises ValueError/KeyError/OSError for a non-dataset folder
-            raise ValueError(f"{str(path)!r} is not a readable Minari dataset: {error}") from error
-        return opened, str(data_dir.resolve())
-    if isinstance(dataset, str):
-        try:
-            return minari.load_dataset(dataset), dataset
-        except FileNotFoundError as error:
-            from minari.storage.datasets_root_dir import get_dataset_path
-
-            raise FileNotFoundError(
-                f"No local Minari dataset with id {dataset!r} under {str(get_dataset_path())!r} "
-                "(MINARI_DATASETS_PATH), and no file or directory of that name"
-            ) from error
-    raise TypeError(
-        f"dataset must be a minari.MinariDataset, a dataset id or a path, got {type(dataset).__name__}"
-    )
-
-
-def _episode_arrays(dataset: Any, observation_space: spaces.Space) -> tuple[dict[str, Any], np.ndarray]:
-    """Concatenate all episodes into transition arrays; returns them and each transition's episode id."""
-    is_dict = isinstance(observation_space, spaces.Dict)
-    keys = list(observation_space.spaces) if is_dict else [None]
-    obs: dict[Any, list[np.ndarray]] = {k: [] for k in keys}
-    next_obs: dict[Any, list[np.ndarray]] = {k: [] for k in keys}
-    columns: dict[str, list[np.ndarray]] = {"actions": [], "rewards": [], "terminations": []}
-    episode_ids = []
-    for episode in dataset.iterate_episodes():
-        n_steps = len(episode.actions)
-        episode_obs = episode.observations if is_dict else {None: episode.observations}
-        for key in keys:
-            values = np.asarray(episode_obs[key])
-            # Minari stores T+1 observations (the last one included) for T actions
-            if len(values) != n_steps + 1:
-                raise ValueError(
-                    f"Episode {episode.id}: {len(values)} observations for {n_steps} actions "
-                    f"(key {key!r}); Minari episodes have one more observation than actions"
-                )
-            obs[key].append(values[:-1])
-            next_obs[key].append(values[1:])
-        columns["actions"].append(np.asarray(episode.actions))
-        columns["rewards"].append(np.asarray(episode.rewards, dtype=np.float64))
-        columns["terminations"].append(np.asarray(episode.terminations, dtype=bool))
-        episode_ids.append(np.full(n_steps, episode.id))
-    if not episode_ids or sum(len(ids) for ids in episode_ids) == 0:
-        raise ValueError("The dataset holds no transitions")
-    data: dict[str, Any] = {name: np.concatenate(parts) for name, parts in columns.items()}
-    data["observations"] = {k: np.concatenate(v) for k, v in obs.items()}
-    data["next_observations"] = {k: np.concatenate(v) for k, v in next_obs.items()}
-    return data, np.concatenate(episode_ids)
-
-
-def _check_arrays(
-    data: dict[str, Any], observation_space: spaces.Space, action_space: spaces.Box, episode_ids
-) -> None:
-    """Shapes as the spaces say and finite values, or a ValueError naming the field and the episode."""
-    subspaces = (
-        observation_space.spaces if isinstance(observation_space, spaces.Dict) else {None: observation_space}
-    )
-    fields: list[tuple[str, np.ndarray, tuple[int, ...]]] = [
-        ("actions", data["actions"], action_space.shape),
-        ("rewards", data["rewards"], ()),
-    ]
-    for part in ("observations", "next_observations"):
-        for key, values in data[part].items():
-            name = part if key is None else f"{part}[{key!r}]"
-            fields.append((name, values, subspaces[key].shape))
-    for name, values, shape in fields:
-        if values.shape[1:] != shape:
-            raise ValueError(f"Dataset {name} have per-step shape {values.shape[1:]}, the space says {shape}")
-        if np.issubdtype(values.dtype, np.floating) or np.issubdtype(values.dtype, np.complexfloating):
-            bad = ~np.isfinite(values.reshape(len(values), -1)).all(axis=1)
-            if bad.any():
-                first = int(np.argmax(bad))
-                raise ValueError(
-                    f"Dataset {name} contain {int(bad.sum())} transitions with NaN or inf values "
-                    f"(first in episode {int(episode_ids[first])})"
-                )
 
 
 def _write_into_buffer(buffer: ReplayBuffer, data: dict[str, Any]) -> None:
@@ -338,11 +208,14 @@ class AWAC(OffPolicyAlgorithm):
     :param policy: The policy model to use (``MlpPolicy``, ``MultiInputPolicy``; on the crowd observation space
         ``MultiInputPolicy`` uses :class:`~sb3_crowdswitch.extractors.RelationalGraphExtractor` by default)
     :param env: The environment: its spaces must equal the dataset's. It is not stepped in offline mode, but
-        callbacks (evaluation, progress bar) use it. ``None`` with a dataset: ``dataset.recover_environment()``
+        callbacks (evaluation, progress bar) use it. ``None`` with a dataset: the env the dataset names, built
+        from our registry (a ``crowdsim`` id; the dataset's stored entry point is never imported, see
+        :func:`~sb3_crowdswitch.dataset_files.make_dataset_env`)
     :param dataset: A ``minari.MinariDataset``, a local Minari dataset id (``minari.load_dataset``) or a path to
         a dataset folder. Observations, actions, rewards, terminations (truncation is not terminal) and next
         observations are copied into the replay buffer once; actions are clipped to the action Box and scaled
-        to [-1, 1] as SB3 stores them.
+        to [-1, 1] as SB3 stores them. A dataset whose metadata would make Minari build an env is refused
+        (:func:`~sb3_crowdswitch.dataset_files.open_dataset`).
     :param learning_rate: learning rate for the actor and critic Adam optimisers (3e-4: CORL, d3rlpy, rlkit),
         it can be a function of the current progress remaining (from 1 to 0)
     :param buffer_size: replay buffer capacity (transitions). ``None``: the dataset size in offline mode, the
@@ -360,6 +233,8 @@ class AWAC(OffPolicyAlgorithm):
     :param weighting: ``"exp"`` (the paper, CORL) or ``"softmax"`` (rlkit, d3rlpy: batch-normalised weights)
     :param max_weight: upper clamp of ``exp(W / lambda)`` (100: CORL's ``exp_adv_max``; ``None``: no clamp as in
         the paper, risky). Not applied to ``"softmax"`` weights, which are at most the batch size.
+    :param allow_env_mismatch: accept a dataset collected in an env with another id than the model's env
+        (the spaces must match all the same); by default that is a ValueError
     :param offline: whether ``learn()`` trains on the fixed buffer without env interaction (see :meth:`set_online`)
     :param action_noise: online mode: action noise added to the (already stochastic) policy actions
     :param replay_buffer_class: Replay buffer class (default: ``DictReplayBuffer`` for Dict observations, else
@@ -403,6 +278,7 @@ class AWAC(OffPolicyAlgorithm):
         weighting: str = "exp",
         max_weight: float | None = 100.0,
         offline: bool = True,
+        allow_env_mismatch: bool = False,
         action_noise: ActionNoise | None = None,
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
@@ -418,7 +294,7 @@ class AWAC(OffPolicyAlgorithm):
         _check_hyperparameters(awac_lambda, advantage, weighting, max_weight)
         opened = open_dataset(dataset) if dataset is not None else None
         if env is None and opened is not None:
-            env = _recover_env(opened[0])
+            env = make_dataset_env(opened[0])
         # with a dataset the buffer is rebuilt at the dataset's size right after setup: start it tiny
         initial_buffer_size = 1 if opened is not None else (buffer_size or DEFAULT_ONLINE_BUFFER_SIZE)
         super().__init__(
@@ -451,6 +327,9 @@ class AWAC(OffPolicyAlgorithm):
         self.weighting = weighting
         self.max_weight = max_weight
         self.offline = offline
+        self.allow_env_mismatch = allow_env_mismatch
+        # kept with the model: a loaded model has no env but still checks the datasets it is given
+        self.env_id = env_id_of(self.env)
         self.dataset_ref: str | None = None
         self._requested_buffer_size = buffer_size
         self._dataset: Any = None  # the open MinariDataset; never saved (a loaded model reopens dataset_ref)
@@ -466,6 +345,8 @@ class AWAC(OffPolicyAlgorithm):
         # running mean/var of batch norm layers, copied to the target with tau = 1 (SB3 GH#996)
         self.batch_norm_stats = get_parameters_by_name(self.critic, ["running_"])
         self.batch_norm_stats_target = get_parameters_by_name(self.critic_target, ["running_"])
+        self._critic_params = [p.data for p in self.critic.parameters()]
+        self._critic_target_params = [p.data for p in self.critic_target.parameters()]
 
     def _create_aliases(self) -> None:
         self.actor = self.policy.actor
@@ -476,24 +357,32 @@ class AWAC(OffPolicyAlgorithm):
     # dataset and modes
     # ----------------------------------------------------------------------------------------------------------
 
-    def load_dataset(self, dataset: Any) -> None:
+    def load_dataset(self, dataset: Any, allow_env_mismatch: bool | None = None) -> None:
         """
         Replace the replay buffer by one holding ``dataset`` (a ``minari.MinariDataset``, id or path).
 
-        Raises ``ValueError`` when the dataset's spaces differ from the model's (naming what differs) or its
-        arrays hold NaN/inf, ``FileNotFoundError`` for an unknown id or a missing path.
-        """
-        self._load_opened_dataset(*open_dataset(dataset))
+        Raises ``ValueError`` when the dataset's spaces differ from the model's (naming what differs), when it
+        was collected in an env with another id than the model's (unless ``allow_env_mismatch``), when its
+        arrays hold NaN/inf or its metadata would run code, ``FileNotFoundError`` for an unknown id or a missing
+        path.
 
-    def _load_opened_dataset(self, dataset: Any, reference: str) -> None:
+        :param allow_env_mismatch: override the model's ``allow_env_mismatch`` for this dataset
+        """
+        self._load_opened_dataset(*open_dataset(dataset), allow_env_mismatch=allow_env_mismatch)
+
+    def _load_opened_dataset(
+        self, dataset: Any, reference: str, allow_env_mismatch: bool | None = None
+    ) -> None:
         if self.optimize_memory_usage:
             raise ValueError("optimize_memory_usage=True is not supported when loading a dataset")
-        diffs = _space_differences(self.observation_space, dataset.observation_space, "observation_space")
-        diffs += _space_differences(self.action_space, dataset.action_space, "action_space")
+        allow = self.allow_env_mismatch if allow_env_mismatch is None else allow_env_mismatch
+        check_env_id(dataset, reference, self.env_id, allow)
+        diffs = space_differences(self.observation_space, dataset.observation_space, "observation_space")
+        diffs += space_differences(self.action_space, dataset.action_space, "action_space")
         if diffs:
             raise ValueError(f"Dataset {reference!r} does not match the env: " + "; ".join(diffs))
-        data, episode_ids = _episode_arrays(dataset, self.observation_space)
-        _check_arrays(data, self.observation_space, self.action_space, episode_ids)
+        data, episode_ids = transition_arrays(dataset, self.observation_space)
+        check_arrays(data, self.observation_space, self.action_space, episode_ids)
         data["actions"] = self._scale_dataset_actions(data["actions"])
         n = len(data["rewards"])
         self.replay_buffer = self._make_buffer(self._buffer_capacity(n))
@@ -626,7 +515,10 @@ class AWAC(OffPolicyAlgorithm):
         self.actor.optimizer.step()
 
         # l.11: polyak averaging of the target critics
-        polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
+        # SB3's polyak_update, target <- (1 - tau) target + tau param, as two fused multi-tensor ops
+        with th.no_grad():
+            th._foreach_mul_(self._critic_target_params, 1.0 - self.tau)
+            th._foreach_add_(self._critic_target_params, self._critic_params, alpha=self.tau)
         polyak_update(self.batch_norm_stats, self.batch_norm_stats_target, 1.0)
         return {
             "actor_loss": actor_loss.detach(),
@@ -735,13 +627,3 @@ def _check_hyperparameters(
         raise ValueError(f"weighting must be one of {WEIGHTING_MODES}, got {weighting!r}")
     if max_weight is not None and not max_weight > 0:
         raise ValueError(f"max_weight must be > 0 or None, got {max_weight}")
-
-
-def _recover_env(dataset: Any) -> Any:
-    try:
-        return dataset.recover_environment()
-    except Exception as error:
-        raise ValueError(
-            "AWAC needs an env (for its spaces, evaluation and callbacks) and none was given; recovering it "
-            f"from the dataset failed: {error}"
-        ) from error

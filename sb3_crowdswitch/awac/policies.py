@@ -256,18 +256,30 @@ class AWACPolicy(BasePolicy):
         }
         self._build(lr_schedule)
 
+    def _build_optimizer_kwargs(self) -> dict[str, Any]:
+        """The optimiser's keywords: Adam(W) runs fused unless the user chose an implementation.
+
+        The default per-tensor Adam launches ~10 small ops per parameter tensor, a sixth of a CPU gradient step
+        with the graph networks; the fused kernel does the same update in one pass per tensor.
+        """
+        kwargs = dict(self.optimizer_kwargs)
+        if self.optimizer_class in (th.optim.Adam, th.optim.AdamW) and not {"fused", "foreach"} & set(kwargs):
+            kwargs["fused"] = True
+        return kwargs
+
     def _build(self, lr_schedule: Schedule) -> None:
+        optimizer_kwargs = self._build_optimizer_kwargs()
         self.actor = self.make_actor()
         self.actor.optimizer = self.optimizer_class(
             self.actor.parameters(),
             lr=lr_schedule(1),  # type: ignore[call-arg]
-            **self.optimizer_kwargs,
+            **optimizer_kwargs,
         )
         self.critic = self.make_critic()
         self.critic.optimizer = self.optimizer_class(
             self.critic.parameters(),
             lr=lr_schedule(1),  # type: ignore[call-arg]
-            **self.optimizer_kwargs,
+            **optimizer_kwargs,
         )
         # Algorithm 1, line 2: target critics start equal to the critics.
         self.critic_target = self.make_critic()
