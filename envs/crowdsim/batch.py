@@ -19,13 +19,15 @@ robot against the pymunk world; touching one is a collision.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from crowdsim import orca
-from crowdsim.actions import check_actions, limit_norm
-from crowdsim.observation import build_observation, goal_frame, to_world_frame
+from crowdsim.actions import check_actions
+from crowdsim.observation import build_observation, goal_frame
 from crowdsim.outcomes import COLLISION, OUTCOMES, RUNNING, SUCCESS, TIMEOUT, judge_step
 from crowdsim.policies import ORCA_RADIUS_PADDING
 from crowdsim.scenarios import DISCOMFORT_DIST, AgentSpec, Layout, Scenario
@@ -225,14 +227,15 @@ class CrowdBatch:
         """Goal-frame actions (B, 2) in units of v_pref -> world velocities; longer than 1 is scaled to 1."""
         actions = check_actions(actions, self.num_envs, ignore=~active)  # rows being reset may hold anything
         cos, sin = goal_frame(self.positions[:, 0], self.goals[:, 0])
-        return to_world_frame(limit_norm(actions), cos, sin) * self.v_prefs[:, :1]
+        out = np.empty_like(actions)
+        _world_velocities(actions, cos, sin, self.v_prefs, out)
+        return out
 
     def human_velocities(self, active: np.ndarray) -> np.ndarray:
         """Every human's ORCA velocity from the current snapshot, all envs in one call."""
         cfg = self.config.human_orca
-        to_goal = self.goals - self.positions
-        dist = np.hypot(to_goal[..., 0], to_goal[..., 1])
-        pref = np.where((dist > 1.0)[..., None], to_goal / np.maximum(dist, 1e-12)[..., None], to_goal)
+        pref = np.empty_like(self.positions)
+        _preferred_velocities(self.positions, self.goals, pref)
         # neighbours' max speed is irrelevant to an agent's own solve (decentralised == centralised)
         return orca.solve(
             self.positions,
@@ -313,6 +316,30 @@ class CrowdBatch:
             "human_radii": self.radii[index, 1:].copy(),
             "time": float(self.time[index]),
         }
+
+
+@njit(cache=True)
+def _world_velocities(actions, cos, sin, v_prefs, out) -> None:
+    """Goal-frame actions, norm limited to 1, rotated to the world frame and scaled by the robot's v_pref."""
+    for b in range(actions.shape[0]):
+        x, y = actions[b, 0], actions[b, 1]
+        norm = math.hypot(x, y)
+        scale = 1.0 / max(norm, 1e-12) if norm > 1.0 else 1.0  # as crowdsim.actions.limit_norm
+        x, y = x * scale, y * scale
+        out[b, 0] = (x * cos[b] - y * sin[b]) * v_prefs[b, 0]
+        out[b, 1] = (x * sin[b] + y * cos[b]) * v_prefs[b, 0]
+
+
+@njit(cache=True)
+def _preferred_velocities(positions, goals, out) -> None:
+    """CrowdNav's preferred velocity: the goal vector, normalised only when longer than 1 m."""
+    for b in range(positions.shape[0]):
+        for i in range(positions.shape[1]):
+            dx, dy = goals[b, i, 0] - positions[b, i, 0], goals[b, i, 1] - positions[b, i, 1]
+            dist = math.hypot(dx, dy)
+            if dist > 1.0:
+                dx, dy = dx / max(dist, 1e-12), dy / max(dist, 1e-12)
+            out[b, i, 0], out[b, i, 1] = dx, dy
 
 
 def polygon_edges(polygons: list[np.ndarray]) -> np.ndarray:

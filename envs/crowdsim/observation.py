@@ -13,8 +13,11 @@ Frame: CrowdNav's ``rotate`` (``crowd_nav/policy/cadrl.py``): origin at the robo
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from gymnasium import spaces
+from numba import njit
 
 ROBOT_DIM = 6
 HUMAN_DIM = 7
@@ -77,35 +80,46 @@ def build_observation(
     :param max_segments: padded number of obstacle rows (>= E); 0 = no obstacle keys.
     :return: dict of float32 arrays with a leading batch axis.
     """
-    batch, n_agents = positions.shape[:2]
-    n_humans = n_agents - 1
-    robot_pos, robot_vel = positions[:, 0], velocities[:, 0]
-    cos, sin = goal_frame(robot_pos, robot_goal)
-    dg = np.hypot(*(robot_goal - robot_pos).T)
-    robot_v = to_goal_frame(robot_vel, cos, sin)
-    robot = np.stack(
-        [dg, robot_v_pref, np.zeros(batch), radii[:, 0], robot_v[:, 0], robot_v[:, 1]], axis=1
-    ).astype(np.float32)
-
+    batch = positions.shape[0]
+    cos, sin = goal_frame(positions[:, 0], robot_goal)
+    robot = np.empty((batch, ROBOT_DIM), dtype=np.float32)
     humans = np.zeros((batch, max_humans, HUMAN_DIM), dtype=np.float32)
     mask = np.zeros((batch, max_humans), dtype=np.float32)
-    if n_humans:
-        offsets = positions[:, 1:] - robot_pos[:, None]
-        rel_pos = to_goal_frame(offsets, cos, sin)
-        rel_vel = to_goal_frame(velocities[:, 1:], cos, sin)
-        dist = np.hypot(offsets[..., 0], offsets[..., 1])
-        human_r = radii[:, 1:]
-        humans[:, :n_humans] = np.concatenate(
-            [rel_pos, rel_vel, human_r[..., None], dist[..., None], (human_r + radii[:, :1])[..., None]],
-            axis=-1,
-        )
-        mask[:, :n_humans] = 1.0
+    _fill_crowd(positions, velocities, radii, robot_goal, robot_v_pref, cos, sin, robot, humans, mask)
     obs = {"robot": robot, "humans": humans, "mask": mask}
     if max_segments > 0:
         obs["obstacles"], obs["obstacle_mask"] = _segments_in_goal_frame(
-            segments, robot_pos, cos, sin, max_segments
+            segments, positions[:, 0], cos, sin, max_segments
         )
     return obs
+
+
+@njit(cache=True)
+def _fill_crowd(
+    positions, velocities, radii, robot_goal, robot_v_pref, cos, sin, robot, humans, mask
+) -> None:
+    """Write the robot row and the human rows (CrowdNav's rotation, in float64, stored as float32)."""
+    for b in range(positions.shape[0]):
+        px, py, c, s = positions[b, 0, 0], positions[b, 0, 1], cos[b], sin[b]
+        vx, vy = velocities[b, 0, 0], velocities[b, 0, 1]
+        robot[b, 0] = math.hypot(robot_goal[b, 0] - px, robot_goal[b, 1] - py)
+        robot[b, 1] = robot_v_pref[b]
+        robot[b, 2] = 0.0
+        robot[b, 3] = radii[b, 0]
+        robot[b, 4] = vx * c + vy * s
+        robot[b, 5] = vy * c - vx * s
+        for j in range(1, positions.shape[1]):
+            row = humans[b, j - 1]
+            ox, oy = positions[b, j, 0] - px, positions[b, j, 1] - py
+            hx, hy = velocities[b, j, 0], velocities[b, j, 1]
+            row[0] = ox * c + oy * s
+            row[1] = oy * c - ox * s
+            row[2] = hx * c + hy * s
+            row[3] = hy * c - hx * s
+            row[4] = radii[b, j]
+            row[5] = math.hypot(ox, oy)
+            row[6] = radii[b, j] + radii[b, 0]
+            mask[b, j - 1] = 1.0
 
 
 def _segments_in_goal_frame(segments, robot_pos, cos, sin, max_segments):

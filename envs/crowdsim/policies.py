@@ -7,6 +7,7 @@ real robot's observations (or as the shield's fallback).
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 from crowdsim import orca
 from crowdsim.observation import HUMAN_DIM, ROBOT_DIM, finite_rows
@@ -105,24 +106,10 @@ class ORCAPolicy:
         return (actions[0] if single else actions), None
 
     def _plan(self, obs: dict[str, np.ndarray]) -> np.ndarray:
-        robot, humans = obs["robot"], obs["humans"]
-        batch, n_humans = humans.shape[:2]
         pad = ORCA_RADIUS_PADDING + self.safety_space
-        positions = np.zeros((batch, 1 + n_humans, 2))
-        positions[:, 1:] = humans[..., 0:2]
-        velocities = np.zeros((batch, 1 + n_humans, 2))
-        velocities[:, 0] = robot[:, 4:6]
-        velocities[:, 1:] = humans[..., 2:4]
-        radii = np.empty((batch, 1 + n_humans))
-        radii[:, 0] = robot[:, 3] + pad
-        radii[:, 1:] = humans[..., 4] + pad
-        max_speeds = np.full((batch, 1 + n_humans), self.human_max_speed)
-        max_speeds[:, 0] = robot[:, 1]
-        # CrowdNav: preferred velocity = goal vector, normalised only when longer than 1 m; humans' = 0
-        pref = np.zeros((batch, 1 + n_humans, 2))
-        pref[:, 0, 0] = np.minimum(robot[:, 0], 1.0)
-        mask = np.ones((batch, 1 + n_humans), dtype=bool)
-        mask[:, 1:] = obs["mask"] > 0.5
+        positions, velocities, radii, pref, max_speeds, mask = _robot_problem(
+            obs["robot"], obs["humans"], obs["mask"], pad, self.human_max_speed
+        )
         update = np.zeros_like(mask)
         update[:, 0] = True
         kwargs = dict(
@@ -167,6 +154,31 @@ class ORCAPolicy:
             out[group] = np.einsum("bji,bj->bi", rotation, result)  # back with the transpose
             pending[group] = False
         return out
+
+
+@njit(cache=True)
+def _robot_problem(robot, humans, mask, pad, human_max_speed):
+    """The ORCA problem of the robot (agent 0) in its goal frame: positions, velocities, padded radii,
+    preferred velocities (the goal vector, normalised beyond 1 m; humans' 0), max speeds and presence."""
+    batch, n_humans = humans.shape[:2]
+    positions = np.zeros((batch, 1 + n_humans, 2))
+    velocities = np.zeros((batch, 1 + n_humans, 2))
+    radii = np.empty((batch, 1 + n_humans))
+    pref = np.zeros((batch, 1 + n_humans, 2))
+    max_speeds = np.full((batch, 1 + n_humans), human_max_speed)
+    present = np.ones((batch, 1 + n_humans), dtype=np.bool_)
+    for b in range(batch):
+        velocities[b, 0, 0], velocities[b, 0, 1] = robot[b, 4], robot[b, 5]
+        radii[b, 0] = robot[b, 3] + pad
+        max_speeds[b, 0] = robot[b, 1]
+        pref[b, 0, 0] = min(robot[b, 0], 1.0)
+        for j in range(n_humans):
+            h = humans[b, j]
+            positions[b, 1 + j, 0], positions[b, 1 + j, 1] = h[0], h[1]
+            velocities[b, 1 + j, 0], velocities[b, 1 + j, 1] = h[2], h[3]
+            radii[b, 1 + j] = h[4] + pad
+            present[b, 1 + j] = mask[b, j] > 0.5
+    return positions, velocities, radii, pref, max_speeds, present
 
 
 def _rigid_matches(edges, valid, ref_edges, candidates, tol: float = 1e-6):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any, NamedTuple
 
@@ -94,6 +95,14 @@ def _per_agent(name: str, value: ArrayLike | None, shape: tuple[int, int], defau
         raise ValueError(f"{name} must broadcast to (B, N) = {shape}, got shape {arr.shape}") from None
 
 
+@functools.lru_cache(maxsize=64)
+def _all_present(shape: tuple[int, int]) -> NDArray[np.bool_]:
+    """A read-only all-True (B, N) mask, shared by the calls of that shape."""
+    arr = np.ones(shape, dtype=np.bool_)
+    arr.setflags(write=False)
+    return arr
+
+
 def _max_neighbors(value: Any) -> int:
     try:
         mn = int(value)
@@ -154,7 +163,7 @@ def _prepare(
     shape = pos.shape[:2]
     rad = _per_agent("radii", radii, shape, 0.0, np.float64)
     vmax = _per_agent("max_speeds", max_speeds, shape, 0.0, np.float64)
-    present = _per_agent("mask", mask, shape, True, np.bool_)
+    present = _all_present(shape) if mask is None else _per_agent("mask", mask, shape, True, np.bool_)
     seen = present if visible is None else _per_agent("visible", visible, shape, True, np.bool_) & present
     upd = present if update is None else _per_agent("update", update, shape, True, np.bool_) & present
 
@@ -165,7 +174,7 @@ def _prepare(
     mn = _max_neighbors(max_neighbors)
     obst = _obstacle_arrays(obstacles)
 
-    pos, vel, pref = (np.ascontiguousarray(a) for a in (pos, vel, pref))
+    pos, vel, pref = np.ascontiguousarray(pos), np.ascontiguousarray(vel), np.ascontiguousarray(pref)
     code = _check_present(pos, vel, pref, rad, vmax, present)
     if code:
         name = _CHECKED[code - 1]
