@@ -1,13 +1,16 @@
 """Decision latency of the switching shield: learned policy + flow score + ORCA fallback, per step.
 
 For 5 and 12 pedestrians (circle crossing), batch 1, it times each part alone and the whole
-``SwitchingPolicy.predict`` -- once with the fallback driving every step (worst case: the policy, the score and
-ORCA all run) and once with the learned policy driving (policy + score) -- and prints p50 / p99 in ms. Then it
-times batched decisions for 512 crowds at once (worst case again) and prints decisions per second.
+``SwitchingPolicy.predict`` -- once with the fallback driving every step (the score and ORCA run; the policy's
+action would be unused, so a feed-forward SB3 model is not evaluated) and once with the learned policy driving
+(policy + score) -- for one flow and for a 3-member ``FlowEnsemble``, and prints p50 / p99 in ms and each
+decision's p50 as a ratio to the bare ``model.predict`` p50 measured in the same run. Then it times batched
+decisions for 512 crowds at once (fallback on every row) and prints decisions per second.
 
 The learned policy is an untrained AWAC ``MultiInputPolicy`` (the relational-graph extractor; weights do not
 change its cost); the administrator is ``FlowAdministrator()`` with default architecture, fitted for two epochs
-on a few episodes (training does not change its cost either). Target: p50 <= 2 ms on one core for 5 pedestrians.
+on a few episodes (training does not change its cost either). Target (issue 8): every decision's p50 <= 1.5x
+the bare ``model.predict`` for 5 pedestrians, one thread.
 
 Usage: ``python benchmarks/bench_shield.py [--threads 1] [--repeats 2000] [--batch 512]``
 """
@@ -26,7 +29,7 @@ import torch
 import crowdsim  # noqa: F401  (registers the envs)
 from crowdsim.observation import stack_observations
 from crowdsim.policies import ORCAPolicy
-from sb3_crowdswitch import AWAC, FlowAdministrator, SwitchingPolicy
+from sb3_crowdswitch import AWAC, FlowAdministrator, FlowEnsemble, SwitchingPolicy
 
 ENV_ID = "crowdsim/CircleCrossing-v0"
 
@@ -58,12 +61,12 @@ def timings(fn, inputs, repeats: int) -> np.ndarray:
     return out * 1e3
 
 
-def fitted_administrator() -> FlowAdministrator:
+def fitted_administrators() -> tuple[FlowAdministrator, FlowEnsemble]:
     os.environ.setdefault("MINARI_DATASETS_PATH", tempfile.mkdtemp(prefix="bench_shield_"))
     from sb3_crowdswitch.datasets import collect
 
     dataset = collect("crowdsim/SquareCrossing-v0", 10, dataset_id="bench/shield-square-v0", overwrite=True)
-    return FlowAdministrator(max_epochs=2).fit(dataset)
+    return FlowAdministrator(max_epochs=2).fit(dataset), FlowEnsemble(3, max_epochs=2).fit(dataset)
 
 
 def main() -> None:
@@ -74,31 +77,37 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
-    admin = fitted_administrator()
-    print(f"torch {torch.__version__}, {args.threads} thread(s); administrator: {admin!r}")
+    admin, ensemble = fitted_administrators()
+    print(f"torch {torch.__version__}, {args.threads} thread(s); administrator: {admin!r}; {ensemble!r}")
     print(f"flow: depth {admin.depth}, hidden {admin.hidden}, heads {admin.heads}, features {admin.features}")
     orca = ORCAPolicy()
-    header = f"{'pedestrians':>11}  {'part':<34} {'p50 ms':>8} {'p99 ms':>8}"
+    header = f"{'pedestrians':>11}  {'part':<40} {'p50 ms':>8} {'p99 ms':>8} {'p50 / predict':>14}"
     print(header)
     print("-" * len(header))
     for human_num in (5, 12):
         inputs = observations(human_num, 400)
         env = gym.make(ENV_ID, human_num=human_num)
         model = AWAC("MultiInputPolicy", env, seed=0, device="cpu")
-        fallback_always = SwitchingPolicy(model, admin, threshold=-np.inf)
-        learned_always = SwitchingPolicy(model, admin, threshold=np.inf)
         parts = {
-            "policy (AWAC predict)": lambda obs, m=model: m.predict(obs, deterministic=True),
+            "policy (AWAC model.predict)": lambda obs, m=model: m.predict(obs, deterministic=True),
             "score (flow)": admin.score,
+            "score (ensemble of 3)": ensemble.score,
             "fallback (ORCA)": orca.predict,
-            "decision, fallback drives (all 3)": fallback_always.predict,
-            "decision, learned drives (pol+score)": learned_always.predict,
         }
+        for name, adm in (("flow", admin), ("ensemble", ensemble)):
+            parts[f"decision {name}, fallback drives"] = SwitchingPolicy(
+                model, adm, threshold=-np.inf
+            ).predict
+            parts[f"decision {name}, learned drives"] = SwitchingPolicy(model, adm, threshold=np.inf).predict
+        bare = None
         for name, fn in parts.items():
             ms = timings(fn, inputs, args.repeats)
-            print(f"{human_num:>11}  {name:<34} {np.percentile(ms, 50):8.3f} {np.percentile(ms, 99):8.3f}")
+            p50 = np.percentile(ms, 50)
+            bare = p50 if bare is None else bare
+            ratio = f"{p50 / bare:13.2f}x" if name.startswith("decision") else ""
+            print(f"{human_num:>11}  {name:<40} {p50:8.3f} {np.percentile(ms, 99):8.3f} {ratio}")
 
-    print(f"\nbatched decisions, batch {args.batch} (fallback drives every row: policy + score + ORCA)")
+    print(f"\nbatched decisions, batch {args.batch} (fallback drives every row: score + ORCA)")
     for human_num in (5, 12):
         batch = stack_observations(observations(human_num, args.batch, seed=7))
         env = gym.make(ENV_ID, human_num=human_num)

@@ -3,7 +3,8 @@
 A model trained in the paper's setting has 5 pedestrian slots and no obstacle keys; the unseen scenarios
 add obstacle edges and the dense crowd has 10 pedestrians.  Like a robot whose perception keeps a fixed
 number of tracks, the model then sees the nearest pedestrians that fit its slots (the fallback and the
-administrator still see everyone).
+administrator still see everyone).  A crowd with fewer pedestrian rows than slots (a 3-human env, an empty
+crowd) is padded with zero rows of mask 0, exactly as the env pads its own observation.
 """
 
 from __future__ import annotations
@@ -17,7 +18,11 @@ DIST_COLUMN = 5  # centre distance to the robot in the crowd observation's human
 
 
 def fit_to_space(observation: Any, space: spaces.Space | None) -> Any:
-    """Drop keys ``space`` lacks and keep the nearest pedestrians when there are more rows than slots."""
+    """Drop keys ``space`` lacks, keep the nearest pedestrians when there are more rows than slots and pad
+    with empty rows (mask 0) when there are fewer; an observation that already fits passes through unchanged.
+
+    Works on one observation or a batch (leading axis), an empty batch included.
+    """
     if not (isinstance(observation, dict) and isinstance(space, spaces.Dict)):
         return observation
     view = {key: observation[key] for key in space.spaces if key in observation}
@@ -25,18 +30,23 @@ def fit_to_space(observation: Any, space: spaces.Space | None) -> Any:
     if humans_space is None or "humans" not in view or "mask" not in view:
         return view
     humans, mask = np.asarray(view["humans"]), np.asarray(view["mask"])
-    slots = humans_space.shape[0]
-    if humans.shape[-2] <= slots:
+    slots, rows = humans_space.shape[0], humans.shape[-2] if humans.ndim >= 2 else None
+    if rows is None or rows == slots:
         return view
     batched = humans.ndim == 3
     humans, mask = (humans, mask) if batched else (humans[None], mask[None])
-    # padded rows sort last; among real ones the nearest come first
-    distance = np.where(mask > 0.5, humans[..., DIST_COLUMN], np.inf)
-    keep = np.argsort(distance, axis=1, kind="stable")[:, :slots]
-    rows = np.arange(len(humans))[:, None]
-    view["humans"], view["mask"] = humans[rows, keep], mask[rows, keep]
-    if not batched:
-        view["humans"], view["mask"] = view["humans"][0], view["mask"][0]
+    if rows < slots:
+        padded_humans = np.zeros((len(humans), slots, humans.shape[2]), dtype=humans.dtype)
+        padded_mask = np.zeros((len(mask), slots), dtype=mask.dtype)
+        padded_humans[:, :rows], padded_mask[:, :rows] = humans, mask
+        humans, mask = padded_humans, padded_mask
+    else:
+        # padded rows sort last; among real ones the nearest come first
+        distance = np.where(mask > 0.5, humans[..., DIST_COLUMN], np.inf)
+        keep = np.argsort(distance, axis=1, kind="stable")[:, :slots]
+        index = np.arange(len(humans))[:, None]
+        humans, mask = humans[index, keep], mask[index, keep]
+    view["humans"], view["mask"] = (humans, mask) if batched else (humans[0], mask[0])
     return view
 
 

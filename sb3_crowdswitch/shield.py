@@ -14,11 +14,18 @@ from typing import Any, Protocol
 
 import gymnasium as gym
 import numpy as np
+import torch
 from gymnasium import spaces
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.policies import BasePolicy
 
+from crowdsim.actions import ACTION_SHAPE, check_actions, limit_norm
 from crowdsim.observation import finite_rows
 from crowdsim.policies import ORCAPolicy
-from sb3_crowdswitch.observations import fit_to_space
+from sb3_crowdswitch.awac import AWAC
+from sb3_crowdswitch.awac.policies import AWACPolicy
+from sb3_crowdswitch.observations import SpaceFitted, fit_to_space
+from sb3_crowdswitch.tracing import ShapeTraces
 
 
 class Administrator(Protocol):
@@ -106,12 +113,24 @@ class HysteresisSwitch:
         self.switches[rows] = 0
         self.fallback_steps[rows] = 0
 
+    def peek(self, scores: np.ndarray, force: np.ndarray | None = None) -> np.ndarray:
+        """The ``active`` (B,) mask :meth:`update` would return for these scores, without changing any state."""
+        return self._next(scores, force)[0]
+
     def update(self, scores: np.ndarray, force: np.ndarray | None = None) -> np.ndarray:
         """Decide every row for this step; returns a copy of the new ``active`` (B,) mask.
 
         :param scores: (B,) administrator scores.
         :param force: (B,) bool, rows that must use the fallback whatever their score (fail safe).
         """
+        new_active, restart = self._next(scores, force)
+        self.switches += new_active != self.active
+        self.held = np.where(restart, 1, np.where(new_active, self.held + 1, 0))
+        self.active = new_active
+        self.fallback_steps += new_active
+        return new_active.copy()
+
+    def _next(self, scores: np.ndarray, force: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         scores = np.asarray(scores, dtype=np.float64).reshape(len(self.active))
         forced = np.isnan(scores)
         if force is not None:
@@ -120,12 +139,7 @@ class HysteresisSwitch:
             enter = ~self.active & (scores > self.enter_threshold)
             leave = self.active & (self.held >= self.min_dwell) & (scores <= self.exit_threshold)
         new_active = (self.active & ~leave) | enter | forced
-        restart = enter | forced  # a forced row starts a fresh dwell
-        self.switches += new_active != self.active
-        self.held = np.where(restart, 1, np.where(new_active, self.held + 1, 0))
-        self.active = new_active
-        self.fallback_steps += new_active
-        return new_active.copy()
+        return new_active, enter | forced  # a forced row starts a fresh dwell
 
     def force(self, rows: np.ndarray) -> None:
         """Put ``rows`` on the fallback now (e.g. the agent proposed a non-finite action)."""
@@ -200,10 +214,24 @@ def fallback_actions(
     return actions, failed
 
 
-def _clip_to(action_space: spaces.Space | None, actions: np.ndarray) -> np.ndarray:
-    if isinstance(action_space, spaces.Box):
-        return np.clip(actions, action_space.low, action_space.high)
-    return actions
+def checked_actions(actions: Any, batch: int | None) -> tuple[np.ndarray, np.ndarray]:
+    """The env's own action check (:func:`crowdsim.actions.check_actions`: same inputs refused with the same
+    TypeError / ValueError), except that a well-formed action with a non-finite entry is not an error here
+    but a fail-safe row: the fallback drives it.
+
+    :param actions: one action (``batch=None``) or ``(batch, 2)`` actions.
+    :return: ``(float64 actions of the input's shape, non-finite rows (B,) -- (1,) for one action)``;
+        non-finite rows hold zeros.
+    """
+    try:
+        return check_actions(actions, batch), np.zeros(1 if batch is None else batch, dtype=bool)
+    except ValueError:
+        arr = np.asarray(actions)  # numeric (check_actions raised TypeError otherwise)
+        if arr.shape != (ACTION_SHAPE if batch is None else (batch, *ACTION_SHAPE)):
+            raise
+        rows = arr.reshape(-1, *ACTION_SHAPE)
+        bad = ~np.isfinite(rows).all(axis=1)
+        return check_actions(rows, len(rows), ignore=bad).reshape(arr.shape), bad
 
 
 # ---------------------------------------------------------------------------------------------- shield
@@ -227,9 +255,20 @@ class SwitchingShield(gym.ActionWrapper):
     trains on a shielded env it stores the action it *proposed*, not the executed one; use
     ``info["shield"]["executed_action"]`` if an algorithm needs the latter.
 
-    Fail safe: a non-finite observation, an administrator exception, a NaN score or a non-finite proposed
-    action switches to the fallback and sets ``info["shield"]["failsafe"]``; when the fallback cannot plan
-    (exception or non-finite action) the robot stops (zero action) and ``fallback_failed`` is set.
+    Actions: the proposed action is checked exactly as the crowd env checks it
+    (:func:`crowdsim.actions.check_actions`), whoever drives: a scalar, a wrong shape, a bool, string or object
+    array raises the env's TypeError / ValueError before anything runs. The executed action is limited as the
+    env limits it (:func:`crowdsim.actions.limit_norm`: a vector longer than 1 is scaled back to norm 1, its
+    direction kept) and cast to the action space's dtype, so it always lies in the action space.
+
+    Fail safe: a non-finite observation, an administrator exception, a NaN score or a well-formed proposed
+    action with a non-finite entry (which the bare env would refuse) switches to the fallback and sets
+    ``info["shield"]["failsafe"]``; when the fallback cannot plan (exception or non-finite action) the robot
+    stops (zero action) and ``fallback_failed`` is set.
+
+    Crowd sizes: an observation without pedestrians (``human_num=0``) scores the administrator's
+    ``empty_score`` (a :class:`~sb3_crowdswitch.FlowAdministrator`'s default, ``-inf``, leaves the learned
+    policy in control) and the fallback plans around no one.
 
     The defaults of ``threshold``, ``exit_threshold`` and ``min_dwell`` are the administrator's (for a
     ``FlowAdministrator.paper()``: the mean threshold and a memoryless switch); they are read when the
@@ -259,6 +298,10 @@ class SwitchingShield(gym.ActionWrapper):
             raise ValueError(
                 "SwitchingShield needs the crowd Dict observation (humans, mask): wrap the crowd env with the "
                 "shield first and flatten / normalise observations outside it"
+            )
+        if not (isinstance(env.action_space, spaces.Box) and env.action_space.shape == ACTION_SHAPE):
+            raise ValueError(
+                f"SwitchingShield needs the crowd env's Box{ACTION_SHAPE} action, got {env.action_space}"
             )
         self.administrator = administrator
         self.fallback = ORCAPolicy() if fallback is None else fallback
@@ -311,19 +354,19 @@ class SwitchingShield(gym.ActionWrapper):
     def _execute(self, action: Any) -> tuple[np.ndarray, bool]:
         if self.last_observation is None:
             raise RuntimeError("call reset() before step()")
-        space = self.action_space
-        proposed = np.array(action, dtype=np.float64, copy=True)
-        if not np.isfinite(proposed).all():
+        proposed, non_finite = checked_actions(action, None)  # the env's errors, whoever drives
+        if non_finite[0]:
             self._failsafe = True
-            self.switch.force(np.ones(1, dtype=bool))
+            self.switch.force(non_finite)
         fallback_failed = False
         if self.switch.active[0]:
             obs, _ = as_batch(self.last_observation)
-            actions, failed = fallback_actions(self.fallback, obs, space.shape)
+            actions, failed = fallback_actions(self.fallback, obs, ACTION_SHAPE)
             executed, fallback_failed = actions[0], bool(failed[0])
         else:
             executed = proposed
-        return _clip_to(space, executed).astype(space.dtype), fallback_failed
+        # the env's own norm limit (direction kept), so the executed action lies in the action space
+        return limit_norm(executed).astype(self.action_space.dtype), fallback_failed
 
     def step(self, action: Any):
         executed, fallback_failed = self._execute(action)
@@ -374,6 +417,7 @@ class SwitchingPolicy:
         self.administrator = administrator
         self.fallback = ORCAPolicy() if fallback is None else fallback
         self.switch = HysteresisSwitch.from_administrator(administrator, threshold, exit_threshold, min_dwell)
+        self._direct = direct_policy(model.model if isinstance(model, SpaceFitted) else model)
         self.last_active = np.zeros(0, dtype=bool)
         self.last_scores = np.zeros(0)
         self.last_failsafe = np.zeros(0, dtype=bool)
@@ -400,41 +444,140 @@ class SwitchingPolicy:
         episode_start: np.ndarray | None = None,
         deterministic: bool = True,
     ) -> tuple[np.ndarray, Any]:
-        """SB3's ``predict`` for one crowd observation or a batch; returns ``(actions, state)``."""
+        """SB3's ``predict`` for one crowd observation or a batch; returns ``(actions, state)``.
+
+        The model's actions are checked as the crowd env checks actions (a malformed one raises the env's
+        TypeError / ValueError; a non-finite one is a fail-safe row); the fallback's are norm-limited as the env
+        does. An empty batch (0 rows) returns an empty ``(0, 2)`` array. When the fallback drives every row of
+        a feed-forward SB3 model (its action would not be used), the model is not evaluated.
+        """
         obs, single = as_batch(observation)
         batch = len(obs["humans"])
         self.switch.resize(batch)
+        if batch == 0:
+            self.last_active, self.last_scores = np.zeros(0, dtype=bool), np.zeros(0)
+            self.last_failsafe = np.zeros(0, dtype=bool)
+            return np.zeros((0, *ACTION_SHAPE), dtype=np.float32), state
         if episode_start is not None:
             self.switch.reset(np.asarray(episode_start, dtype=bool).reshape(batch))
         scores, failsafe, _ = score_rows(self.administrator, obs)
-        try:
-            proposed, state = self.model.predict(
-                _model_view(self.model, observation),
-                state=state,
-                episode_start=episode_start,
-                deterministic=deterministic,
+        proposed = None
+        if self._direct is None or not self.switch.peek(scores, failsafe).all():
+            proposed, state, failed = self._propose(
+                observation, single, batch, state, episode_start, deterministic
             )
-            proposed = np.array(proposed, copy=True)
-            proposed = proposed[None] if single else proposed
-            failsafe |= ~np.isfinite(proposed).reshape(batch, -1).all(axis=1)
-        except Exception as err:
-            warnings.warn(
-                f"model failed, using the fallback: {type(err).__name__}: {err}", RuntimeWarning, stacklevel=2
-            )
-            proposed, failsafe = None, np.ones(batch, dtype=bool)
+            failsafe = failsafe | failed
         active = self.switch.update(scores, failsafe)
-        action_space = getattr(self.model, "action_space", None)
-        if proposed is not None:
-            actions = proposed
-        else:  # nothing proposed: start from "stop" and let the fallback fill every row
-            actions = np.zeros((batch, *getattr(action_space, "shape", (2,))), dtype=np.float32)
-        shape = actions.shape[1:]
+        # nothing proposed: start from "stop" and let the fallback fill every row
+        actions = np.zeros((batch, *ACTION_SHAPE), dtype=np.float32) if proposed is None else proposed
         if active.any():
             subset = obs if active.all() else {k: v[active] for k, v in obs.items()}
-            fallback, _ = fallback_actions(self.fallback, subset, shape)
-            actions[active] = _clip_to(action_space, fallback).astype(actions.dtype)
+            fallback, _ = fallback_actions(self.fallback, subset, ACTION_SHAPE)
+            actions[active] = limit_norm(fallback).astype(actions.dtype)
         self.last_active, self.last_scores, self.last_failsafe = active, scores, failsafe
         return (actions[0] if single else actions), state
+
+    def _propose(
+        self, observation: Any, single: bool, batch: int, state: Any, episode_start: Any, deterministic: bool
+    ) -> tuple[np.ndarray | None, Any, np.ndarray]:
+        """The model's (B, 2) actions checked as the env checks actions, its state and its non-finite rows;
+        ``None`` and every row fail safe when the model raises."""
+        view = _model_view(self.model, observation)
+        try:
+            if self._direct is not None:
+                proposed = self._direct.predict(view, single, deterministic)
+            else:
+                proposed, state = self.model.predict(
+                    view, state=state, episode_start=episode_start, deterministic=deterministic
+                )
+        except Exception as err:
+            warnings.warn(
+                f"model failed, using the fallback: {type(err).__name__}: {err}", RuntimeWarning, stacklevel=3
+            )
+            return None, state, np.ones(batch, dtype=bool)
+        proposed = np.asarray(proposed)
+        dtype = proposed.dtype if proposed.dtype.kind == "f" else np.dtype(np.float32)
+        checked, non_finite = checked_actions(proposed, None if single else batch)
+        return checked.reshape(batch, *ACTION_SHAPE).astype(dtype), state, non_finite
+
+
+class DirectSB3Policy:
+    """
+    ``model.predict`` of a feed-forward SB3 model on the crowd Dict observation, without SB3's per-call
+    machinery (deep copy of the observation, vectorisation checks, mode switch, autograd bookkeeping): the same
+    network on the same float32 tensors under ``torch.inference_mode``, then SB3's own post-processing
+    (``unscale_action`` for squashed policies, else the clip to the action space), so the actions are the ones
+    ``model.predict`` returns, bit for bit (tested). :func:`direct_policy` says which models qualify.
+
+    For one observation, an AWAC policy's deterministic action runs through a trace of its network
+    (:class:`~sb3_crowdswitch.tracing.ShapeTraces`: the same kernels without the Python around them); AWAC's
+    networks have no data-dependent branches, which tracing needs. Other policies run eagerly.
+
+    :param model: the SB3 model.
+    """
+
+    def __init__(self, model: Any) -> None:
+        self.policy = model.policy
+        self.device = model.policy.device  # a property that walks the parameters: read it once
+        self.shapes = {key: sub.shape for key, sub in model.observation_space.spaces.items()}
+        self.action_shape = model.action_space.shape
+        self.low, self.high = model.action_space.low, model.action_space.high
+        self._traces = (
+            ShapeTraces(_Deterministic(self.policy)) if isinstance(self.policy, AWACPolicy) else None
+        )
+
+    def predict(self, view: dict[str, np.ndarray], single: bool, deterministic: bool) -> np.ndarray:
+        """Actions for the model's view of a crowd observation ((2,) for one observation, else (B, 2))."""
+        policy = self.policy
+        if policy.training:  # SB3's predict switches to evaluation mode on every call; once is enough
+            policy.set_training_mode(False)
+        tensors = {}
+        for key, shape in self.shapes.items():
+            value = np.asarray(view[key])
+            if value.shape[value.ndim - len(shape) :] != shape:
+                raise ValueError(f"observation[{key!r}] has shape {value.shape}, the model expects {shape}")
+            tensors[key] = torch.as_tensor(value.reshape(-1, *shape), device=self.device)
+        with torch.inference_mode():
+            if single and deterministic and self._traces is not None:
+                actions = self._traces(tensors)
+            else:
+                actions = policy._predict(tensors, deterministic=deterministic)
+        actions = actions.cpu().numpy().reshape(-1, *self.action_shape)
+        if policy.squash_output:
+            actions = policy.unscale_action(actions)
+        else:
+            actions = np.clip(actions, self.low, self.high)
+        return actions[0] if single else actions
+
+
+class _Deterministic(torch.nn.Module):
+    """A policy's deterministic ``_predict`` as a module's forward, for tracing."""
+
+    def __init__(self, policy: BasePolicy) -> None:
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, observation: dict[str, torch.Tensor]) -> torch.Tensor:
+        return self.policy._predict(observation, deterministic=True)
+
+
+def direct_policy(model: Any) -> DirectSB3Policy | None:
+    """A :class:`DirectSB3Policy` for ``model`` when its ``predict`` is SB3's own (or AWAC's, which adds
+    observation checks the switching policy makes itself) on a feed-forward policy with Dict-of-Box
+    observations and a Box action; None otherwise (recurrent or custom models keep their own ``predict``)."""
+    policy = getattr(model, "policy", None)
+    if not (isinstance(model, BaseAlgorithm) and isinstance(policy, BasePolicy)):
+        return None
+    if type(model).predict not in (BaseAlgorithm.predict, AWAC.predict) or type(policy).predict is not (
+        BasePolicy.predict
+    ):
+        return None
+    obs_space, action_space = model.observation_space, model.action_space
+    if not isinstance(obs_space, spaces.Dict) or not isinstance(action_space, spaces.Box):
+        return None
+    if not all(isinstance(sub, spaces.Box) and sub.dtype.kind == "f" for sub in obs_space.spaces.values()):
+        return None
+    return DirectSB3Policy(model)
 
 
 def _model_view(model: Any, observation: Any) -> Any:

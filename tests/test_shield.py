@@ -414,3 +414,176 @@ def test_switching_policy_hides_keys_the_model_never_saw():
     policy = SwitchingPolicy(model, RandomSwitch(0.5, seed=0))
     episodes = rollout(policy, case_seeds(3), env_kwargs={"scenario": "pillar_crossing"})
     assert len(episodes) == 3
+
+
+# ------------------------------------------------------------------------------- actions as the env takes
+MALFORMED_ACTIONS = [
+    0.5,  # a scalar: no broadcasting to (0.5, 0.5)
+    [True, False],
+    np.array(["1", "0"]),
+    np.zeros((2, 1)),
+    np.zeros(3),
+    np.array([1.0, 0.0], dtype=object),
+    None,
+    [[1.0, 0.0]],
+]
+
+
+def _error_of(fn):
+    try:
+        fn()
+    except (TypeError, ValueError) as err:
+        return type(err), str(err)
+    return None
+
+
+@pytest.mark.parametrize("score", [0.0, 1.0], ids=["learned drives", "fallback drives"])
+@pytest.mark.parametrize("action", MALFORMED_ACTIONS, ids=repr)
+def test_shield_refuses_what_the_env_refuses_whoever_drives(action, score):
+    bare = gym.make(ENV_ID)
+    bare.reset(seed=1000)
+    expected = _error_of(lambda: bare.step(action))
+    assert expected is not None
+    shield = SwitchingShield(gym.make(ENV_ID), ScriptedAdmin([score]))
+    obs, _ = shield.reset(seed=1000)
+    assert _error_of(lambda: shield.step(action)) == expected
+    assert _error_of(lambda: shield.action(action)) == expected
+    # nothing ran: the next valid step starts from the reset state
+    np.testing.assert_array_equal(shield.last_observation["robot"], obs["robot"])
+
+
+def test_shield_keeps_the_direction_of_a_long_action_as_the_env_does():
+    bare = gym.make(ENV_ID)
+    bare.reset(seed=1000)
+    bare_obs = bare.step(np.array([3.0, 1.0]))[0]
+    shield = SwitchingShield(gym.make(ENV_ID), ScriptedAdmin([0.0]))
+    shield.reset(seed=1000)
+    obs, _, _, _, info = shield.step(np.array([3.0, 1.0]))
+    executed = info["shield"]["executed_action"]
+    np.testing.assert_allclose(executed, np.array([3.0, 1.0]) / np.sqrt(10.0), atol=1e-7)  # (0.95, 0.32)
+    assert shield.action_space.contains(executed)
+    np.testing.assert_allclose(obs["robot"], bare_obs["robot"], atol=1e-6)
+    inside = shield.action(np.array([0.3, -0.4], dtype=np.float32))
+    np.testing.assert_array_equal(inside, np.array([0.3, -0.4], dtype=np.float32))  # valid: unchanged
+
+
+def test_switching_policy_checks_the_models_actions_as_the_env_does():
+    env = gym.make(ENV_ID)
+    obs, _ = env.reset(seed=1000)
+
+    class Model:
+        def __init__(self, action):
+            self.action = action
+
+        def predict(self, observation, state=None, episode_start=None, deterministic=True):
+            return self.action, state
+
+    for action in MALFORMED_ACTIONS:
+        bare = gym.make(ENV_ID)
+        bare.reset(seed=1000)
+        expected = _error_of(lambda a=action, env=bare: env.step(a))
+        policy = SwitchingPolicy(Model(action), ScriptedAdmin([0.0]))
+        assert _error_of(lambda p=policy: p.predict(obs)) == expected, action
+    policy = SwitchingPolicy(Model(np.array([np.inf, 0.0])), ScriptedAdmin([0.0]))
+    action, _ = policy.predict(obs)  # well formed but not finite: the fallback drives (fail safe)
+    assert policy.last_failsafe[0] and policy.last_active[0] and np.isfinite(action).all()
+
+
+# ------------------------------------------------------------------------------------------ crowd sizes
+def test_empty_crowd_is_familiar_not_a_permanent_failsafe(flow_admin):
+    shield = SwitchingShield(gym.make(ENV_ID, human_num=0), flow_admin)
+    infos = run_episode(shield, lambda obs: np.array([1.0, 0.0], dtype=np.float32), max_steps=30)
+    assert all(i["shield"]["score"] == flow_admin.empty_score for i in infos)
+    assert not any(i["shield"]["failsafe"] or i["shield"]["active"] for i in infos)
+    handed_over = SwitchingShield(gym.make(ENV_ID, human_num=0), flow_admin.configure(empty_score=np.inf))
+    infos = run_episode(handed_over, lambda obs: np.zeros(2, dtype=np.float32), max_steps=5)
+    assert all(i["shield"]["active"] and not i["shield"]["failsafe"] for i in infos)
+
+
+def test_model_with_more_slots_than_the_crowd_is_padded(flow_admin):
+    model = PPO("MultiInputPolicy", gym.make(ENV_ID), policy_kwargs=dict(TINY_NET), seed=0)  # 5 slots
+    obs, _ = gym.make(ENV_ID, human_num=3).reset(seed=1000)
+    assert obs["humans"].shape == (3, 7)
+    policy = SwitchingPolicy(model, flow_admin, threshold=np.inf)
+    with warnings_as_errors():
+        action, _ = policy.predict(obs)
+    assert not policy.last_failsafe[0] and not policy.last_active[0]
+    padded = {
+        "robot": obs["robot"],
+        "humans": np.concatenate([obs["humans"], np.zeros((2, 7), np.float32)]),
+        "mask": np.concatenate([obs["mask"], np.zeros(2, np.float32)]),
+    }
+    np.testing.assert_array_equal(action, model.predict(padded, deterministic=True)[0])
+
+
+def warnings_as_errors():
+    import warnings
+
+    ctx = warnings.catch_warnings()
+    ctx.__enter__()
+    warnings.simplefilter("error", RuntimeWarning)
+    return _Exit(ctx)
+
+
+class _Exit:
+    def __init__(self, ctx):
+        self.ctx = ctx
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.ctx.__exit__(*exc)
+        return False
+
+
+def test_empty_batch_gives_no_actions(flow_admin):
+    env = gym.make(ENV_ID)
+    obs, _ = env.reset(seed=1000)
+    empty = {k: v[None][:0] for k, v in obs.items()}
+    model = PPO("MultiInputPolicy", env, policy_kwargs=dict(TINY_NET), seed=0)
+    policy = SwitchingPolicy(model, flow_admin)
+    actions, state = policy.predict(empty)
+    assert actions.shape == (0, 2) and actions.dtype == np.float32 and state is None
+    assert policy.last_active.shape == policy.last_scores.shape == (0,)
+    assert flow_admin.score(empty).shape == (0,)
+    actions, _ = policy.predict({k: np.stack([v, v]) for k, v in obs.items()})  # and it goes on
+    assert actions.shape == (2, 2)
+
+
+# --------------------------------------------------------------------------------- the fast model path
+@pytest.mark.parametrize("algo", ["awac", "ppo", "sac"])
+def test_direct_policy_gives_model_predict_bit_for_bit(algo):
+    from sb3_crowdswitch.shield import direct_policy
+
+    env = gym.make(ENV_ID)
+    cls = {"awac": AWAC, "ppo": PPO, "sac": SAC}[algo]
+    kwargs = {} if algo == "awac" else dict(policy_kwargs=dict(TINY_NET))
+    model = cls("MultiInputPolicy", env, seed=0, **kwargs)
+    direct = direct_policy(model)
+    assert direct is not None
+    observations = [env.reset(seed=1000 + i)[0] for i in range(3)]
+    batch = {k: np.stack([o[k] for o in observations]) for k in observations[0]}
+    for obs, single in [(observations[0], True), (batch, False)]:
+        expected, _ = model.predict(obs, deterministic=True)
+        got = direct.predict(obs, single, deterministic=True)
+        assert got.dtype == expected.dtype
+        np.testing.assert_array_equal(got, expected)
+    model.policy.set_training_mode(True)  # e.g. left in training mode by learn(): switched back once
+    np.testing.assert_array_equal(
+        direct.predict(batch, False, True), model.predict(batch, deterministic=True)[0]
+    )
+
+
+def test_model_is_not_evaluated_when_the_fallback_drives_every_row(flow_admin):
+    env = gym.make(ENV_ID)
+    model = PPO("MultiInputPolicy", env, policy_kwargs=dict(TINY_NET), seed=0)
+    calls = []
+    original = model.policy._predict
+    model.policy._predict = lambda *a, **k: calls.append(1) or original(*a, **k)
+    obs, _ = env.reset(seed=1000)
+    SwitchingPolicy(model, flow_admin, threshold=-np.inf).predict(obs)
+    assert calls == []
+    action, _ = SwitchingPolicy(model, flow_admin, threshold=np.inf).predict(obs)
+    assert calls == [1]
+    np.testing.assert_array_equal(action, model.predict(obs, deterministic=True)[0])

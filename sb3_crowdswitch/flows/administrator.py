@@ -18,11 +18,21 @@ from sb3_crowdswitch.flows.data import (
     node_features,
     obstacle_distances,
 )
+from sb3_crowdswitch.flows.files import (
+    calibration_sums,
+    check_state_dict,
+    finite_number,
+    float_vector,
+    read_blob,
+    require,
+    write_blob,
+)
 from sb3_crowdswitch.flows.flow import GraphFlow
 from sb3_crowdswitch.flows.graph import crowd_graph
+from sb3_crowdswitch.tracing import ShapeTraces
 
 FILE_FORMAT = "sb3_crowdswitch.FlowAdministrator"
-FILE_VERSION = 2  # 2: per-graph maxima of the node terms stored with the calibration scores
+FILE_VERSION = 3  # 3: a content checksum; 2: per-graph maxima of the node terms with the calibration scores
 SCORE_MODES = ("latent", "nll")
 NORMALIZATIONS = ("sum", "node", "zstat", "max")
 THRESHOLD_MODES = ("mean", "quantile")
@@ -248,6 +258,7 @@ class FlowAdministrator:
         self.threshold = float("nan")
         self.exit_threshold = float("nan")
         self.fit_info_: dict[str, Any] = {}
+        self._traces: ShapeTraces | None = None  # see _traced_node_terms
         self._setup_tensors()
 
     @classmethod
@@ -335,12 +346,21 @@ class FlowAdministrator:
     def _node_terms(self, x: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, n) latent and nll terms per node (0 on padding), on the chosen backend."""
         if self.backend == "dense":
+            if len(x) == 1 and torch.is_inference_mode_enabled():
+                return self._traced_node_terms(x, valid)
             return self.flow.node_terms(x, valid)
         nodes, edge_index, _ = crowd_graph(x, valid)  # nodes are x[valid], in row-major order
         latent, nll = self.flow.node_terms(nodes, edge_index)
         dense = torch.zeros((2, *valid.shape), device=x.device, dtype=latent.dtype)
         dense[0][valid], dense[1][valid] = latent, nll
         return dense[0], dense[1]
+
+    def _traced_node_terms(self, x: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The dense flow for one crowd through a trace per pedestrian count (bit-identical to the eager flow,
+        a fraction of its cost; see :mod:`sb3_crowdswitch.tracing`), rebuilt when the flow is."""
+        if self._traces is None or self._traces.module.flow is not self.flow:
+            self._traces = ShapeTraces(_NodeTerms(self.flow))
+        return self._traces(x, valid)
 
     def _graph_terms(self, x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
         """(4, B): per-graph sums and maxima of the latent and nll node terms (maxima -inf without nodes)."""
@@ -351,7 +371,20 @@ class FlowAdministrator:
 
     @torch.inference_mode()
     def _graph_sums(self, x: torch.Tensor, valid: torch.Tensor, chunk: int = 4096) -> dict[str, np.ndarray]:
-        """Per-graph sums and maxima of the latent and nll node terms, and the node counts."""
+        """Per-graph sums and maxima of the latent and nll node terms, and the node counts.
+
+        No pedestrian rows at all (an empty crowd, ``human_num=0``) or no state (an empty batch) needs no
+        flow: every sum is 0 and every maximum -inf, which :meth:`_normalised` turns into ``empty_score``.
+        """
+        if x.shape[0] == 0 or x.shape[1] == 0:
+            zeros = np.zeros(len(x))
+            return {
+                "latent": zeros,
+                "nll": zeros,
+                "latent_max": zeros - np.inf,
+                "nll_max": zeros - np.inf,
+                "count": zeros,
+            }
         if len(x) <= chunk:  # one call (always, when scoring online)
             terms = self._graph_terms(x, valid)
         else:
@@ -583,8 +616,9 @@ class FlowAdministrator:
     # ------------------------------------------------------------------------------------ persistence
     def save(self, path: str | Path) -> None:
         """Write weights, hyperparameters, normalisation statistics, calibration scores and thresholds to one
-        file (``torch.save``; reload with :meth:`load`, which reads it with ``weights_only=True``)."""
-        torch.save(self.to_blob(), Path(path))
+        file (``torch.save`` with a content checksum; reload with :meth:`load`, which reads it with
+        ``weights_only=True``, so loading runs no code, and refuses a damaged file)."""
+        write_blob(self.to_blob(), path)
 
     def to_blob(self) -> dict[str, Any]:
         """Everything :meth:`save` writes, as a dict of tensors, lists and numbers (``weights_only`` safe)."""
@@ -612,26 +646,60 @@ class FlowAdministrator:
         """Load an administrator written by :meth:`save`.
 
         :raises FileNotFoundError: no file at ``path``.
-        :raises ValueError: the file is corrupted or is not a FlowAdministrator file.
+        :raises ValueError: naming the file and what is wrong: not a FlowAdministrator file, another file
+            version, content that does not match its checksum, or a schema error (shapes, non-finite values,
+            a non-positive ``std``, a malformed calibration entry, ...).
         """
         return cls.from_blob(read_blob(path, FILE_FORMAT, FILE_VERSION, device), str(path), device)
 
     @classmethod
     def from_blob(cls, blob: dict[str, Any], source: str = "blob", device: str = "cpu") -> FlowAdministrator:
-        """Rebuild an administrator from :meth:`to_blob`'s dict; ``source`` names it in errors."""
+        """Rebuild an administrator from :meth:`to_blob`'s dict after checking its schema; ``source`` names it
+        in errors.
+
+        :raises ValueError: ``"'<source>' is a damaged FlowAdministrator file: <what is wrong>"``.
+        """
         try:
-            adm = cls(**blob["hparams"], device=device)
+            require(isinstance(blob, dict), "not a dict")
+            hparams = blob["hparams"]
+            require(isinstance(hparams, dict), "hparams must be a dict")
+            _check_architecture(hparams, blob["state_dict"])
+            adm = cls(**hparams, device=device)
+            check_state_dict(blob["state_dict"], adm.flow.state_dict(), "state_dict")
             adm.flow.load_state_dict(blob["state_dict"])
-            adm.mean_ = np.asarray(blob["mean"], dtype=np.float32)
-            adm.std_ = np.asarray(blob["std"], dtype=np.float32)
-            adm.node_stats_ = {k: (float(v[0]), float(v[1])) for k, v in blob["node_stats"].items()}
+            width = len(adm.feature_names)
+            adm.mean_ = float_vector(blob["mean"], "mean", width)
+            adm.std_ = float_vector(blob["std"], "std", width)
+            require(bool((adm.std_ > 0).all()), f"std must be positive, got {adm.std_.tolist()}")
+            stats = blob["node_stats"]
+            require(
+                isinstance(stats, dict) and set(stats) == set(SCORE_MODES),
+                f"node_stats must hold {SCORE_MODES}",
+            )
+            adm.node_stats_ = {}
+            for mode in SCORE_MODES:
+                float_vector(stats[mode], f"node_stats[{mode!r}]", 2)
+                mean, spread = float(stats[mode][0]), float(stats[mode][1])
+                require(spread > 0, f"node_stats[{mode!r}] spread must be positive, got {spread}")
+                adm.node_stats_[mode] = (mean, spread)
+            calibration = blob["calibration"]
+            require(
+                isinstance(calibration, dict) and set(calibration) == {"train", "val"},
+                "calibration must hold the 'train' and 'val' splits",
+            )
             adm.calibration_ = {
-                split: {k: v.numpy() for k, v in sums.items()} for split, sums in blob["calibration"].items()
+                split: calibration_sums(sums, f"calibration[{split!r}]")
+                for split, sums in calibration.items()
             }
-            adm.threshold, adm.exit_threshold = float(blob["threshold"]), float(blob["exit_threshold"])
-            adm.fit_info_ = dict(blob.get("fit_info", {}))
+            adm.threshold = finite_number(blob["threshold"], "threshold")
+            adm.exit_threshold = finite_number(blob["exit_threshold"], "exit_threshold")
+            require(adm.exit_threshold <= adm.threshold, "exit_threshold must be <= threshold")
+            fit_info = blob.get("fit_info", {})
+            require(isinstance(fit_info, dict), "fit_info must be a dict")
+            adm.fit_info_ = dict(fit_info)
         except (KeyError, TypeError, RuntimeError, ValueError) as err:
-            raise ValueError(f"{source!r} is a damaged FlowAdministrator file: {err}") from err
+            what = f"missing entry {err}" if isinstance(err, KeyError) else str(err)
+            raise ValueError(f"{source!r} is a damaged FlowAdministrator file: {what}") from err
         adm._setup_tensors()
         adm.flow.eval()
         return adm
@@ -644,25 +712,38 @@ class FlowAdministrator:
         )
 
 
-def read_blob(path: str | Path, file_format: str, version: int, device: str = "cpu") -> dict[str, Any]:
-    """The dict in a ``torch.save`` file of ``file_format`` / ``version``, read with ``weights_only=True``.
+class _NodeTerms(torch.nn.Module):
+    """``flow.node_terms`` as a module's forward, for tracing."""
 
-    :raises FileNotFoundError: no file at ``path``.
-    :raises ValueError: the file is unreadable, of another format, or of another version.
-    """
-    path = Path(path)
-    kind = file_format.rsplit(".", 1)[-1]
-    if not path.is_file():
-        raise FileNotFoundError(f"no {kind} file at {str(path)!r}")
-    try:
-        blob = torch.load(path, map_location=device, weights_only=True)
-    except Exception as err:  # torch raises several types for truncated or foreign files
-        raise ValueError(f"{str(path)!r} is not a readable {kind} file: {err}") from err
-    if not isinstance(blob, dict) or blob.get("format") != file_format:
-        raise ValueError(f"{str(path)!r} is not a {kind} file")
-    if blob.get("version") != version:
-        raise ValueError(f"{str(path)!r} has file version {blob.get('version')}, this code reads {version}")
-    return blob
+    def __init__(self, flow: GraphFlow) -> None:
+        super().__init__()
+        self.flow = flow
+
+    def forward(self, x: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.flow.node_terms(x, valid)
+
+
+def _check_architecture(hparams: dict[str, Any], state_dict: Any) -> None:
+    """The stored weights are those of the stored hyperparameters (checked before anything is built, so a
+    file's hyperparameters cannot make loading allocate more than the file holds)."""
+    require(
+        isinstance(state_dict, dict) and all(isinstance(k, str) for k in state_dict),
+        "state_dict must be a dict",
+    )
+    couplings = {key.split(".")[1] for key in state_dict if key.startswith("couplings.")}
+    depth = hparams.get("depth", 2)
+    require(len(couplings) == 2 * depth, f"state_dict holds {len(couplings)} couplings for depth {depth!r}")
+    widths = {
+        tuple(v.shape) for k, v in state_dict.items() if k.endswith("mlp.1.weight") and hasattr(v, "shape")
+    }
+    hidden = hparams.get("hidden", 64)
+    require(
+        widths == {(hidden, hidden)},
+        f"state_dict's conditioner widths {sorted(widths)} are not hidden={hidden!r}",
+    )
+    convs = {key.split(".")[4] for key in state_dict if key.startswith("couplings.0.") and ".convs." in key}
+    layers = hparams.get("conv_layers", 1)
+    require(len(convs) == layers, f"state_dict holds {len(convs)} GATv2 layers for conv_layers={layers!r}")
 
 
 def held_out_split(

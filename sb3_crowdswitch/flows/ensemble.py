@@ -9,16 +9,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from sb3_crowdswitch.flows.administrator import (
-    FlowAdministrator,
-    held_out_split,
-    quantile_thresholds,
-    read_blob,
-)
+from sb3_crowdswitch.flows.administrator import FlowAdministrator, held_out_split, quantile_thresholds
 from sb3_crowdswitch.flows.data import dataset_states
+from sb3_crowdswitch.flows.files import calibration_sums, finite_number, read_blob, require, write_blob
 
 FILE_FORMAT = "sb3_crowdswitch.FlowEnsemble"
-FILE_VERSION = 1
+FILE_VERSION = 2  # 2: a content checksum
 
 
 class FlowEnsemble:
@@ -177,7 +173,7 @@ class FlowEnsemble:
             "threshold": self.threshold,
             "exit_threshold": self.exit_threshold,
         }
-        torch.save(blob, Path(path))
+        write_blob(blob, path)
 
     @classmethod
     def load(cls, path: str | Path, device: str = "cpu") -> FlowEnsemble:
@@ -188,18 +184,31 @@ class FlowEnsemble:
         """
         blob = read_blob(path, FILE_FORMAT, FILE_VERSION, device)
         try:
+            require(isinstance(blob["hparams"], dict), "hparams must be a dict")
+            require(isinstance(blob["administrator_kwargs"], dict), "administrator_kwargs must be a dict")
             ensemble = cls(**blob["hparams"], **blob["administrator_kwargs"])
-            if len(blob["flows"]) != ensemble.members or len(blob["calibration"]) != ensemble.members:
-                raise TypeError(f"{len(blob['flows'])} member flows for {ensemble.members} members")
+            flows, calibration = blob["flows"], blob["calibration"]
+            require(
+                isinstance(flows, list) and isinstance(calibration, list),
+                "flows and calibration must be lists",
+            )
+            if len(flows) != ensemble.members or len(calibration) != ensemble.members:
+                raise ValueError(f"{len(flows)} member flows for {ensemble.members} members")
             ensemble.flows = [
                 FlowAdministrator.from_blob(member, f"{path} (member {k})", device)
-                for k, member in enumerate(blob["flows"])
+                for k, member in enumerate(flows)
             ]
-            ensemble.calibration_ = [{k: v.numpy() for k, v in sums.items()} for sums in blob["calibration"]]
-            ensemble.threshold = float(blob["threshold"])
-            ensemble.exit_threshold = float(blob["exit_threshold"])
-        except (KeyError, TypeError, RuntimeError) as err:
-            raise ValueError(f"{str(path)!r} is a damaged FlowEnsemble file: {err}") from err
+            ensemble.calibration_ = [
+                calibration_sums(sums, f"calibration[{k}]") for k, sums in enumerate(calibration)
+            ]
+            ensemble.threshold = finite_number(blob["threshold"], "threshold")
+            ensemble.exit_threshold = finite_number(blob["exit_threshold"], "exit_threshold")
+            require(ensemble.exit_threshold <= ensemble.threshold, "exit_threshold must be <= threshold")
+        except (KeyError, TypeError, RuntimeError, ValueError) as err:
+            if "damaged FlowAdministrator" in str(err):  # a member's error already names the file
+                raise
+            what = f"missing entry {err}" if isinstance(err, KeyError) else str(err)
+            raise ValueError(f"{str(path)!r} is a damaged FlowEnsemble file: {what}") from err
         return ensemble
 
     def __repr__(self) -> str:

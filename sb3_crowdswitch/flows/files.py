@@ -1,0 +1,156 @@
+"""Administrator files: a ``torch.save`` dict read back with ``weights_only=True`` (tensors, lists, numbers and
+strings only, so loading runs no code), sealed with a SHA-256 checksum of its content, and the schema checks
+that refuse a damaged file by name before anything is built from it.
+
+The checksum covers every value the file holds (tensors by dtype, shape and bytes; numbers by their exact
+``repr``), so a flipped byte anywhere in the stored content is refused instead of loading as other weights or
+other thresholds; the schema checks catch files that are intact but wrong (written by hand or by other code).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+CHECKSUM_KEY = "checksum"
+#: the per-graph sums the calibration of a fitted administrator keeps (see FlowAdministrator._graph_sums)
+CALIBRATION_SUMS = ("latent", "nll", "latent_max", "nll_max", "count")
+
+
+def content_digest(value: Any) -> str:
+    """SHA-256 of a nested structure of dicts, lists, tensors, numbers, strings and None (dict keys sorted)."""
+    digest = hashlib.sha256()
+    _feed(digest, value)
+    return digest.hexdigest()
+
+
+def _feed(digest: Any, value: Any) -> None:
+    if isinstance(value, dict):
+        digest.update(b"{%d" % len(value))
+        for key in sorted(value, key=repr):
+            _feed(digest, key)
+            _feed(digest, value[key])
+    elif isinstance(value, (list, tuple)):
+        digest.update(b"[%d" % len(value))
+        for item in value:
+            _feed(digest, item)
+    elif isinstance(value, torch.Tensor):
+        flat = value.detach().cpu().contiguous().reshape(-1)
+        digest.update(f"T{flat.dtype}{tuple(value.shape)}".encode())
+        digest.update(flat.view(torch.uint8).numpy().tobytes())
+    elif value is None or isinstance(value, (bool, int, float, str)):
+        digest.update(repr((type(value).__name__, value)).encode())
+    else:
+        raise TypeError(f"cannot checksum a {type(value).__name__}")
+
+
+def write_blob(blob: dict[str, Any], path: str | Path) -> None:
+    """``torch.save`` ``blob`` with its content checksum (read back with :func:`read_blob`)."""
+    torch.save({**blob, CHECKSUM_KEY: content_digest(blob)}, Path(path))
+
+
+def read_blob(path: str | Path, file_format: str, version: int, device: str = "cpu") -> dict[str, Any]:
+    """The dict in a file of ``file_format`` / ``version`` written by :func:`write_blob`, read with
+    ``weights_only=True`` and checked against its checksum (the checksum entry is removed).
+
+    :raises FileNotFoundError: no file at ``path``.
+    :raises ValueError: the file is unreadable, of another format or version, or its content does not match
+        its checksum.
+    """
+    path = Path(path)
+    kind = file_format.rsplit(".", 1)[-1]
+    if not path.is_file():
+        raise FileNotFoundError(f"no {kind} file at {str(path)!r}")
+    try:
+        blob = torch.load(path, map_location=device, weights_only=True)
+    except Exception as err:  # torch raises several types for truncated or foreign files
+        raise ValueError(f"{str(path)!r} is not a readable {kind} file: {err}") from err
+    if not isinstance(blob, dict) or blob.get("format") != file_format:
+        raise ValueError(f"{str(path)!r} is not a {kind} file")
+    if blob.get("version") != version:
+        raise ValueError(f"{str(path)!r} has file version {blob.get('version')!r}, this code reads {version}")
+    stored = blob.pop(CHECKSUM_KEY, None)
+    try:
+        actual = content_digest(blob)
+    except TypeError as err:
+        raise ValueError(f"{str(path)!r} is a damaged {kind} file: {err}") from err
+    if stored != actual:
+        raise ValueError(f"{str(path)!r} is a damaged {kind} file: its content does not match its checksum")
+    return blob
+
+
+# --------------------------------------------------------------------------------------------- schema
+def require(condition: bool, what: str) -> None:
+    """Raise ``ValueError(what)`` unless ``condition`` (the caller names the file)."""
+    if not condition:
+        raise ValueError(what)
+
+
+def finite_number(value: Any, name: str) -> float:
+    """A finite int or float (not a bool), as float."""
+    require(
+        isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value),
+        f"{name} must be a finite number, got {value!r}",
+    )
+    return float(value)
+
+
+def float_vector(value: Any, name: str, length: int) -> np.ndarray:
+    """A list of ``length`` finite numbers, as float32."""
+    require(isinstance(value, (list, tuple)) and len(value) == length, f"{name} must be {length} numbers")
+    return np.asarray([finite_number(v, f"{name}[{k}]") for k, v in enumerate(value)], dtype=np.float32)
+
+
+def calibration_sums(value: Any, name: str) -> dict[str, np.ndarray]:
+    """One split's per-graph sums: 1-D float64 tensors of one length, counts whole and >= 0, the sums finite
+    wherever a graph has nodes (maxima are -inf without nodes)."""
+    require(isinstance(value, dict), f"{name} must be a dict of tensors")
+    require(
+        set(value) == set(CALIBRATION_SUMS), f"{name} must hold {list(CALIBRATION_SUMS)}, got {sorted(value)}"
+    )
+    arrays = {}
+    for key in CALIBRATION_SUMS:
+        tensor = value[key]
+        require(
+            isinstance(tensor, torch.Tensor) and tensor.dtype == torch.float64 and tensor.ndim == 1,
+            f"{name}[{key!r}] must be a 1-D float64 tensor",
+        )
+        arrays[key] = tensor.numpy()
+    lengths = {len(a) for a in arrays.values()}
+    require(len(lengths) == 1 and lengths != {0}, f"{name} must hold sums of equal, non-zero length")
+    count = arrays["count"]
+    require(
+        bool(np.all(np.isfinite(count) & (count >= 0) & (count == np.round(count)))),
+        f"{name}['count'] must be whole numbers >= 0",
+    )
+    nodes = count > 0
+    require(bool(nodes.any()), f"{name} holds no state with pedestrians")
+    for key in CALIBRATION_SUMS[:4]:
+        require(bool(np.isfinite(arrays[key][nodes]).all()), f"{name}[{key!r}] is not finite")
+    return arrays
+
+
+def check_state_dict(loaded: Any, expected: dict[str, torch.Tensor], name: str) -> None:
+    """``loaded`` has exactly ``expected``'s entries with their shapes and dtypes, finite floating values and
+    equal non-floating buffers (index buffers are fixed by the architecture)."""
+    require(isinstance(loaded, dict), f"{name} must be a dict of tensors")
+    missing, extra = sorted(set(expected) - set(loaded)), sorted(set(loaded) - set(expected))
+    require(
+        not missing and not extra,
+        f"{name} does not match the architecture (missing {missing}, extra {extra})",
+    )
+    for key, ref in expected.items():
+        tensor = loaded[key]
+        require(
+            isinstance(tensor, torch.Tensor) and tensor.shape == ref.shape and tensor.dtype == ref.dtype,
+            f"{name}[{key!r}] must be a {ref.dtype} tensor of shape {tuple(ref.shape)}",
+        )
+        if ref.is_floating_point():
+            require(bool(torch.isfinite(tensor).all()), f"{name}[{key!r}] holds non-finite values")
+        else:
+            require(torch.equal(tensor.cpu(), ref.cpu()), f"{name}[{key!r}] differs from the architecture's")
