@@ -57,6 +57,7 @@ nav:
       - AWAC: awac.md
       - Datasets: datasets.md
       - Administrator and shield: shield.md
+      - On a robot (ROS 2): ros.md
       - Perceived crowds: perception.md
   - Reproduction:
       - Running it: reproduce.md

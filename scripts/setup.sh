@@ -19,6 +19,11 @@ if [ ! -f "$STAMP" ] || [ "$(cat "$STAMP")" != "$WANT" ]; then
   "$VENV/bin/python" -m pip install -q --disable-pip-version-check -e "$ROOT[dev,zoo,docs]"
   # the RVO2 oracle for the ORCA tests; its declared dependency (ir-sim) is not needed
   "$VENV/bin/python" -m pip install -q --disable-pip-version-check --no-deps "pyrvo==0.4.3"
+  # ROS 2 Jazzy's Python client, the [ros] extra (its pins: pyproject.toml), for the ROS node's tests; where
+  # it cannot be installed (no wheels for this platform or Python) tests/test_ros.py skips and says why
+  if ! "$VENV/bin/python" -m pip install -q --disable-pip-version-check -e "$ROOT[ros]"; then
+    echo "[setup] ROS 2 Python client (the [ros] extra) not installed: the ROS tests will be skipped"
+  fi
   echo "$WANT" > "$STAMP"
 fi
 export PATH="$VENV/bin:$PATH"
