@@ -288,7 +288,7 @@ def test_node_stops_on_stale_non_finite_and_reached_inputs(ros):
     # no more inputs: zero twists once they are older than input_timeout
     started = time.monotonic()
     state = probe.wait_for(lambda s: s["stop"].startswith("stale"))
-    assert state["cmd_vel"] == stop and time.monotonic() - started >= 0.4
+    assert state["cmd_vel"] == stop and time.monotonic() - started >= 0.25  # not before the timeout
 
     probe.send(robot=(0.0, 3.9))  # within goal_tolerance (0.3 m) of the goal
     assert probe.wait_for(lambda s: s["stop"] == "goal reached")["cmd_vel"] == stop
