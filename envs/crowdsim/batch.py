@@ -28,6 +28,7 @@ from numba import njit
 from crowdsim import orca
 from crowdsim.actions import check_actions
 from crowdsim.observation import build_observation, goal_frame
+from crowdsim.orca.agent import new_velocities
 from crowdsim.outcomes import COLLISION, OUTCOMES, RUNNING, SUCCESS, TIMEOUT, judge_step
 from crowdsim.policies import ORCA_RADIUS_PADDING
 from crowdsim.scenarios import DISCOMFORT_DIST, AgentSpec, Layout, Scenario
@@ -184,6 +185,14 @@ class CrowdBatch:
         self.visible[:, 0] = config.robot_visible
         self.humans_update = np.ones((num_envs, n_agents), dtype=bool)
         self.humans_update[:, 0] = False
+        self.present = np.ones((num_envs, n_agents), dtype=bool)
+        self.orca_radii = np.zeros((num_envs, n_agents))  # radii + CrowdNav's padding + safety space
+        cfg = config.human_orca
+        self._orca_params, max_neighbors = orca.kernel_settings(
+            config.time_step, cfg.time_horizon, cfg.neighbor_dist, cfg.max_neighbors, cfg.time_horizon_obst
+        )
+        self._orca_k_max = min(max_neighbors, n_agents - 1)
+        self._orca_obstacles = orca.obstacle_arrays(self.orca_obstacles)
 
     # -- episodes -----------------------------------------------------------------------------------------
     def generate(self, case_seed: int) -> Layout:
@@ -204,6 +213,7 @@ class CrowdBatch:
         self.radii[index, 1:] = layout.human_radii
         self.v_prefs[index, 0] = layout.robot_v_pref
         self.v_prefs[index, 1:] = layout.human_v_prefs
+        self.orca_radii[index] = self.radii[index] + ORCA_RADIUS_PADDING + self.config.human_orca.safety_space
         self.time[index] = 0.0
         self.layouts[index] = layout
         self.worlds[index] = World(
@@ -232,26 +242,20 @@ class CrowdBatch:
         return out
 
     def human_velocities(self, active: np.ndarray) -> np.ndarray:
-        """Every human's ORCA velocity from the current snapshot, all envs in one call."""
-        cfg = self.config.human_orca
+        """Every human's ORCA velocity from the current snapshot, all envs in one call.
+
+        The state is finite by construction (actions are checked), so the kernel runs without
+        :func:`crowdsim.orca.solve`'s per-call input checks; its settings were checked once."""
         pref = np.empty_like(self.positions)
         _preferred_velocities(self.positions, self.goals, pref)
+        update = self.humans_update & active[:, None]
+        out = np.empty_like(self.positions)
         # neighbours' max speed is irrelevant to an agent's own solve (decentralised == centralised)
-        return orca.solve(
-            self.positions,
-            self.velocities,
-            self.radii + ORCA_RADIUS_PADDING + cfg.safety_space,
-            pref,
-            self.v_prefs,
-            dt=self.config.time_step,
-            time_horizon=cfg.time_horizon,
-            neighbor_dist=cfg.neighbor_dist,
-            max_neighbors=cfg.max_neighbors,
-            obstacles=self.orca_obstacles,
-            time_horizon_obst=cfg.time_horizon_obst,
-            visible=self.visible,
-            update=self.humans_update & active[:, None],
-        )
+        new_velocities(
+            self.positions, self.velocities, pref, self.orca_radii, self.v_prefs, self.present, self.visible,
+            update, self._orca_obstacles, self._orca_params, self._orca_k_max, out,
+        )  # fmt: skip
+        return out
 
     # -- step ---------------------------------------------------------------------------------------------
     def step(self, actions: np.ndarray, active: np.ndarray | None = None) -> StepResult:

@@ -141,12 +141,38 @@ def finite_rows(obs: dict[str, np.ndarray]) -> np.ndarray:
     ok = np.ones(batch, dtype=bool)
     masks = {"humans": "mask", "obstacles": "obstacle_mask"}
     for key, value in obs.items():
-        value = np.asarray(value, dtype=np.float64).reshape(batch, *np.shape(value)[1:])
-        finite = np.isfinite(value)
+        value = np.asarray(value)
+        if value.dtype.kind != "f":
+            value = value.astype(np.float64)
+        value = value.reshape(batch, -1)
         if key in masks and masks[key] in obs:
-            finite = finite.all(axis=tuple(range(2, value.ndim))) | (np.asarray(obs[masks[key]]) <= 0.5)
-        ok &= finite.reshape(batch, -1).all(axis=1)
+            row_mask = np.asarray(obs[masks[key]], dtype=np.float64).reshape(batch, -1)
+            _and_finite_masked(value, row_mask, ok)
+        else:
+            _and_finite(value, ok)
     return ok
+
+
+@njit(cache=True)
+def _and_finite(values, ok) -> None:
+    for b in range(values.shape[0]):
+        for k in range(values.shape[1]):
+            if not math.isfinite(values[b, k]):
+                ok[b] = False
+                break
+
+
+@njit(cache=True)
+def _and_finite_masked(values, row_mask, ok) -> None:
+    """Rows (B, slots * width) count as finite where every slot with mask > 0.5 is (a NaN mask counts)."""
+    width = values.shape[1] // max(row_mask.shape[1], 1)
+    for b in range(values.shape[0]):
+        for slot in range(row_mask.shape[1]):
+            if row_mask[b, slot] <= 0.5:  # padded slot (NaN masks fall through: not <= 0.5)
+                continue
+            for k in range(slot * width, (slot + 1) * width):
+                if not math.isfinite(values[b, k]):
+                    ok[b] = False
 
 
 def stack_observations(observations) -> dict[str, np.ndarray]:

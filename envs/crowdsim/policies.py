@@ -95,7 +95,7 @@ class ORCAPolicy:
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
         obs, single = as_batch(observation)
         ok = finite_rows(obs)
-        safe = {k: np.where(_row_mask(ok, v), v, 0.0) for k, v in obs.items()}
+        safe = obs if ok.all() else {k: np.where(_row_mask(ok, v), v, 0.0) for k, v in obs.items()}
         velocities = self._plan(safe)
         v_pref = safe["robot"][:, 1]
         actions = np.where(

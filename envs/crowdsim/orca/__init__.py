@@ -48,6 +48,15 @@ process after an install compiles them once (see the README for the wait), later
 from crowdsim.orca.geometry import RVO_EPSILON
 from crowdsim.orca.lines import Line
 from crowdsim.orca.obstacles import Obstacles
-from crowdsim.orca.solver import OrcaLines, orca_lines, solve
+from crowdsim.orca.solver import OrcaLines, kernel_settings, obstacle_arrays, orca_lines, solve
 
-__all__ = ["RVO_EPSILON", "Line", "Obstacles", "OrcaLines", "orca_lines", "solve"]
+__all__ = [
+    "RVO_EPSILON",
+    "Line",
+    "Obstacles",
+    "OrcaLines",
+    "kernel_settings",
+    "obstacle_arrays",
+    "orca_lines",
+    "solve",
+]

@@ -14,7 +14,7 @@ from crowdsim.orca.geometry import kernel
 from crowdsim.orca.lines import LINE_DTYPE
 from crowdsim.orca.obstacles import Obstacles
 
-__all__ = ["OrcaLines", "orca_lines", "solve"]
+__all__ = ["OrcaLines", "kernel_settings", "obstacle_arrays", "orca_lines", "solve"]
 
 FloatArray = NDArray[np.float64]
 
@@ -103,6 +103,21 @@ def _all_present(shape: tuple[int, int]) -> NDArray[np.bool_]:
     return arr
 
 
+@functools.lru_cache(maxsize=256)
+def kernel_settings(
+    dt: Any, time_horizon: Any, neighbor_dist: Any, max_neighbors: Any, time_horizon_obst: Any
+) -> tuple[tuple[float, float, float, float], int]:
+    """Checked scalar settings as the kernels take them: ``(1 / tau, 1 / dt, tau_obst, neighbor_dist**2)``
+    and ``max_neighbors`` (cached: callers repeat the same settings every step). With
+    :func:`obstacle_arrays`, what a caller whose arrays are valid by construction (the simulator's own state)
+    passes to :func:`crowdsim.orca.agent.new_velocities` directly."""
+    dt_ = _positive_scalar("dt", dt)
+    tau = _positive_scalar("time_horizon", time_horizon)
+    tau_o = tau if time_horizon_obst is None else _positive_scalar("time_horizon_obst", time_horizon_obst)
+    nd = _positive_scalar("neighbor_dist", neighbor_dist, allow_zero=True, allow_inf=True)
+    return (1.0 / tau, 1.0 / dt_, tau_o, nd**2), _max_neighbors(max_neighbors)
+
+
 def _max_neighbors(value: Any) -> int:
     try:
         mn = int(value)
@@ -114,7 +129,8 @@ def _max_neighbors(value: Any) -> int:
     return mn
 
 
-def _obstacle_arrays(obstacles: Obstacles | None) -> tuple:
+def obstacle_arrays(obstacles: Obstacles | None) -> tuple:
+    """The kernels' view of ``obstacles`` (RVO2's vertex ring and tree arrays, root id; empty for None)."""
     if obstacles is None:
         return _NO_OBSTACLES
     if not isinstance(obstacles, Obstacles):
@@ -167,12 +183,12 @@ def _prepare(
     seen = present if visible is None else _per_agent("visible", visible, shape, True, np.bool_) & present
     upd = present if update is None else _per_agent("update", update, shape, True, np.bool_) & present
 
-    dt_ = _positive_scalar("dt", dt)
-    tau = _positive_scalar("time_horizon", time_horizon)
-    tau_o = tau if time_horizon_obst is None else _positive_scalar("time_horizon_obst", time_horizon_obst)
-    nd = _positive_scalar("neighbor_dist", neighbor_dist, allow_zero=True, allow_inf=True)
-    mn = _max_neighbors(max_neighbors)
-    obst = _obstacle_arrays(obstacles)
+    settings = (dt, time_horizon, neighbor_dist, max_neighbors, time_horizon_obst)
+    try:
+        params, mn = kernel_settings(*settings)
+    except TypeError:  # unhashable settings (e.g. lists): same checks without the cache
+        params, mn = kernel_settings.__wrapped__(*settings)
+    obst = obstacle_arrays(obstacles)
 
     pos, vel, pref = np.ascontiguousarray(pos), np.ascontiguousarray(vel), np.ascontiguousarray(pref)
     code = _check_present(pos, vel, pref, rad, vmax, present)
@@ -180,7 +196,6 @@ def _prepare(
         name = _CHECKED[code - 1]
         what = "finite and non-negative" if code > 3 else "finite"
         raise ValueError(f"{name} must be {what} for present agents")
-    params = (1.0 / tau, 1.0 / dt_, tau_o, nd**2)
     k_max = max(0, min(mn, shape[1] - 1))
     return _Problem(pos, vel, pref, rad, vmax, present, seen, upd, obst, params, k_max, unbatched)
 
