@@ -81,7 +81,10 @@ class World:
     def _move_bodies(self) -> None:
         if not self.obstacle_shapes:  # the positions array leads, the bodies follow
             for body, (x, y) in zip(self._bodies, self.positions.tolist(), strict=True):
-                body.position = (x, y)
+                if body.position != (x, y):
+                    body.position = (x, y)
+                    # without a space step the spatial index keeps the old place: queries would miss
+                    self._space.reindex_shapes_for_body(body)
 
     def _add_obstacle(self, polygon: np.ndarray) -> None:
         body = self._space.static_body
