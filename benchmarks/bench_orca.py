@@ -1,4 +1,4 @@
-"""Benchmark: batched numpy ORCA (crowdsim.orca.solve) vs RVO2 (pyrvo) driven from Python.
+"""Benchmark: compiled batched ORCA (crowdsim.orca.solve) vs RVO2 (pyrvo) driven from Python.
 
 Scenes are CrowdNav-like circle crossings (robot + 5 humans on a 4 m circle, +-0.5 m start noise, goals
 opposite, radius 0.3 + 0.01, v_pref 1, dt 0.25, tau 5, neighbour dist 10, max neighbours 10), snapshotted
@@ -13,9 +13,8 @@ lines, RVO2's obstacle kd-tree in pyrvo).
 
 Run: ``python benchmarks/bench_orca.py [--batches 1 64 512] [--seconds 1.0] [--malloc-warmup]``
 
-``--malloc-warmup`` allocates and frees one 4 MiB array first. glibc then raises its trim threshold and
-recycles the solver's ~100 KiB temporaries instead of returning them to the OS (and page-faulting them
-back) after every call; it is off by default because it is not what a fresh process sees.
+``--malloc-warmup`` allocates and frees one 4 MiB array first (glibc then keeps freed memory instead of
+returning it to the OS); off by default because it is not what a fresh process sees.
 """
 
 from __future__ import annotations
@@ -24,6 +23,7 @@ import argparse
 import platform
 import time
 
+import numba
 import numpy as np
 
 from crowdsim import orca
@@ -152,7 +152,7 @@ def main() -> None:
         have_pyrvo = True
     except ImportError:
         have_pyrvo = False
-    print(f"crowdsim.orca benchmark  numpy {np.__version__}  python {platform.python_version()}")
+    print(f"crowdsim.orca benchmark  numba {numba.__version__}  python {platform.python_version()}")
     print(f"{N_AGENTS} agents per scene (circle crossing, mid-episode), float64; pyrvo: {have_pyrvo}")
     print("ratio = orca / pyrvo agent-updates/s; max|dv|, >1e-4: agreement with pyrvo on the timed scenes")
     header = (
