@@ -321,8 +321,12 @@ class SwitchingShield(gym.ActionWrapper):
 
     def _decide(self, observation: dict[str, np.ndarray]) -> None:
         self.last_observation = observation
-        obs, _ = as_batch(observation)
-        scores, failsafe, self._error = score_rows(self.administrator, obs)
+        obs, single = as_batch(observation)
+        if single:
+            scores, failsafe, self._error = score_rows(self.administrator, obs)
+        else:  # the env broke its contract (a batch from a single env): fail safe, the robot stops
+            scores, failsafe = np.full(1, np.nan), np.ones(1, dtype=bool)
+            self._error = f"expected one crowd observation, got humans of shape {np.shape(obs['humans'])}"
         self._score, self._failsafe = float(scores[0]), bool(failsafe[0])
         self.switch.update(scores, failsafe)
 
@@ -360,9 +364,12 @@ class SwitchingShield(gym.ActionWrapper):
             self.switch.force(non_finite)
         fallback_failed = False
         if self.switch.active[0]:
-            obs, _ = as_batch(self.last_observation)
-            actions, failed = fallback_actions(self.fallback, obs, ACTION_SHAPE)
-            executed, fallback_failed = actions[0], bool(failed[0])
+            obs, single = as_batch(self.last_observation)
+            if single:
+                actions, failed = fallback_actions(self.fallback, obs, ACTION_SHAPE)
+                executed, fallback_failed = actions[0], bool(failed[0])
+            else:
+                executed, fallback_failed = np.zeros(ACTION_SHAPE), True
         else:
             executed = proposed
         # the env's own norm limit (direction kept), so the executed action lies in the action space

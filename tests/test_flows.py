@@ -165,6 +165,39 @@ def test_empty_crowd_rule(adm):
     assert adm.configure(empty_score=math.inf).score(row(obs, 1)) == math.inf
 
 
+def test_no_pedestrian_rows_and_empty_batches(adm):
+    # human_num=0 gives zero pedestrian rows, not padded ones: the same rule, no flow needed
+    single = {"humans": np.zeros((0, 7), np.float32), "mask": np.zeros(0, np.float32)}
+    assert adm.score(single) == adm.empty_score and isinstance(adm.score(single), float)
+    batch = {"humans": np.zeros((3, 0, 7), np.float32), "mask": np.zeros((3, 0), np.float32)}
+    np.testing.assert_array_equal(adm.score(batch), [adm.empty_score] * 3)
+    assert adm.configure(empty_score=math.inf).score(single) == math.inf
+    empty = {"humans": np.zeros((0, 5, 7), np.float32), "mask": np.zeros((0, 5), np.float32)}
+    assert adm.score(empty).shape == (0,)
+
+
+def test_traced_single_crowd_flow_is_bit_identical_to_the_eager_flow(adm):
+    obs = crowd_states(30, max_humans=6, seed=17)
+    obs["mask"][3] = 0.0  # an empty crowd in padded slots too
+    for b in range(30):
+        x, valid, _ = adm._node_features(obs["humans"][b : b + 1], obs["mask"][b : b + 1])
+        with torch.inference_mode():
+            for _ in range(3):  # the trace's executor optimises on later runs: compare those too
+                traced = adm._traced_node_terms(x, valid)
+                eager = adm.flow.node_terms(x, valid)
+                assert all(torch.equal(t, e) for t, e in zip(traced, eager, strict=True))
+    # a new fit replaces the flow: its traces are rebuilt, not reused
+    refit = copy.copy(adm)
+    refit.flow = copy.deepcopy(adm.flow)
+    with torch.no_grad():
+        next(refit.flow.parameters()).add_(0.1)
+    x, valid, _ = adm._node_features(obs["humans"][:1], obs["mask"][:1])
+    with torch.inference_mode():
+        new, old = refit._traced_node_terms(x, valid), adm._traced_node_terms(x, valid)
+        assert all(torch.equal(a, b) for a, b in zip(new, refit.flow.node_terms(x, valid), strict=True))
+        assert not torch.equal(new[1], old[1])
+
+
 def test_non_finite_pedestrian_scores_nan(adm):
     obs = crowd_states(3, seed=7)
     obs["humans"][2, 0, 1] = np.inf

@@ -43,3 +43,17 @@ def test_observations_that_fit_pass_through_and_models_get_the_view():
     model = Recorder()
     SpaceFitted(model).predict(_dense_obs())
     assert model.seen["humans"].shape == (5, 7)
+
+
+def test_fewer_rows_than_slots_are_padded_with_empty_rows():
+    for human_num in (3, 0):
+        obs = gym.make("crowdsim/CircleCrossing-v0", human_num=human_num).reset(seed=0)[0]
+        view = fit_to_space(obs, SPACE)
+        assert SPACE.contains(view)
+        np.testing.assert_array_equal(view["humans"][:human_num], obs["humans"])
+        assert view["mask"].tolist() == [1.0] * human_num + [0.0] * (5 - human_num)
+        assert not view["humans"][human_num:].any()
+    batch = {k: np.stack([v, v]) for k, v in obs.items()}
+    assert fit_to_space(batch, SPACE)["humans"].shape == (2, 5, 7)
+    empty = {k: v[:0] for k, v in batch.items()}
+    assert fit_to_space(empty, SPACE)["mask"].shape == (0, 5)
