@@ -3,6 +3,7 @@ import pytest
 
 from crowdsim import CrowdNavEnv, LinearPolicy, ORCAPolicy
 from crowdsim.observation import stack_observations
+from crowdsim.rollout import case_seeds, rollout
 
 
 def _observations(n=6, scenario="circle_crossing"):
@@ -79,3 +80,14 @@ def test_bad_observations_raise():
         ORCAPolicy().predict({**obs, "robot": obs["robot"][:4]})
     with pytest.raises(TypeError):
         LinearPolicy().predict(np.zeros(6))
+
+
+def test_orca_policy_with_obstacles_is_independent_of_batch_composition():
+    # each row plans in its own canonical map frame, so a case gives the same trajectory in any batch
+    seeds = case_seeds(6)
+    for scenario in ("pillar_crossing", "corridor"):
+        together = rollout(ORCAPolicy(), seeds, env_kwargs={"scenario": scenario})
+        for seed, episode in zip(seeds, together, strict=True):
+            (alone,) = rollout(ORCAPolicy(), [seed], env_kwargs={"scenario": scenario})
+            np.testing.assert_array_equal(alone.robot, episode.robot)
+            np.testing.assert_array_equal(alone.humans, episode.humans)

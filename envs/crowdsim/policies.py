@@ -6,6 +6,8 @@ real robot's observations (or as the shield's fallback).
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from numba import njit
 
@@ -125,35 +127,62 @@ class ORCAPolicy:
         return self._plan_with_obstacles(obs, args, mask, update, kwargs)
 
     def _plan_with_obstacles(self, obs, args, mask, update, kwargs) -> np.ndarray:
-        """Rows see the same static map from different robot frames: move each row into the frame of a
-        reference row with the same map (a rigid motion, which ORCA is invariant to), solve every such
-        group with one call and rotate the velocities back."""
+        """Rows see the same static map from different robot frames. Each row is moved by a rigid motion of
+        its own (ORCA is invariant to it) into the map's canonical frame, where rows with the same map share
+        one :class:`~crowdsim.orca.Obstacles` (cached: the map is static); the velocities are rotated back.
+        Every row's result depends on that row alone, so it is the same in any batch."""
         positions, velocities, radii, pref, max_speeds = args
         edges = obs["obstacles"].reshape(len(positions), -1, 2, 2)
         valid = obs["obstacle_mask"] > 0.5
         out = np.zeros((len(positions), 2))
-        pending = np.ones(len(positions), dtype=bool)
-        while pending.any():
-            ref = int(np.flatnonzero(pending)[0])
-            ref_edges = edges[ref][valid[ref]]
-            rotation, offset, group = _rigid_matches(edges, valid, ref_edges, pending)
-            obstacles = orca.Obstacles.from_segments(ref_edges) if len(ref_edges) else None
-            moved_pos = np.einsum("bij,bnj->bni", rotation, positions[group]) + offset[:, None]
-            moved = [np.einsum("bij,bnj->bni", rotation, a[group]) for a in (velocities, pref)]
+        maps: dict[bytes, list[int]] = {}
+        motions = []
+        for row in range(len(positions)):
+            rotation, offset, canonical = _canonical_frame(edges[row][valid[row]])
+            motions.append((rotation, offset))
+            maps.setdefault(canonical.tobytes(), []).append(row)
+        for key, rows in maps.items():
+            rotation = np.stack([motions[r][0] for r in rows])
+            offset = np.stack([motions[r][1] for r in rows])
+            moved_pos = np.einsum("bij,bnj->bni", rotation, positions[rows]) + offset[:, None]
+            moved = [np.einsum("bij,bnj->bni", rotation, a[rows]) for a in (velocities, pref)]
             result = orca.solve(
                 moved_pos,
                 moved[0],
-                radii[group],
+                radii[rows],
                 moved[1],
-                max_speeds[group],
-                mask=mask[group],
-                update=update[group],
-                obstacles=obstacles,
+                max_speeds[rows],
+                mask=mask[rows],
+                update=update[rows],
+                obstacles=_canonical_obstacles(key),
                 **kwargs,
             )[:, 0]
-            out[group] = np.einsum("bji,bj->bi", rotation, result)  # back with the transpose
-            pending[group] = False
+            out[rows] = np.einsum("bji,bj->bi", rotation, result)  # back with the transpose
         return out
+
+
+#: decimals of the canonical map: the same map seen from different frames rounds to the same bytes
+_CANONICAL_DECIMALS = 9
+
+
+def _canonical_frame(row_edges: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The rigid motion ``x -> Q x + c`` that puts the first edge at the origin along +x, and the row's
+    edges (E, 2, 2) in that frame, rounded so that the same map from another frame gives the same array."""
+    if len(row_edges) == 0:
+        return np.eye(2), np.zeros(2), np.zeros((0, 2, 2))
+    start, end = row_edges[0]
+    angle = -np.arctan2(end[1] - start[1], end[0] - start[0])
+    cos, sin = np.cos(angle), np.sin(angle)
+    rotation = np.array([[cos, -sin], [sin, cos]])
+    offset = -rotation @ start
+    canonical = np.round(np.einsum("ij,ekj->eki", rotation, row_edges) + offset, _CANONICAL_DECIMALS)
+    return rotation, offset, canonical + 0.0  # + 0.0: no negative zeros in the key
+
+
+@functools.lru_cache(maxsize=32)
+def _canonical_obstacles(key: bytes) -> orca.Obstacles | None:
+    segments = np.frombuffer(key, dtype=np.float64).reshape(-1, 2, 2)
+    return orca.Obstacles.from_segments(segments) if len(segments) else None
 
 
 @njit(cache=True)
@@ -179,29 +208,6 @@ def _robot_problem(robot, humans, mask, pad, human_max_speed):
             radii[b, 1 + j] = h[4] + pad
             present[b, 1 + j] = mask[b, j] > 0.5
     return positions, velocities, radii, pref, max_speeds, present
-
-
-def _rigid_matches(edges, valid, ref_edges, candidates, tol: float = 1e-6):
-    """Rows (among ``candidates``) whose valid edges are a rigid motion of ``ref_edges``.
-
-    Returns per matching row the rotation Q (2, 2) and offset c with ``Q x_row + c = x_ref``, and the
-    row indices.  The first edge fixes the motion; all edges must then agree within ``tol``.
-    """
-    count = len(ref_edges)
-    rows = np.flatnonzero(candidates & (valid.sum(axis=1) == count))
-    rows_edges = np.stack([edges[r][valid[r]] for r in rows]) if count else np.zeros((len(rows), 0, 2, 2))
-    if count == 0:
-        eye = np.broadcast_to(np.eye(2), (len(rows), 2, 2)).copy()
-        return eye, np.zeros((len(rows), 2)), rows
-    d_ref = ref_edges[0, 1] - ref_edges[0, 0]
-    d_row = rows_edges[:, 0, 1] - rows_edges[:, 0, 0]
-    angle = np.arctan2(d_ref[1], d_ref[0]) - np.arctan2(d_row[:, 1], d_row[:, 0])
-    cos, sin = np.cos(angle), np.sin(angle)
-    rotation = np.stack([np.stack([cos, -sin], -1), np.stack([sin, cos], -1)], -2)
-    offset = ref_edges[0, 0] - np.einsum("bij,bj->bi", rotation, rows_edges[:, 0, 0])
-    moved = np.einsum("bij,bekj->beki", rotation, rows_edges) + offset[:, None, None]
-    match = np.abs(moved - ref_edges[None]).max(axis=(1, 2, 3)) < tol
-    return rotation[match], offset[match], rows[match]
 
 
 def _row_mask(ok: np.ndarray, value: np.ndarray) -> np.ndarray:
