@@ -109,7 +109,8 @@ class FlowAdministrator:
     part of the crowd that can reach the robot before the fallback reacts.
     An empty crowd has no density to speak of; it scores ``empty_score`` (default ``-inf``: always
     familiar, so the learned policy keeps control when nobody is around; pass ``+inf`` to hand empty scenes
-    to the fallback instead).  A state with a non-finite pedestrian feature scores NaN (shields fail safe).
+    to the fallback instead).  A state with a non-finite pedestrian feature scores NaN (shields fail safe); a
+    finite one so extreme that the flow overflows (e.g. positions of 1e30 m) scores ``+inf``.
     The flow models pedestrians only, and the training crowds had no static obstacles: a state with a real
     obstacle edge within ``sensing_radius`` (anywhere, without one) scores at least ``obstacle_score``
     (default ``+inf``: the fallback drives near walls and pillars the learned policy never saw; ``-inf``
@@ -425,7 +426,8 @@ class FlowAdministrator:
         :param score_mode: override of :attr:`score_mode` for this call.
         :param normalize: override of :attr:`normalize` for this call.
         :return: a ``numpy.float64`` scalar (a ``float`` subclass) for one observation, a (B,) float64 array
-            for a batch; ``empty_score`` for a state without pedestrians and NaN for a non-finite one.
+            for a batch; ``empty_score`` for a state without pedestrians, NaN for a non-finite one and
+            ``+inf`` for a finite one so extreme that the flow overflows.
         """
         score_mode = score_mode or self.score_mode
         normalize = normalize or self.normalize
@@ -434,7 +436,8 @@ class FlowAdministrator:
         humans, mask, single = crowd_arrays(observation)
         x, valid, ok = self._node_features(humans, mask)
         scores = self._normalised(self._graph_sums(x, valid), score_mode, normalize)
-        scores = np.where(ok, scores, np.nan)
+        # a finite state so far out that the flow overflows (positions of 1e30 m) is as unfamiliar as it gets
+        scores = np.where(ok, np.where(np.isnan(scores), np.inf, scores), np.nan)
         if self.obstacle_score > -math.inf:
             reach = math.inf if self.sensing_radius is None else self.sensing_radius
             gap = obstacle_distances(observation, len(scores))
