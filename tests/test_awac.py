@@ -25,6 +25,7 @@ from toy_envs import (
 
 from sb3_crowdswitch import AWAC
 from sb3_crowdswitch.awac.awac import awac_actor_loss, awac_weights, td_target
+from sb3_crowdswitch.awac.sampling import BufferTensors
 from sb3_crowdswitch.extractors import RelationalGraphExtractor
 
 th.set_num_threads(1)
@@ -216,6 +217,32 @@ def test_several_envs_share_the_dataset():
     stored = np.sort(buffer.rewards.reshape(-1))
     assert len(np.unique(stored)) == 512  # every transition, the last row padded with repeats
     model.learn(5)
+
+
+@pytest.mark.parametrize("n_envs", [1, 3])
+def test_offline_minibatches_are_sb3s_batches_for_the_same_seed(n_envs):
+    model = AWAC(
+        "MultiInputPolicy",
+        DummyVecEnv([ToyCrowdEnv] * n_envs),
+        dataset=CROWD_ID,
+        policy_kwargs=SMALL_GRAPH,
+        batch_size=32,
+    )
+    buffer = model.replay_buffer
+    buffer.dones[:3] = 1.0
+    buffer.timeouts[:2] = 1.0  # a truncated transition is not terminal, as in SB3's sample()
+    np.random.seed(7)  # noqa: NPY002  (SB3 samples with the global np.random)
+    expected = buffer.sample(64)
+    np.random.seed(7)  # noqa: NPY002  (SB3 samples with the global np.random)
+    got = BufferTensors(buffer).sample(64)
+    for field in ("actions", "dones", "rewards"):
+        assert th.equal(getattr(got, field), getattr(expected, field)), field
+    for part in ("observations", "next_observations"):
+        for key, value in getattr(expected, part).items():
+            assert th.equal(getattr(got, part)[key], value), (part, key)
+    assert model._sampler().__self__.matches(buffer)
+    buffer.pos = 1  # a changed buffer gets a fresh view
+    assert not model._buffer_tensors.matches(buffer)
 
 
 def _bandit_like(tmp_id: str, env, episodes=None, **space_overrides):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Callable
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -18,6 +19,7 @@ from stable_baselines3.common.utils import get_parameters_by_name, polyak_update
 from torch.nn import functional as F
 
 from sb3_crowdswitch.awac.policies import Actor, AWACPolicy, Critic, MlpPolicy, MultiInputPolicy
+from sb3_crowdswitch.awac.sampling import BufferTensors
 from sb3_crowdswitch.dataset_files import (
     check_arrays,
     check_env_id,
@@ -333,6 +335,7 @@ class AWAC(OffPolicyAlgorithm):
         self.dataset_ref: str | None = None
         self._requested_buffer_size = buffer_size
         self._dataset: Any = None  # the open MinariDataset; never saved (a loaded model reopens dataset_ref)
+        self._buffer_tensors: BufferTensors | None = None  # offline minibatch source, rebuilt with the buffer
 
         if _init_setup_model:
             self._setup_model()
@@ -345,8 +348,6 @@ class AWAC(OffPolicyAlgorithm):
         # running mean/var of batch norm layers, copied to the target with tau = 1 (SB3 GH#996)
         self.batch_norm_stats = get_parameters_by_name(self.critic, ["running_"])
         self.batch_norm_stats_target = get_parameters_by_name(self.critic_target, ["running_"])
-        self._critic_params = [p.data for p in self.critic.parameters()]
-        self._critic_target_params = [p.data for p in self.critic_target.parameters()]
 
     def _create_aliases(self) -> None:
         self.actor = self.policy.actor
@@ -463,11 +464,26 @@ class AWAC(OffPolicyAlgorithm):
     def train(self, gradient_steps: int, batch_size: int = 256) -> None:
         self.policy.set_training_mode(True)
         self._update_learning_rate([self.actor.optimizer, self.critic.optimizer])
+        sample = self._sampler()
         for _ in range(gradient_steps):
-            replay_data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
-            self._record_stats(self._gradient_step(replay_data))
+            self._record_stats(self._gradient_step(sample(batch_size)))
         self._n_updates += gradient_steps
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+
+    def _sampler(self) -> Callable[[int], ReplayBufferSamples]:
+        """Offline, minibatches come from tensors viewing the (fixed) buffer: the same batches as SB3's
+        ``sample()`` for the same seed, without its per-step array copies. Online, SB3's ``sample()``."""
+        buffer = self.replay_buffer
+        if (
+            not self.offline
+            or self._vec_normalize_env is not None
+            or type(buffer) not in (ReplayBuffer, DictReplayBuffer)
+            or buffer.optimize_memory_usage
+        ):
+            return lambda batch_size: buffer.sample(batch_size, env=self._vec_normalize_env)
+        if self._buffer_tensors is None or not self._buffer_tensors.matches(buffer):
+            self._buffer_tensors = BufferTensors(buffer)
+        return self._buffer_tensors.sample
 
     def _record_stats(self, stats: dict[str, th.Tensor]) -> None:
         """Batch means (and the largest weight) into the logger, averaged until the next dump."""
@@ -517,8 +533,9 @@ class AWAC(OffPolicyAlgorithm):
         # l.11: polyak averaging of the target critics
         # SB3's polyak_update, target <- (1 - tau) target + tau param, as two fused multi-tensor ops
         with th.no_grad():
-            th._foreach_mul_(self._critic_target_params, 1.0 - self.tau)
-            th._foreach_add_(self._critic_target_params, self._critic_params, alpha=self.tau)
+            targets = list(self.critic_target.parameters())
+            th._foreach_mul_(targets, 1.0 - self.tau)
+            th._foreach_add_(targets, list(self.critic.parameters()), alpha=self.tau)
         polyak_update(self.batch_norm_stats, self.batch_norm_stats_target, 1.0)
         return {
             "actor_loss": actor_loss.detach(),
@@ -536,12 +553,11 @@ class AWAC(OffPolicyAlgorithm):
     def _min_q_data_and_pi(
         self, obs: Any, actions: th.Tensor, pi_actions: th.Tensor
     ) -> tuple[th.Tensor, th.Tensor]:
-        """``min_i Q_i(s, a)`` and ``min_i Q_i(s, a_hat)`` in one critic pass over a doubled batch."""
-        if isinstance(obs, dict):
-            doubled = {key: th.cat([value, value]) for key, value in obs.items()}
-        else:
-            doubled = th.cat([obs, obs])
-        q = self.critic.min_q(doubled, th.cat([actions, pi_actions]))
+        """``min_i Q_i(s, a)`` and ``min_i Q_i(s, a_hat)``: each critic's features of ``s`` once, then its
+        Q-network over the doubled batch ``[a; a_hat]``."""
+        q = self.critic.min_q_from_features(
+            self.critic.features(obs, repeat=2), th.cat([actions, pi_actions])
+        )
         return q[: len(actions)], q[len(actions) :]
 
     def learn(
@@ -610,6 +626,7 @@ class AWAC(OffPolicyAlgorithm):
             "critic",
             "critic_target",
             "_dataset",
+            "_buffer_tensors",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:

@@ -103,7 +103,8 @@ class Actor(BasePolicy):
         latent = self.latent_pi(self.extract_features(obs, self.features_extractor))
         mean = th.tanh(self.mu(latent))
         log_std = self.log_std_min + (self.log_std_max - self.log_std_min) * th.sigmoid(self.log_std(latent))
-        return Normal(mean, log_std.exp())
+        # the parameters are finite and positive by construction: skip torch.distributions' argument checks
+        return Normal(mean, log_std.exp(), validate_args=False)
 
     def log_prob(self, obs: PyTorchObs, actions: th.Tensor) -> th.Tensor:
         """``log pi(a|s)`` of (scaled) actions, summed over action dimensions: shape ``(B,)``."""
@@ -174,6 +175,19 @@ class Critic(BaseModel):
     def min_q(self, obs: PyTorchObs, actions: th.Tensor) -> th.Tensor:
         """``min_i Q_i(s, a)``, shape ``(B, 1)``."""
         return th.min(th.cat(self(obs, actions), dim=1), dim=1, keepdim=True).values
+
+    def features(self, obs: PyTorchObs, repeat: int = 1) -> tuple[th.Tensor, ...]:
+        """Each Q-network's features of ``obs``, every row repeated ``repeat`` times as a block
+        (``[f; f]`` for 2): the features of one state serve several actions."""
+        return tuple(self.extract_features(obs, extractor).repeat(repeat, 1) for extractor in self.extractors)
+
+    def min_q_from_features(self, features: tuple[th.Tensor, ...], actions: th.Tensor) -> th.Tensor:
+        """``min_i Q_i`` from :meth:`features` and actions with as many rows, shape ``(B, 1)``."""
+        q = [
+            q_net(th.cat([feature, actions], dim=1))
+            for feature, q_net in zip(features, self.q_networks, strict=True)
+        ]
+        return th.min(th.cat(q, dim=1), dim=1, keepdim=True).values
 
 
 class AWACPolicy(BasePolicy):

@@ -1,0 +1,71 @@
+"""Minibatches for offline training, drawn from tensors that hold the replay buffer's transitions."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
+from stable_baselines3.common.type_aliases import ReplayBufferSamples
+
+
+class BufferTensors:
+    """
+    The transitions of an SB3 ``ReplayBuffer`` / ``DictReplayBuffer`` as flat tensors on the buffer's device,
+    sampled with the same ``np.random`` draws as ``buffer.sample()`` (same batches for the same seed).
+
+    SB3's ``sample`` gathers every field with numpy fancy indexing and copies each into a new tensor: about a
+    dozen array operations per gradient step. Here the fields are viewed once (on the CPU the tensors share the
+    buffer's memory) and a step costs one ``index_select`` per field. The view is valid while the buffer's
+    ``pos`` and ``full`` stay as they were (:meth:`matches`); offline training never changes them.
+
+    :param buffer: a buffer without ``optimize_memory_usage`` (its next observations are stored)
+    """
+
+    def __init__(self, buffer: ReplayBuffer) -> None:
+        if buffer.optimize_memory_usage:
+            raise ValueError(
+                "BufferTensors needs a buffer with next observations (optimize_memory_usage=False)"
+            )
+        self.buffer = buffer
+        self.state = (buffer.pos, buffer.full)
+        n_cells = buffer.buffer_size * buffer.n_envs
+
+        def flat(array: np.ndarray) -> th.Tensor:
+            return th.as_tensor(array.reshape(n_cells, *array.shape[2:]), device=buffer.device)
+
+        if isinstance(buffer, DictReplayBuffer):
+            self.observations = {key: flat(value) for key, value in buffer.observations.items()}
+            self.next_observations = {key: flat(value) for key, value in buffer.next_observations.items()}
+        else:
+            self.observations = flat(buffer.observations)
+            self.next_observations = flat(buffer.next_observations)
+        self.actions = flat(buffer.actions)
+        # as SB3: a transition cut by a time limit is not terminal
+        self.dones = flat((buffer.dones * (1 - buffer.timeouts)).astype(buffer.dones.dtype)).reshape(-1, 1)
+        self.rewards = flat(buffer.rewards).reshape(-1, 1)
+
+    def matches(self, buffer: ReplayBuffer) -> bool:
+        """Whether this view still describes ``buffer``'s transitions."""
+        return buffer is self.buffer and (buffer.pos, buffer.full) == self.state
+
+    def sample(self, batch_size: int) -> ReplayBufferSamples:
+        """``buffer.sample(batch_size)`` without a VecNormalize env, as tensors gathered on the device."""
+        buffer = self.buffer
+        upper_bound = buffer.buffer_size if buffer.full else buffer.pos
+        # the draws of SB3's BaseBuffer.sample and ReplayBuffer._get_samples, in their order
+        batch_inds = np.random.randint(0, upper_bound, size=batch_size)  # noqa: NPY002  (SB3 seeds np.random)
+        env_indices = np.random.randint(0, high=buffer.n_envs, size=(len(batch_inds),))  # noqa: NPY002
+        index = th.as_tensor(batch_inds * buffer.n_envs + env_indices, device=self.actions.device)
+
+        def take(values):
+            if isinstance(values, dict):
+                return {key: value.index_select(0, index) for key, value in values.items()}
+            return values.index_select(0, index)
+
+        return ReplayBufferSamples(
+            observations=take(self.observations),
+            actions=take(self.actions),
+            next_observations=take(self.next_observations),
+            dones=take(self.dones),
+            rewards=take(self.rewards),
+        )
