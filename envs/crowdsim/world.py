@@ -44,27 +44,35 @@ class World:
 
     def __init__(self, positions: np.ndarray, radii: np.ndarray, obstacles: list[np.ndarray], dt: float):
         self.dt = float(dt)
-        self._space = pymunk.Space()
-        # metres, not pixels: pymunk's default slop of 0.1 would hide 10 cm overlaps
-        self._space.collision_slop = 1e-3
+        self.positions = positions if _is_float_rows(positions) else np.array(positions, dtype=np.float64)
+        self.radii = [float(r) for r in radii]
+        self.contact_counts = np.zeros(len(self.positions), dtype=np.int64)
+        self._obstacles = [np.asarray(polygon, dtype=np.float64) for polygon in obstacles]
+        self._space: pymunk.Space | None = None
         self._bodies: list[pymunk.Body] = []
-        self.agent_shapes: list[pymunk.Circle] = []
+        self._agent_shapes: list[pymunk.Circle] = []
         self.obstacle_shapes: list[pymunk.Shape] = []
-        self.contact_counts = np.zeros(len(positions), dtype=np.int64)
-        for i, (pos, radius) in enumerate(zip(positions, radii, strict=True)):
+        if self._obstacles:  # contacts need the space from the first step on
+            self._build()
+        # else built on first read: a world without obstacles steps without pymunk
+
+    def _build(self) -> None:
+        space = self._space = pymunk.Space()
+        # metres, not pixels: pymunk's default slop of 0.1 would hide 10 cm overlaps
+        space.collision_slop = 1e-3
+        for i, ((x, y), radius) in enumerate(zip(self.positions.tolist(), self.radii, strict=True)):
             body = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
-            body.position = (float(pos[0]), float(pos[1]))
-            shape = pymunk.Circle(body, float(radius))
+            body.position = (x, y)
+            shape = pymunk.Circle(body, radius)
             shape.collision_type = AGENT_TYPE
             shape.filter = _AGENT_FILTER
             shape.agent_index = i
-            self._space.add(body, shape)
+            space.add(body, shape)
             self._bodies.append(body)
-            self.agent_shapes.append(shape)
-        for polygon in obstacles:
-            self._add_obstacle(np.asarray(polygon, dtype=np.float64))
-        self._space.on_collision(AGENT_TYPE, OBSTACLE_TYPE, begin=self._on_agent_obstacle_contact)
-        self.positions = positions if _is_float_rows(positions) else np.array(positions, dtype=np.float64)
+            self._agent_shapes.append(shape)
+        for polygon in self._obstacles:
+            self._add_obstacle(polygon)
+        space.on_collision(AGENT_TYPE, OBSTACLE_TYPE, begin=self._on_agent_obstacle_contact)
 
     @property
     def space(self) -> pymunk.Space:
@@ -78,8 +86,16 @@ class World:
         self._move_bodies()
         return self._bodies
 
+    @property
+    def agent_shapes(self) -> list[pymunk.Circle]:
+        """The agents' circle shapes (robot first)."""
+        self._move_bodies()
+        return self._agent_shapes
+
     def _move_bodies(self) -> None:
-        if not self.obstacle_shapes:  # the positions array leads, the bodies follow
+        if self._space is None:
+            self._build()
+        elif not self._obstacles:  # the positions array leads, the bodies follow
             for body, (x, y) in zip(self._bodies, self.positions.tolist(), strict=True):
                 if body.position != (x, y):
                     body.position = (x, y)
@@ -106,11 +122,11 @@ class World:
 
     @property
     def has_obstacles(self) -> bool:
-        return bool(self.obstacle_shapes)
+        return bool(self._obstacles)
 
     def step(self, velocities: np.ndarray) -> np.ndarray:
         """Move every agent with its velocity for one ``dt``; returns the new positions (n_agents, 2)."""
-        if not self.obstacle_shapes:
+        if not self._obstacles:
             self.advance(velocities)
             return self.positions
         for body, velocity in zip(self._bodies, velocities.tolist(), strict=True):
@@ -122,7 +138,7 @@ class World:
     def advance(self, velocities: np.ndarray) -> None:
         """The step of a world without obstacles: ``p <- p + v dt`` on the positions (what pymunk computes
         for kinematic bodies, to the bit); the bodies follow when the space is next read."""
-        if self.obstacle_shapes:
+        if self._obstacles:
             raise RuntimeError("a world with obstacles steps in pymunk (contacts): call step()")
         self.positions += velocities * self.dt
 
@@ -134,7 +150,7 @@ class World:
         hit = self.space.point_query_nearest(body.position, float("inf"), _OBSTACLES_ONLY)
         if hit is None:
             return float("inf")
-        return float(hit.distance) - self.agent_shapes[index].radius
+        return float(hit.distance) - self.radii[index]
 
     def swept_hit(self, index: int, displacement: np.ndarray) -> bool:
         """Whether agent ``index``'s disc touches an obstacle anywhere along ``displacement`` from now."""
@@ -142,7 +158,7 @@ class World:
             return False
         start = self.bodies[index].position
         end = (start[0] + float(displacement[0]), start[1] + float(displacement[1]))
-        radius = self.agent_shapes[index].radius
+        radius = self.radii[index]
         # segment_query with a radius is a circle cast; a zero-length cast is a point query
         if start == end:
             return self.clearance(index) < 0
