@@ -74,7 +74,7 @@ class Scenario:
     ) -> Layout:
         robot_start = np.array([0.0, -self.robot_distance])
         robot_goal = np.array([0.0, self.robot_distance])
-        placed = _Placed(robot_start, robot_goal, robot.radius)
+        placed = _Placed(robot_start, robot_goal, robot.radius, n_humans)
         radii, v_prefs = [], []
         for k in range(n_humans):
             radius, v_pref = human.radius, human.v_pref
@@ -111,20 +111,32 @@ class Scenario:
 class _Placed:
     """Starts/goals/radii of the agents placed so far (robot first), for CrowdNav's rejection tests."""
 
-    def __init__(self, robot_start: np.ndarray, robot_goal: np.ndarray, robot_radius: float) -> None:
-        self.starts = robot_start[None].copy()
-        self.goals = robot_goal[None].copy()
-        self.radii = np.array([robot_radius])
+    def __init__(
+        self, robot_start: np.ndarray, robot_goal: np.ndarray, robot_radius: float, capacity: int
+    ) -> None:
+        self._starts = np.empty((1 + capacity, 2))
+        self._goals = np.empty((1 + capacity, 2))
+        self._radii = np.empty(1 + capacity)
+        self._count = 0
+        self.add(robot_start, robot_goal, robot_radius)
+
+    @property
+    def starts(self) -> np.ndarray:
+        return self._starts[: self._count]
+
+    @property
+    def goals(self) -> np.ndarray:
+        return self._goals[: self._count]
 
     def add(self, start: np.ndarray, goal: np.ndarray, radius: float) -> None:
-        self.starts = np.vstack([self.starts, start])
-        self.goals = np.vstack([self.goals, goal])
-        self.radii = np.append(self.radii, radius)
+        k = self._count
+        self._starts[k], self._goals[k], self._radii[k] = start, goal, radius
+        self._count = k + 1
 
     def too_close(self, point: np.ndarray, to: np.ndarray, radius: float) -> bool:
         # CrowdNav compares with `<` against r_i + r_j + discomfort_dist
         gaps = np.hypot(point[0] - to[:, 0], point[1] - to[:, 1])
-        return bool(np.any(gaps < radius + self.radii + DISCOMFORT_DIST))
+        return bool((gaps < radius + self._radii[: self._count] + DISCOMFORT_DIST).any())
 
 
 def _impossible(scenario: Scenario, index: int) -> ValueError:
