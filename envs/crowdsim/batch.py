@@ -235,28 +235,19 @@ class CrowdBatch:
             self.max_segments,
         )
 
-    # -- actions ------------------------------------------------------------------------------------------
-    def action_to_velocity(self, actions: np.ndarray, active: np.ndarray) -> np.ndarray:
-        """Goal-frame actions (B, 2) in units of v_pref -> world velocities; longer than 1 is scaled to 1."""
-        actions = check_actions(actions, self.num_envs, ignore=~active)  # rows being reset may hold anything
-        cos, sin = goal_frame(self.positions[:, 0], self.goals[:, 0])
-        out = np.empty_like(actions)
-        _world_velocities(actions, cos, sin, self.v_prefs, out)
-        return out
+    # -- velocities ---------------------------------------------------------------------------------------
+    def new_velocities(self, actions: np.ndarray, active: np.ndarray) -> np.ndarray:
+        """(B, 1 + n, 2) velocities of the step: the robot's from its (checked) actions, every human's ORCA
+        velocity from the current snapshot, all envs in one call.
 
-    def human_velocities(self, active: np.ndarray) -> np.ndarray:
-        """Every human's ORCA velocity from the current snapshot, all envs in one call.
-
-        The state is finite by construction (actions are checked), so the kernel runs without
+        The state is finite by construction (actions are checked), so the ORCA kernel runs without
         :func:`crowdsim.orca.solve`'s per-call input checks; its settings were checked once."""
-        pref = np.empty_like(self.positions)
-        _preferred_velocities(self.positions, self.goals, pref)
-        update = self.humans_update & active[:, None]
+        cos, sin = goal_frame(self.positions[:, 0], self.goals[:, 0])
         out = np.empty_like(self.positions)
-        # neighbours' max speed is irrelevant to an agent's own solve (decentralised == centralised)
-        new_velocities(
-            self.positions, self.velocities, pref, self.orca_radii, self.v_prefs, self.present, self.visible,
-            update, self._orca_obstacles, self._orca_params, self._orca_k_max, out,
+        _plan_step(
+            actions, cos, sin, self.positions, self.velocities, self.goals, self.orca_radii, self.v_prefs,
+            self.present, self.visible, self.humans_update, active, self._orca_obstacles, self._orca_params,
+            self._orca_k_max, out,
         )  # fmt: skip
         return out
 
@@ -270,14 +261,14 @@ class CrowdBatch:
         dt = cfg.time_step
         n_envs = self.num_envs
         active = np.ones(n_envs, dtype=bool) if active is None else np.asarray(active, dtype=bool)
-        robot_vel = self.action_to_velocity(actions, active)
-        new_vel = self.human_velocities(active)
-        new_vel[:, 0] = robot_vel
+        actions = check_actions(actions, n_envs, ignore=~active)  # rows being reset may hold anything
+        new_vel = self.new_velocities(actions, active)
         hit_obstacle = np.zeros(n_envs, dtype=bool)
         contacts = np.zeros(n_envs, dtype=np.int64)
-        if self.orca_obstacles is not None:
+        pymunk_moves = self.orca_obstacles is not None  # contacts with obstacles need pymunk's step
+        if pymunk_moves:
             for b in np.flatnonzero(active):
-                hit_obstacle[b] = self.worlds[b].swept_hit(0, robot_vel[b] * dt)
+                hit_obstacle[b] = self.worlds[b].swept_hit(0, new_vel[b, 0] * dt)
 
         outcome = np.empty(n_envs, dtype=np.int8)
         hit_human = np.empty(n_envs, dtype=bool)
@@ -285,25 +276,20 @@ class CrowdBatch:
         min_dist = np.empty(n_envs)
         rewards = np.empty(n_envs)
         overlaps = np.empty(n_envs, dtype=np.int64)
+        # judged before anyone moves; then everybody moves, also on terminal steps (CrowdNav), and time advances
         judge_step(
-            self.positions, self.velocities, self.radii, self.goals[:, 0], robot_vel, self.time, active,
+            self.positions, self.velocities, self.radii, self.goals[:, 0], new_vel, self.time, active,
             hit_obstacle, dt, cfg.time_limit - 1, cfg.discomfort_dist, cfg.discomfort_penalty_factor,
-            cfg.reward == "crowdnav", cfg.success_reward, cfg.collision_penalty, outcome, hit_human, discomfort,
-            min_dist, rewards, overlaps,
+            cfg.reward == "crowdnav", cfg.success_reward, cfg.collision_penalty, not pymunk_moves, outcome,
+            hit_human, discomfort, min_dist, rewards, overlaps,
         )  # fmt: skip
-
-        # everybody moves, also on terminal steps (CrowdNav), then time advances
-        if self.orca_obstacles is None:  # nothing to touch: p <- p + v dt in place (= every world's step)
-            moving = active[:, None, None]
-            np.add(self.positions, new_vel * dt, out=self.positions, where=moving)
-            np.copyto(self.velocities, new_vel, where=moving)
-        else:
+        if pymunk_moves:
             for b in np.flatnonzero(active):
                 world = self.worlds[b]
                 world.step(new_vel[b])
                 self.velocities[b] = new_vel[b]
                 contacts[b] = world.contact_counts.sum()
-        np.add(self.time, dt, out=self.time, where=active)
+            np.add(self.time, dt, out=self.time, where=active)
         done = outcome != RUNNING
         return StepResult(
             rewards, (done & (outcome != TIMEOUT)) & active, (outcome == TIMEOUT) & active, active, outcome,
@@ -326,27 +312,46 @@ class CrowdBatch:
 
 
 @njit(cache=True)
-def _world_velocities(actions, cos, sin, v_prefs, out) -> None:
-    """Goal-frame actions, norm limited to 1, rotated to the world frame and scaled by the robot's v_pref."""
-    for b in range(actions.shape[0]):
-        x, y = actions[b, 0], actions[b, 1]
-        norm = math.hypot(x, y)
-        scale = 1.0 / max(norm, 1e-12) if norm > 1.0 else 1.0  # as crowdsim.actions.limit_norm
-        x, y = x * scale, y * scale
-        out[b, 0] = (x * cos[b] - y * sin[b]) * v_prefs[b, 0]
-        out[b, 1] = (x * sin[b] + y * cos[b]) * v_prefs[b, 0]
-
-
-@njit(cache=True)
-def _preferred_velocities(positions, goals, out) -> None:
-    """CrowdNav's preferred velocity: the goal vector, normalised only when longer than 1 m."""
-    for b in range(positions.shape[0]):
-        for i in range(positions.shape[1]):
+def _plan_step(
+    actions, cos, sin, positions, velocities, goals, orca_radii, v_prefs, present, visible, humans_update, active,
+    obstacles, params, k_max, out,
+) -> None:  # fmt: skip
+    """The step's velocities: robot (agent 0) from its action, humans from ORCA towards their goals."""
+    n_envs, n_agents = positions.shape[:2]
+    pref = np.empty_like(positions)
+    update = np.empty_like(humans_update)
+    for b in range(n_envs):
+        for i in range(n_agents):
+            # CrowdNav's preferred velocity: the goal vector, normalised only when longer than 1 m
             dx, dy = goals[b, i, 0] - positions[b, i, 0], goals[b, i, 1] - positions[b, i, 1]
             dist = math.hypot(dx, dy)
             if dist > 1.0:
                 dx, dy = dx / max(dist, 1e-12), dy / max(dist, 1e-12)
-            out[b, i, 0], out[b, i, 1] = dx, dy
+            pref[b, i, 0], pref[b, i, 1] = dx, dy
+            update[b, i] = humans_update[b, i] and active[b]
+    # neighbours' max speed is irrelevant to an agent's own solve (decentralised == centralised)
+    new_velocities(
+        positions,
+        velocities,
+        pref,
+        orca_radii,
+        v_prefs,
+        present,
+        visible,
+        update,
+        obstacles,
+        params,
+        k_max,
+        out,
+    )
+    for b in range(n_envs):
+        # the action (norm limited to 1, as crowdsim.actions.limit_norm) rotated to the world frame
+        x, y = actions[b, 0], actions[b, 1]
+        norm = math.hypot(x, y)
+        scale = 1.0 / max(norm, 1e-12) if norm > 1.0 else 1.0
+        x, y = x * scale, y * scale
+        out[b, 0, 0] = (x * cos[b] - y * sin[b]) * v_prefs[b, 0]
+        out[b, 0, 1] = (x * sin[b] + y * cos[b]) * v_prefs[b, 0]
 
 
 def polygon_edges(polygons: list[np.ndarray]) -> np.ndarray:

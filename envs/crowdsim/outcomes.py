@@ -35,7 +35,7 @@ def judge_step(
     velocities: np.ndarray,
     radii: np.ndarray,
     robot_goals: np.ndarray,
-    robot_vel: np.ndarray,
+    new_vel: np.ndarray,
     time: np.ndarray,
     active: np.ndarray,
     hit_obstacle: np.ndarray,
@@ -46,6 +46,7 @@ def judge_step(
     scale_by_dt: bool,
     success_reward: float,
     collision_penalty: float,
+    move: bool,
     outcome: np.ndarray,
     hit_human: np.ndarray,
     discomfort: np.ndarray,
@@ -53,8 +54,10 @@ def judge_step(
     rewards: np.ndarray,
     overlaps: np.ndarray,
 ) -> None:
-    """Judge one step of every active env before anyone moves (arrays (B, 1 + n, ...), robot first); writes
-    ``outcome``, ``hit_human``, ``discomfort``, ``min_dist``, ``rewards`` and ``overlaps`` (B,).
+    """Judge one step of every active env before anyone moves (arrays (B, 1 + n, ...), robot first, ``new_vel``
+    the step's velocities); writes ``outcome``, ``hit_human``, ``discomfort``, ``min_dist``, ``rewards`` and
+    ``overlaps`` (B,). With ``move``, every active env then moves (``p <- p + v dt``, velocities set, time
+    advanced), also on terminal steps (CrowdNav).
 
     The discomfort penalty is ``(d - discomfort_dist) * discomfort_factor``, times ``dt`` when ``scale_by_dt``
     (CrowdNav's code; the paper's eq. 1 has no dt). Inactive envs get RUNNING and reward 0."""
@@ -62,7 +65,7 @@ def judge_step(
     for b in range(positions.shape[0]):
         dmin = math.inf
         rx, ry, r0 = positions[b, 0, 0], positions[b, 0, 1], radii[b, 0]
-        vx, vy = robot_vel[b, 0], robot_vel[b, 1]
+        vx, vy = new_vel[b, 0, 0], new_vel[b, 0, 1]
         for j in range(1, n_agents):
             sx, sy = positions[b, j, 0] - rx, positions[b, j, 1] - ry
             ex = sx + (velocities[b, j, 0] - vx) * dt
@@ -98,3 +101,9 @@ def judge_step(
                 discomfort[b] = True
                 penalty = (dmin - discomfort_dist) * discomfort_factor
                 rewards[b] = penalty * dt if scale_by_dt else penalty
+        if move:
+            for i in range(n_agents):
+                for k in range(2):
+                    positions[b, i, k] = positions[b, i, k] + new_vel[b, i, k] * dt
+                    velocities[b, i, k] = new_vel[b, i, k]
+            time[b] = time[b] + dt

@@ -25,6 +25,7 @@ from typing import NamedTuple
 
 import numpy as np
 import pymunk
+from numba import njit
 
 #: a query posing as a sensor sees agents (category 01) and obstacles (category 10) alike
 _SENSOR_FILTER = pymunk.ShapeFilter(categories=0b11, mask=0b11)
@@ -76,13 +77,56 @@ def in_view(offsets: np.ndarray, heading: float, max_range: float, fov_deg: floa
 
     :param heading: direction the sensor faces (rad, world frame); the field of view is centred on it.
     """
-    dist = np.hypot(offsets[:, 0], offsets[:, 1])
-    inside = dist <= max_range
-    if fov_deg < 360.0:
-        bearing = np.arctan2(offsets[:, 1], offsets[:, 0]) - heading
-        bearing = (bearing + np.pi) % (2 * np.pi) - np.pi
-        inside &= np.abs(bearing) <= math.radians(fov_deg) / 2
+    offsets = np.ascontiguousarray(offsets, dtype=np.float64).reshape(-1, 2)
+    return _in_view(offsets, 0.0, 0.0, float(heading), float(max_range), math.radians(fov_deg) / 2, fov_deg < 360.0)
+
+
+@njit(cache=True)
+def _in_view(points, x0, y0, heading, max_range, half_fov, limited) -> np.ndarray:
+    """(K,) whether points (K, 2) lie within ``max_range`` of (x0, y0) and, when ``limited``, within
+    ``half_fov`` of ``heading`` (the arithmetic of numpy's hypot and remainder, libm's atan2)."""
+    inside = np.empty(points.shape[0], dtype=np.bool_)
+    for i in range(points.shape[0]):
+        dx, dy = points[i, 0] - x0, points[i, 1] - y0
+        inside[i] = math.hypot(dx, dy) <= max_range
+        if limited and inside[i]:
+            bearing = (math.atan2(dy, dx) - heading + np.pi) % (2 * np.pi) - np.pi
+            inside[i] = abs(bearing) <= half_fov
     return inside
+
+
+@njit(cache=True)
+def _detected(inside, draws, miss_prob) -> np.ndarray:
+    """Indices of the points inside the view whose draw passes the miss probability."""
+    keep = np.empty(inside.shape[0], dtype=np.int64)
+    count = 0
+    for i in range(inside.shape[0]):
+        if inside[i] and draws[i] >= miss_prob:
+            keep[count] = i
+            count += 1
+    return keep[:count]
+
+
+@njit(cache=True)
+def _frame(humans, found, noise, std, x0, y0, cos_h, sin_h, max_range, radii, angles, sites, fired, site_noise):
+    """One frame's detection positions (K, 2) and sources (K,): detected pedestrians with noise, per-frame
+    clutter at (sqrt-uniform radius, angle) rotated to the heading, firing sites with noise."""
+    n_found, n_clutter, n_fired = found.shape[0], radii.shape[0], fired.shape[0]
+    positions = np.empty((n_found + n_clutter + n_fired, 2))
+    sources = np.full(n_found + n_clutter + n_fired, -1, dtype=np.int64)
+    for i in range(n_found):
+        positions[i, 0] = humans[found[i], 0] + noise[i, 0] * std
+        positions[i, 1] = humans[found[i], 1] + noise[i, 1] * std
+        sources[i] = found[i]
+    for i in range(n_clutter):
+        radius = max_range * math.sqrt(radii[i])
+        x, y = radius * math.cos(angles[i]), radius * math.sin(angles[i])
+        positions[n_found + i, 0] = x0 + (x * cos_h - y * sin_h)
+        positions[n_found + i, 1] = y0 + (x * sin_h + y * cos_h)
+    for i in range(n_fired):
+        positions[n_found + n_clutter + i, 0] = sites[fired[i], 0] + site_noise[i, 0] * std
+        positions[n_found + n_clutter + i, 1] = sites[fired[i], 1] + site_noise[i, 1] * std
+    return positions, sources
 
 
 def _sample_sector(rng: np.random.Generator, count: int, max_range: float, fov_deg: float) -> np.ndarray:
@@ -157,24 +201,24 @@ class ParametricDetector:
         :param sites: (S, 2) this episode's persistent clutter sites (from :meth:`start`).
         :param world: unused (the LiDAR needs it); accepted so both detectors share one call.
         """
-        robot_position = np.asarray(robot_position, dtype=np.float64)
-        visible = in_view(human_positions - robot_position, heading, self.max_range, self.fov_deg)
-        detected = visible & (rng.random(len(human_positions)) >= self.miss_prob)
-        sources = np.flatnonzero(detected)
-        positions = human_positions[sources] + rng.normal(0.0, 1.0, (len(sources), 2)) * self.position_std
-        parts, labels = [positions], [sources]
-        if self.clutter_rate > 0:
-            count = int(rng.poisson(self.clutter_rate))
-            offsets = _rotate(_sample_sector(rng, count, self.max_range, self.fov_deg), heading)
-            parts.append(robot_position + offsets)
-            labels.append(np.full(count, -1))
+        x0, y0 = float(robot_position[0]), float(robot_position[1])
+        humans = np.ascontiguousarray(human_positions, dtype=np.float64)
+        half, limited = math.radians(self.fov_deg) / 2, self.fov_deg < 360.0
+        # the draws, in this order: misses, position noise, clutter count, radii and angles, site firings,
+        # site noise (an empty draw takes nothing from the generator, so it is skipped)
+        found = _detected(
+            _in_view(humans, x0, y0, heading, self.max_range, half, limited), rng.random(len(humans)), self.miss_prob
+        )
+        noise = rng.normal(0.0, 1.0, (len(found), 2)) if len(found) else _NO_POINTS
+        count = int(rng.poisson(self.clutter_rate)) if self.clutter_rate > 0 else 0
+        radii, angles = (rng.random(count), rng.uniform(-half, half, count)) if count else (_NO_DRAWS, _NO_DRAWS)
+        fired, site_noise = _NO_INDEX, _NO_POINTS
         if len(sites):
-            seen = in_view(sites - robot_position, heading, self.max_range, self.fov_deg)
-            fire = seen & (rng.random(len(sites)) < self.static_clutter_prob)
-            noise = rng.normal(0.0, 1.0, (int(fire.sum()), 2)) * self.position_std
-            parts.append(sites[fire] + noise)
-            labels.append(np.full(int(fire.sum()), -1))
-        return Detections(np.concatenate(parts).reshape(-1, 2), np.concatenate(labels).astype(np.int64))
+            seen = _in_view(sites, x0, y0, heading, self.max_range, half, limited)
+            fired = _detected(seen, -rng.random(len(sites)), -self.static_clutter_prob)
+            ...
+        positions, sources = _frame(...)
+        return Detections(positions, sources)
 
 
 @dataclass(frozen=True)

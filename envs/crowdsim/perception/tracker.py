@@ -7,6 +7,11 @@ unmatched detection and is *confirmed* after ``birth_hits`` consecutive hits (a 
 once is dropped); a confirmed track is carried by prediction while it misses and dies after more than
 ``death_misses`` consecutive misses.  Velocities are the filters' estimates: the tracker never sees a true
 velocity.
+
+The per-frame work runs in two numba kernels over one preallocated table of tracks: predict and gate (which
+also recognises the common frame where no two detections compete for a track and no detection for two
+tracks, whose assignment is every gated pair), then update, drop and birth.  Only frames with competition
+call the Hungarian solver.
 """
 
 from __future__ import annotations
@@ -15,11 +20,15 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
+from numba import njit
 from scipy.optimize import linear_sum_assignment
 
 #: chi-square 99 % quantile with 2 degrees of freedom: the default gate on the squared Mahalanobis distance
 CHI2_2DOF_99 = 9.21
 _INFEASIBLE = 1e12
+#: columns of the track table: filter state [px, py, vx, vy, var_p, cov_pv, var_v] and bookkeeping
+#: [id, hits, misses, confirmed, source]
+_STATE, _BOOKS = 7, 5
 
 
 class Tracks(NamedTuple):
@@ -75,22 +84,48 @@ class MultiObjectTracker:
         self.config = config if config is not None else TrackerConfig(**kwargs)
         if config is not None and kwargs:
             raise TypeError("pass either a TrackerConfig or keywords, not both")
+        c = self.config
+        r, q, dt = c.measurement_std**2, c.accel_std**2, c.dt
         # R and Q are isotropic and every track starts isotropic, so x and y keep identical covariances: one
-        # 2x2 (position, velocity) covariance per track, stored as (var_p, cov_pv, var_v), is exact
-        self._r = self.config.measurement_std**2
-        self._q = self.config.accel_std**2
+        # 2x2 (position, velocity) covariance per track, (var_p, cov_pv, var_v), is exact.  The constants
+        # are evaluated here, in Python, as the filter's formulas write them (the kernels only combine them)
+        self._constants = np.array(
+            [
+                dt,
+                2 * dt,
+                dt**2,
+                q * dt**4 / 4,
+                q * dt**3 / 2,
+                q * dt**2,
+                r,
+                c.gate,
+                1e-3 * c.gate,
+                c.initial_speed_std**2,
+                c.birth_hits,
+                c.death_misses,
+            ]
+        )
         self.reset()
 
     def reset(self) -> None:
         """Forget every track (a new episode)."""
-        self.x = np.zeros((0, 4))
-        self.P = np.zeros((0, 3))
-        self.ids = np.zeros(0, dtype=np.int64)
-        self.hits = np.zeros(0, dtype=np.int64)
-        self.misses = np.zeros(0, dtype=np.int64)
-        self.confirmed = np.zeros(0, dtype=bool)
-        self.sources = np.zeros(0, dtype=np.int64)
+        self._n = 0
         self._next_id = 0
+        self._grow(16)
+        self._costs = np.empty((16, 16))
+        self._pairs = np.empty((16, 2), dtype=np.int64)
+
+    def __len__(self) -> int:
+        """Tracks held, tentative ones included."""
+        return self._n
+
+    def _grow(self, capacity: int) -> None:
+        # one row per track: filter state [px, py, vx, vy, var_p, cov_pv, var_v] and bookkeeping
+        # [id, hits, misses, confirmed, source]; rows beyond _n are free space for births
+        state, books = np.zeros((capacity, _STATE)), np.zeros((capacity, _BOOKS), dtype=np.int64)
+        if self._n:
+            state[: self._n], books[: self._n] = self._state[: self._n], self._books[: self._n]
+        self._state, self._books = state, books
 
     def step(self, detections: np.ndarray, sources: np.ndarray | None = None) -> Tracks:
         """Advance one frame with this frame's detections (K, 2); returns the confirmed tracks.
@@ -100,88 +135,142 @@ class MultiObjectTracker:
         z = np.asarray(detections, dtype=np.float64).reshape(-1, 2)
         if not np.isfinite(z).all():
             raise ValueError("detections must be finite")
-        labels = np.full(len(z), -1, dtype=np.int64) if sources is None else np.asarray(sources, np.int64)
-        self._predict()
-        rows, cols = self._associate(z)
-        matched = np.zeros(len(self.x), dtype=bool)
-        matched[rows] = True
-        self._update(rows, z[cols])
-        self.sources[rows] = labels[cols]
-        self.hits[rows] += 1
-        self.misses[rows] = 0
-        self.misses[~matched] += 1
-        self.confirmed |= self.hits >= self.config.birth_hits
-        # tentative tracks die at their first miss; confirmed ones after more than death_misses
-        keep = np.where(self.confirmed, self.misses <= self.config.death_misses, self.misses == 0)
-        self._select(keep)
-        fresh = np.ones(len(z), dtype=bool)
-        fresh[cols] = False
-        self._birth(z[fresh], labels[fresh])
-        return self.tracks()
+        k = len(z)
+        labels = np.full(k, -1, dtype=np.int64) if sources is None else np.asarray(sources, np.int64)
+        n = self._n
+        if n + k > len(self._state):
+            self._grow(2 * (n + k))
+        if n > self._costs.shape[0] or k > self._costs.shape[1]:
+            self._costs = np.empty((max(n, self._costs.shape[0]) * 2, max(k, self._costs.shape[1]) * 2))
+        if min(n, k) > len(self._pairs):
+            self._pairs = np.empty((2 * min(n, k), 2), dtype=np.int64)
+        pairs = self._pairs
+        count = _predict_and_gate(self._state, self._books, n, z, self._constants, self._costs, pairs)
+        if count < 0:  # detections compete for tracks: the Hungarian assignment decides
+            gated = self._costs[:n, :k]
+            rows, cols = linear_sum_assignment(gated)
+            ok = gated[rows, cols] < _INFEASIBLE
+            count = int(ok.sum())
+            pairs[:count, 0], pairs[:count, 1] = rows[ok], cols[ok]
+        self._n, self._next_id, *tracks = _update_and_select(
+            self._state, self._books, n, z, labels, pairs, count, self._constants, self._next_id
+        )
+        return Tracks(*tracks)
 
     def tracks(self) -> Tracks:
-        c = self.confirmed
-        return Tracks(
-            self.ids[c].copy(),
-            self.x[c, :2].copy(),
-            self.x[c, 2:].copy(),
-            self.misses[c].copy(),
-            self.sources[c].copy(),
-        )
+        """The confirmed tracks now (copies)."""
+        confirmed = np.flatnonzero(self._books[: self._n, 3])
+        state, books = self._state[confirmed], self._books[confirmed]
+        return Tracks(books[:, 0], state[:, :2], state[:, 2:4], books[:, 2], books[:, 4])
 
-    # -- filter -------------------------------------------------------------------------------------------
-    def _predict(self) -> None:
-        if len(self.x) == 0:
-            return
-        dt, q = self.config.dt, self._q
-        self.x[:, :2] += self.x[:, 2:] * dt
-        pp, pv, vv = self.P.T
-        self.P = np.stack(
-            [pp + 2 * dt * pv + dt**2 * vv + q * dt**4 / 4, pv + dt * vv + q * dt**3 / 2, vv + q * dt**2],
-            axis=1,
-        )
 
-    def _associate(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        if len(self.x) == 0 or len(z) == 0:
-            return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-        residual = z[None] - self.x[:, None, :2]  # (N, K, 2)
+@njit(cache=True)
+def _predict_and_gate(state, books, n, z, constants, costs, pairs) -> int:
+    """Predict the ``n`` tracks by ``dt`` and write the gated costs (n, K) of detections ``z`` to ``costs``.
+
+    Returns the number of pairs written to ``pairs`` when the assignment is trivial (every track gates at
+    most one detection and every detection at most one track: the optimum takes every gated pair, as
+    ``linear_sum_assignment`` on ``costs`` would), or -1 when the Hungarian solver must decide.
+    """
+    dt, two_dt, dt2, q_pp, q_pv, q_vv = (
+        constants[0],
+        constants[1],
+        constants[2],
+        constants[3],
+        constants[4],
+        constants[5],
+    )
+    r, gate, tentative_bias = constants[6], constants[7], constants[8]
+    for i in range(n):
+        s = state[i]
+        s[0] += s[2] * dt
+        s[1] += s[3] * dt
+        pp, pv, vv = s[4], s[5], s[6]
+        s[4] = pp + two_dt * pv + dt2 * vv + q_pp
+        s[5] = pv + dt * vv + q_pv
+        s[6] = vv + q_vv
+    k = z.shape[0]
+    if n == 0 or k == 0:
+        return 0
+    trivial = True
+    column_hits = np.zeros(k, dtype=np.int64)
+    for i in range(n):
         # squared Mahalanobis distance: the innovation covariance is (var_p + r) I
-        cost = (residual**2).sum(axis=2) / (self.P[:, :1] + self._r)
+        spread = state[i, 4] + r
         # a small bias towards confirmed tracks: a tentative one must not steal an established track's detection
-        cost = cost + np.where(self.confirmed, 0.0, 1e-3 * self.config.gate)[:, None]
-        gated = np.where(cost <= self.config.gate, cost, _INFEASIBLE)
-        rows, cols = linear_sum_assignment(gated)
-        ok = gated[rows, cols] < _INFEASIBLE
-        return rows[ok], cols[ok]
+        bias = 0.0 if books[i, 3] else tentative_bias
+        row_hits = 0
+        for j in range(k):
+            dx, dy = z[j, 0] - state[i, 0], z[j, 1] - state[i, 1]
+            cost = (dx * dx + dy * dy) / spread + bias
+            if cost <= gate:
+                costs[i, j] = cost
+                row_hits += 1
+                column_hits[j] += 1
+            else:
+                costs[i, j] = _INFEASIBLE
+        trivial = trivial and row_hits <= 1
+    if not trivial or column_hits.max() > 1:
+        return -1
+    count = 0
+    for i in range(n):
+        for j in range(k):
+            if costs[i, j] < _INFEASIBLE:
+                pairs[count, 0], pairs[count, 1] = i, j
+                count += 1
+    return count
 
-    def _update(self, rows: np.ndarray, z: np.ndarray) -> None:
-        if len(rows) == 0:
-            return
-        pp, pv, vv = self.P[rows].T
-        gain_p, gain_v = pp / (pp + self._r), pv / (pp + self._r)
-        residual = z - self.x[rows, :2]
-        self.x[rows, :2] += gain_p[:, None] * residual
-        self.x[rows, 2:] += gain_v[:, None] * residual
-        self.P[rows] = np.stack([(1 - gain_p) * pp, (1 - gain_p) * pv, vv - gain_v * pv], axis=1)
 
-    def _birth(self, z: np.ndarray, labels: np.ndarray) -> None:
-        count = len(z)
-        if count == 0:
-            return
-        x = np.zeros((count, 4))
-        x[:, :2] = z
-        P = np.zeros((count, 3))
-        P[:, 0] = self._r
-        P[:, 2] = self.config.initial_speed_std**2
-        self.x = np.concatenate([self.x, x])
-        self.P = np.concatenate([self.P, P])
-        self.ids = np.concatenate([self.ids, self._next_id + np.arange(count)])
-        self._next_id += count
-        self.hits = np.concatenate([self.hits, np.ones(count, dtype=np.int64)])
-        self.misses = np.concatenate([self.misses, np.zeros(count, dtype=np.int64)])
-        self.confirmed = np.concatenate([self.confirmed, np.full(count, self.config.birth_hits <= 1)])
-        self.sources = np.concatenate([self.sources, labels])
+@njit(cache=True)
+def _update_and_select(state, books, n, z, labels, pairs, count, constants, next_id):
+    """Update the matched tracks, count misses, drop dead tracks, append the births of unmatched detections.
 
-    def _select(self, keep: np.ndarray) -> None:
-        for name in ("x", "P", "ids", "hits", "misses", "confirmed", "sources"):
-            setattr(self, name, getattr(self, name)[keep])
+    Returns the new number of tracks, the next track id, and the confirmed tracks' ids, positions,
+    velocities, misses and sources (fresh arrays).
+    """
+    r, initial_var_v = constants[6], constants[9]
+    birth_hits, death_misses = int(constants[10]), int(constants[11])
+    k = z.shape[0]
+    matched = np.zeros(n, dtype=np.bool_)
+    taken = np.zeros(k, dtype=np.bool_)
+    for p in range(count):
+        i, j = pairs[p, 0], pairs[p, 1]
+        s = state[i]
+        pp, pv, vv = s[4], s[5], s[6]
+        gain_p, gain_v = pp / (pp + r), pv / (pp + r)
+        rx, ry = z[j, 0] - s[0], z[j, 1] - s[1]
+        s[0] += gain_p * rx
+        s[1] += gain_p * ry
+        s[2] += gain_v * rx
+        s[3] += gain_v * ry
+        s[4], s[5], s[6] = (1 - gain_p) * pp, (1 - gain_p) * pv, vv - gain_v * pv
+        books[i, 4] = labels[j]
+        books[i, 1] += 1
+        books[i, 2] = 0
+        matched[i] = True
+        taken[j] = True
+    kept = 0
+    for i in range(n):
+        if not matched[i]:
+            books[i, 2] += 1
+        if books[i, 1] >= birth_hits:
+            books[i, 3] = 1
+        # tentative tracks die at their first miss; confirmed ones after more than death_misses
+        alive = books[i, 2] <= death_misses if books[i, 3] else books[i, 2] == 0
+        if alive:
+            if kept != i:
+                state[kept], books[kept] = state[i], books[i]
+            kept += 1
+    for j in range(k):
+        if not taken[j]:
+            state[kept, :2] = z[j]
+            state[kept, 2:] = 0.0
+            state[kept, 4], state[kept, 6] = r, initial_var_v
+            books[kept, 0], books[kept, 1], books[kept, 2] = next_id, 1, 0
+            books[kept, 3], books[kept, 4] = birth_hits <= 1, labels[j]
+            next_id += 1
+            kept += 1
+    confirmed = np.flatnonzero(books[:kept, 3])
+    ids, misses, sources = books[confirmed, 0], books[confirmed, 2], books[confirmed, 4]
+    positions, velocities = state[confirmed, :2], state[confirmed, 2:4]
+    return kept, next_id, ids, positions, velocities, misses, sources
