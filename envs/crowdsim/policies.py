@@ -99,21 +99,15 @@ class ORCAPolicy:
         ok = finite_rows(obs)
         safe = obs if ok.all() else {k: np.where(_row_mask(ok, v), v, 0.0) for k, v in obs.items()}
         velocities = self._plan(safe)
-        v_pref = safe["robot"][:, 1]
-        actions = np.where(
-            ok[:, None] & (v_pref[:, None] > 0), velocities / np.maximum(v_pref, 1e-12)[:, None], 0.0
-        )
+        actions = _to_actions(velocities, safe["robot"], ok)
         self.last_unplanned = ~ok
-        actions = actions.astype(np.float32)
         return (actions[0] if single else actions), None
 
     def _plan(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         pad = ORCA_RADIUS_PADDING + self.safety_space
-        positions, velocities, radii, pref, max_speeds, mask = _robot_problem(
+        positions, velocities, radii, pref, max_speeds, mask, update = _robot_problem(
             obs["robot"], obs["humans"], obs["mask"], pad, self.human_max_speed
         )
-        update = np.zeros_like(mask)
-        update[:, 0] = True
         kwargs = dict(
             dt=self.time_step,
             time_horizon=self.time_horizon,
@@ -188,7 +182,8 @@ def _canonical_obstacles(key: bytes) -> orca.Obstacles | None:
 @njit(cache=True)
 def _robot_problem(robot, humans, mask, pad, human_max_speed):
     """The ORCA problem of the robot (agent 0) in its goal frame: positions, velocities, padded radii,
-    preferred velocities (the goal vector, normalised beyond 1 m; humans' 0), max speeds and presence."""
+    preferred velocities (the goal vector, normalised beyond 1 m; humans' 0), max speeds, presence and the
+    update mask (the robot only)."""
     batch, n_humans = humans.shape[:2]
     positions = np.zeros((batch, 1 + n_humans, 2))
     velocities = np.zeros((batch, 1 + n_humans, 2))
@@ -196,6 +191,8 @@ def _robot_problem(robot, humans, mask, pad, human_max_speed):
     pref = np.zeros((batch, 1 + n_humans, 2))
     max_speeds = np.full((batch, 1 + n_humans), human_max_speed)
     present = np.ones((batch, 1 + n_humans), dtype=np.bool_)
+    update = np.zeros((batch, 1 + n_humans), dtype=np.bool_)
+    update[:, 0] = True
     for b in range(batch):
         velocities[b, 0, 0], velocities[b, 0, 1] = robot[b, 4], robot[b, 5]
         radii[b, 0] = robot[b, 3] + pad
@@ -207,7 +204,19 @@ def _robot_problem(robot, humans, mask, pad, human_max_speed):
             velocities[b, 1 + j, 0], velocities[b, 1 + j, 1] = h[2], h[3]
             radii[b, 1 + j] = h[4] + pad
             present[b, 1 + j] = mask[b, j] > 0.5
-    return positions, velocities, radii, pref, max_speeds, present
+    return positions, velocities, radii, pref, max_speeds, present, update
+
+
+@njit(cache=True)
+def _to_actions(velocities, robot, ok):
+    """Robot velocities in units of its v_pref (float32); the zero action (stop) for rows not planned."""
+    actions = np.zeros((velocities.shape[0], 2), dtype=np.float32)
+    for b in range(velocities.shape[0]):
+        v_pref = robot[b, 1]
+        if ok[b] and v_pref > 0:
+            actions[b, 0] = velocities[b, 0] / max(v_pref, 1e-12)
+            actions[b, 1] = velocities[b, 1] / max(v_pref, 1e-12)
+    return actions
 
 
 def _row_mask(ok: np.ndarray, value: np.ndarray) -> np.ndarray:
