@@ -14,13 +14,38 @@ Frame: CrowdNav's ``rotate`` (``crowd_nav/policy/cadrl.py``): origin at the robo
 from __future__ import annotations
 
 import math
+from enum import IntEnum
 
 import numpy as np
 from gymnasium import spaces
 from numba import njit
 
-ROBOT_DIM = 6
-HUMAN_DIM = 7
+
+class RobotColumn(IntEnum):
+    """Columns of the ``robot`` row."""
+
+    GOAL_DISTANCE = 0
+    V_PREF = 1
+    THETA = 2
+    RADIUS = 3
+    VX = 4
+    VY = 5
+
+
+class HumanColumn(IntEnum):
+    """Columns of a ``humans`` row."""
+
+    PX = 0
+    PY = 1
+    VX = 2
+    VY = 3
+    RADIUS = 4
+    DISTANCE = 5
+    RADIUS_SUM = 6
+
+
+ROBOT_DIM = len(RobotColumn)
+HUMAN_DIM = len(HumanColumn)
 SEGMENT_DIM = 4
 
 
@@ -99,26 +124,27 @@ def _fill_crowd(
     positions, velocities, radii, robot_goal, robot_v_pref, cos, sin, robot, humans, mask
 ) -> None:
     """Write the robot row and the human rows (CrowdNav's rotation, in float64, stored as float32)."""
+    R, H = RobotColumn, HumanColumn
     for b in range(positions.shape[0]):
         px, py, c, s = positions[b, 0, 0], positions[b, 0, 1], cos[b], sin[b]
         vx, vy = velocities[b, 0, 0], velocities[b, 0, 1]
-        robot[b, 0] = math.hypot(robot_goal[b, 0] - px, robot_goal[b, 1] - py)
-        robot[b, 1] = robot_v_pref[b]
-        robot[b, 2] = 0.0
-        robot[b, 3] = radii[b, 0]
-        robot[b, 4] = vx * c + vy * s
-        robot[b, 5] = vy * c - vx * s
+        robot[b, R.GOAL_DISTANCE] = math.hypot(robot_goal[b, 0] - px, robot_goal[b, 1] - py)
+        robot[b, R.V_PREF] = robot_v_pref[b]
+        robot[b, R.THETA] = 0.0
+        robot[b, R.RADIUS] = radii[b, 0]
+        robot[b, R.VX] = vx * c + vy * s
+        robot[b, R.VY] = vy * c - vx * s
         for j in range(1, positions.shape[1]):
             row = humans[b, j - 1]
             ox, oy = positions[b, j, 0] - px, positions[b, j, 1] - py
             hx, hy = velocities[b, j, 0], velocities[b, j, 1]
-            row[0] = ox * c + oy * s
-            row[1] = oy * c - ox * s
-            row[2] = hx * c + hy * s
-            row[3] = hy * c - hx * s
-            row[4] = radii[b, j]
-            row[5] = math.hypot(ox, oy)
-            row[6] = radii[b, j] + radii[b, 0]
+            row[H.PX] = ox * c + oy * s
+            row[H.PY] = oy * c - ox * s
+            row[H.VX] = hx * c + hy * s
+            row[H.VY] = hy * c - hx * s
+            row[H.RADIUS] = radii[b, j]
+            row[H.DISTANCE] = math.hypot(ox, oy)
+            row[H.RADIUS_SUM] = radii[b, j] + radii[b, 0]
             mask[b, j - 1] = 1.0
 
 

@@ -12,7 +12,7 @@ import numpy as np
 from numba import njit
 
 from crowdsim import orca
-from crowdsim.observation import HUMAN_DIM, ROBOT_DIM, finite_rows
+from crowdsim.observation import HUMAN_DIM, ROBOT_DIM, HumanColumn, RobotColumn, finite_rows
 
 #: CrowdNav's ORCA padding of every radius (``crowd_sim/envs/policy/orca.py``), for robot and humans alike
 ORCA_RADIUS_PADDING = 0.01
@@ -47,7 +47,7 @@ class LinearPolicy:
 
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
         obs, single = as_batch(observation)
-        dg = obs["robot"][:, 0]
+        dg = obs["robot"][:, RobotColumn.GOAL_DISTANCE]
         # the goal frame's x axis points at the goal: full speed along it, stop if already there
         actions = np.zeros((len(dg), 2), dtype=np.float32)
         actions[:, 0] = np.where(np.isfinite(dg) & (dg > 1e-9), 1.0, 0.0)
@@ -193,16 +193,17 @@ def _robot_problem(robot, humans, mask, pad, human_max_speed):
     present = np.ones((batch, 1 + n_humans), dtype=np.bool_)
     update = np.zeros((batch, 1 + n_humans), dtype=np.bool_)
     update[:, 0] = True
+    R, H = RobotColumn, HumanColumn
     for b in range(batch):
-        velocities[b, 0, 0], velocities[b, 0, 1] = robot[b, 4], robot[b, 5]
-        radii[b, 0] = robot[b, 3] + pad
-        max_speeds[b, 0] = robot[b, 1]
-        pref[b, 0, 0] = min(robot[b, 0], 1.0)
+        velocities[b, 0, 0], velocities[b, 0, 1] = robot[b, R.VX], robot[b, R.VY]
+        radii[b, 0] = robot[b, R.RADIUS] + pad
+        max_speeds[b, 0] = robot[b, R.V_PREF]
+        pref[b, 0, 0] = min(robot[b, R.GOAL_DISTANCE], 1.0)
         for j in range(n_humans):
             h = humans[b, j]
-            positions[b, 1 + j, 0], positions[b, 1 + j, 1] = h[0], h[1]
-            velocities[b, 1 + j, 0], velocities[b, 1 + j, 1] = h[2], h[3]
-            radii[b, 1 + j] = h[4] + pad
+            positions[b, 1 + j, 0], positions[b, 1 + j, 1] = h[H.PX], h[H.PY]
+            velocities[b, 1 + j, 0], velocities[b, 1 + j, 1] = h[H.VX], h[H.VY]
+            radii[b, 1 + j] = h[H.RADIUS] + pad
             present[b, 1 + j] = mask[b, j] > 0.5
     return positions, velocities, radii, pref, max_speeds, present, update
 
@@ -212,7 +213,7 @@ def _to_actions(velocities, robot, ok):
     """Robot velocities in units of its v_pref (float32); the zero action (stop) for rows not planned."""
     actions = np.zeros((velocities.shape[0], 2), dtype=np.float32)
     for b in range(velocities.shape[0]):
-        v_pref = robot[b, 1]
+        v_pref = robot[b, RobotColumn.V_PREF]
         if ok[b] and v_pref > 0:
             actions[b, 0] = velocities[b, 0] / max(v_pref, 1e-12)
             actions[b, 1] = velocities[b, 1] / max(v_pref, 1e-12)
