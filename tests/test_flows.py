@@ -10,7 +10,7 @@ from crowds import TINY, assert_round_trip, crowd_states, row
 
 from sb3_crowdswitch import FlowAdministrator
 from sb3_crowdswitch.flows import GraphFlow, block_masks, crowd_graph
-from sb3_crowdswitch.flows.administrator import SETTINGS
+from sb3_crowdswitch.flows.administrator import SETTINGS, sums_and_peaks
 
 torch.set_num_threads(1)
 
@@ -177,15 +177,17 @@ def test_no_pedestrian_rows_and_empty_batches(adm):
 
 
 def test_traced_single_crowd_flow_is_bit_identical_to_the_eager_flow(adm):
+    def eager(admin, x, valid):
+        return sums_and_peaks(*admin.flow.node_terms(x, valid), valid)
+
     obs = crowd_states(30, max_humans=6, seed=17)
     obs["mask"][3] = 0.0  # an empty crowd in padded slots too
     for b in range(30):
         x, valid, _ = adm._node_features(obs["humans"][b : b + 1], obs["mask"][b : b + 1])
         with torch.inference_mode():
             for _ in range(3):  # the trace's executor optimises on later runs: compare those too
-                traced = adm._traced_node_terms(x, valid)
-                eager = adm.flow.node_terms(x, valid)
-                assert all(torch.equal(t, e) for t, e in zip(traced, eager, strict=True))
+                assert torch.equal(adm._graph_terms(x, valid), eager(adm, x, valid))
+    assert adm._traces is not None and len(adm._traces._traces) == 1  # one shape, one trace
     # a new fit replaces the flow: its traces are rebuilt, not reused
     refit = copy.copy(adm)
     refit.flow = copy.deepcopy(adm.flow)
@@ -193,9 +195,8 @@ def test_traced_single_crowd_flow_is_bit_identical_to_the_eager_flow(adm):
         next(refit.flow.parameters()).add_(0.1)
     x, valid, _ = adm._node_features(obs["humans"][:1], obs["mask"][:1])
     with torch.inference_mode():
-        new, old = refit._traced_node_terms(x, valid), adm._traced_node_terms(x, valid)
-        assert all(torch.equal(a, b) for a, b in zip(new, refit.flow.node_terms(x, valid), strict=True))
-        assert not torch.equal(new[1], old[1])
+        new, old = refit._graph_terms(x, valid), adm._graph_terms(x, valid)
+        assert torch.equal(new, eager(refit, x, valid)) and not torch.equal(new, old)
 
 
 def test_non_finite_pedestrian_scores_nan(adm):

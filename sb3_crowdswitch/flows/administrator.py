@@ -259,7 +259,7 @@ class FlowAdministrator:
         self.threshold = float("nan")
         self.exit_threshold = float("nan")
         self.fit_info_: dict[str, Any] = {}
-        self._traces: ShapeTraces | None = None  # see _traced_node_terms
+        self._traces: ShapeTraces | None = None  # see _graph_terms
         self._setup_tensors()
 
     @classmethod
@@ -347,8 +347,6 @@ class FlowAdministrator:
     def _node_terms(self, x: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, n) latent and nll terms per node (0 on padding), on the chosen backend."""
         if self.backend == "dense":
-            if len(x) == 1 and torch.is_inference_mode_enabled():
-                return self._traced_node_terms(x, valid)
             return self.flow.node_terms(x, valid)
         nodes, edge_index, _ = crowd_graph(x, valid)  # nodes are x[valid], in row-major order
         latent, nll = self.flow.node_terms(nodes, edge_index)
@@ -356,19 +354,18 @@ class FlowAdministrator:
         dense[0][valid], dense[1][valid] = latent, nll
         return dense[0], dense[1]
 
-    def _traced_node_terms(self, x: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The dense flow for one crowd through a trace per pedestrian count (bit-identical to the eager flow,
-        a fraction of its cost; see :mod:`sb3_crowdswitch.tracing`), rebuilt when the flow is."""
-        if self._traces is None or self._traces.module.flow is not self.flow:
-            self._traces = ShapeTraces(_NodeTerms(self.flow))
-        return self._traces(x, valid)
-
     def _graph_terms(self, x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-        """(4, B): per-graph sums and maxima of the latent and nll node terms (maxima -inf without nodes)."""
-        latent, nll = self._node_terms(x, valid)
-        terms = torch.stack([latent, nll])
-        peaks = terms.masked_fill(~valid, float("-inf")).amax(dim=2)
-        return torch.cat([terms.sum(dim=2), peaks])
+        """(4, B): per-graph sums and maxima of the latent and nll node terms (maxima -inf without nodes).
+
+        One crowd scored with the dense flow (a shield's step) goes through a trace per pedestrian count:
+        bit-identical to the eager flow at a fraction of its cost (see :mod:`sb3_crowdswitch.tracing`),
+        rebuilt when the flow is.
+        """
+        if self.backend == "dense" and len(x) == 1 and torch.is_inference_mode_enabled():
+            if self._traces is None or self._traces.module.flow is not self.flow:
+                self._traces = ShapeTraces(_GraphTerms(self.flow))
+            return self._traces(x, valid)
+        return sums_and_peaks(*self._node_terms(x, valid), valid)
 
     @torch.inference_mode()
     def _graph_sums(self, x: torch.Tensor, valid: torch.Tensor, chunk: int = 4096) -> dict[str, np.ndarray]:
@@ -715,15 +712,22 @@ class FlowAdministrator:
         )
 
 
-class _NodeTerms(torch.nn.Module):
-    """``flow.node_terms`` as a module's forward, for tracing."""
+def sums_and_peaks(latent: torch.Tensor, nll: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """(4, B) per-graph sums and maxima of (B, n) latent and nll node terms (maxima -inf without nodes)."""
+    terms = torch.stack([latent, nll])
+    peaks = terms.masked_fill(~valid, float("-inf")).amax(dim=2)
+    return torch.cat([terms.sum(dim=2), peaks])
+
+
+class _GraphTerms(torch.nn.Module):
+    """:func:`sums_and_peaks` of a dense flow's node terms as a module's forward, for tracing."""
 
     def __init__(self, flow: GraphFlow) -> None:
         super().__init__()
         self.flow = flow
 
-    def forward(self, x: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.flow.node_terms(x, valid)
+    def forward(self, x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        return sums_and_peaks(*self.flow.node_terms(x, valid), valid)
 
 
 def _check_architecture(hparams: dict[str, Any], state_dict: Any) -> None:
