@@ -33,6 +33,11 @@ _SENSOR_FILTER = pymunk.ShapeFilter(categories=0b11, mask=0b11)
 _RAY_START_MARGIN = 1e-3
 
 
+_NO_POINTS = np.zeros((0, 2))
+_NO_DRAWS = np.zeros(0)
+_NO_INDEX = np.zeros(0, dtype=np.int64)
+
+
 class Detections(NamedTuple):
     """One frame of detections in the world frame."""
 
@@ -78,7 +83,9 @@ def in_view(offsets: np.ndarray, heading: float, max_range: float, fov_deg: floa
     :param heading: direction the sensor faces (rad, world frame); the field of view is centred on it.
     """
     offsets = np.ascontiguousarray(offsets, dtype=np.float64).reshape(-1, 2)
-    return _in_view(offsets, 0.0, 0.0, float(heading), float(max_range), math.radians(fov_deg) / 2, fov_deg < 360.0)
+    return _in_view(
+        offsets, 0.0, 0.0, float(heading), float(max_range), math.radians(fov_deg) / 2, fov_deg < 360.0
+    )
 
 
 @njit(cache=True)
@@ -96,31 +103,38 @@ def _in_view(points, x0, y0, heading, max_range, half_fov, limited) -> np.ndarra
 
 
 @njit(cache=True)
-def _detected(inside, draws, miss_prob) -> np.ndarray:
-    """Indices of the points inside the view whose draw passes the miss probability."""
-    keep = np.empty(inside.shape[0], dtype=np.int64)
+def _passing(points, x0, y0, heading, max_range, half_fov, limited, draws, probability, below, out) -> int:
+    """Write to ``out`` the indices of the points in view (see :func:`_in_view`) whose draw is below
+    ``probability`` (``below``) or not; returns how many."""
+    inside = _in_view(points, x0, y0, heading, max_range, half_fov, limited)
     count = 0
-    for i in range(inside.shape[0]):
-        if inside[i] and draws[i] >= miss_prob:
-            keep[count] = i
+    for i in range(points.shape[0]):
+        if inside[i] and (draws[i] < probability) == below:
+            out[count] = i
             count += 1
-    return keep[:count]
+    return count
 
 
 @njit(cache=True)
-def _frame(humans, found, noise, std, x0, y0, cos_h, sin_h, max_range, radii, angles, sites, fired, site_noise):
+def _frame(
+    humans, found, noise, std, x0, y0, cos_h, sin_h, max_range, half_fov, sector, sites, fired, site_noise
+):
     """One frame's detection positions (K, 2) and sources (K,): detected pedestrians with noise, per-frame
-    clutter at (sqrt-uniform radius, angle) rotated to the heading, firing sites with noise."""
-    n_found, n_clutter, n_fired = found.shape[0], radii.shape[0], fired.shape[0]
+    clutter from ``sector`` draws (radii, then angles as numpy's ``uniform(-half_fov, half_fov)``) rotated to
+    the heading, firing sites with noise."""
+    n_found, n_clutter, n_fired = found.shape[0], sector.shape[0] // 2, fired.shape[0]
     positions = np.empty((n_found + n_clutter + n_fired, 2))
     sources = np.full(n_found + n_clutter + n_fired, -1, dtype=np.int64)
     for i in range(n_found):
         positions[i, 0] = humans[found[i], 0] + noise[i, 0] * std
         positions[i, 1] = humans[found[i], 1] + noise[i, 1] * std
         sources[i] = found[i]
+    low = -half_fov
+    span = half_fov - low
     for i in range(n_clutter):
-        radius = max_range * math.sqrt(radii[i])
-        x, y = radius * math.cos(angles[i]), radius * math.sin(angles[i])
+        radius = max_range * math.sqrt(sector[i])
+        angle = low + span * sector[n_clutter + i]
+        x, y = radius * math.cos(angle), radius * math.sin(angle)
         positions[n_found + i, 0] = x0 + (x * cos_h - y * sin_h)
         positions[n_found + i, 1] = y0 + (x * sin_h + y * cos_h)
     for i in range(n_fired):
@@ -135,11 +149,6 @@ def _sample_sector(rng: np.random.Generator, count: int, max_range: float, fov_d
     radius = max_range * np.sqrt(rng.random(count))
     angle = rng.uniform(-half, half, count)
     return np.stack([radius * np.cos(angle), radius * np.sin(angle)], axis=1)
-
-
-def _rotate(offsets: np.ndarray, angle: float) -> np.ndarray:
-    c, s = math.cos(angle), math.sin(angle)
-    return np.stack([offsets[:, 0] * c - offsets[:, 1] * s, offsets[:, 0] * s + offsets[:, 1] * c], axis=1)
 
 
 @dataclass(frozen=True)
@@ -206,19 +215,42 @@ class ParametricDetector:
         half, limited = math.radians(self.fov_deg) / 2, self.fov_deg < 360.0
         # the draws, in this order: misses, position noise, clutter count, radii and angles, site firings,
         # site noise (an empty draw takes nothing from the generator, so it is skipped)
-        found = _detected(
-            _in_view(humans, x0, y0, heading, self.max_range, half, limited), rng.random(len(humans)), self.miss_prob
-        )
+        view = (x0, y0, heading, self.max_range, half, limited)
+        # the draws, in the generator's order: misses, position noise, clutter count, clutter radii and
+        # angles with site firings (consecutive uniform draws, so one call), site noise; an empty draw takes
+        # nothing from the generator and is skipped
+        found = np.empty(len(humans), dtype=np.int64)
+        found = found[: _passing(humans, *view, rng.random(len(humans)), self.miss_prob, False, found)]
         noise = rng.normal(0.0, 1.0, (len(found), 2)) if len(found) else _NO_POINTS
         count = int(rng.poisson(self.clutter_rate)) if self.clutter_rate > 0 else 0
-        radii, angles = (rng.random(count), rng.uniform(-half, half, count)) if count else (_NO_DRAWS, _NO_DRAWS)
+        sites = np.ascontiguousarray(sites, dtype=np.float64).reshape(-1, 2)
+        uniform = rng.random(2 * count + len(sites)) if count or len(sites) else _NO_DRAWS
         fired, site_noise = _NO_INDEX, _NO_POINTS
         if len(sites):
-            seen = _in_view(sites, x0, y0, heading, self.max_range, half, limited)
-            fired = _detected(seen, -rng.random(len(sites)), -self.static_clutter_prob)
-            ...
-        positions, sources = _frame(...)
-        return Detections(positions, sources)
+            fired = np.empty(len(sites), dtype=np.int64)
+            prob = self.static_clutter_prob
+            fired = fired[: _passing(sites, *view, uniform[2 * count :], prob, True, fired)]
+            if len(fired):
+                site_noise = rng.normal(0.0, 1.0, (len(fired), 2))
+        c, s = math.cos(heading), math.sin(heading)
+        sector = uniform[: 2 * count]
+        args = (
+            humans,
+            found,
+            noise,
+            self.position_std,
+            x0,
+            y0,
+            c,
+            s,
+            self.max_range,
+            half,
+            sector,
+            sites,
+            fired,
+            site_noise,
+        )
+        return Detections(*_frame(*args))
 
 
 @dataclass(frozen=True)
@@ -282,12 +314,9 @@ class LidarDetector:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Cast the rays: (ranges (R,), inf where nothing was hit; hit agent index (R,), -1 for obstacles
         and misses; ray angles (R,)). The robot is agent 0 and its own disc is never reported."""
-        space, bodies = world.space, world.bodies
-        # bodies moved without a space step keep their shapes' cached geometry: refresh it before querying
-        for body in bodies:
-            space.reindex_shapes_for_body(body)
-        robot = bodies[0].position
-        start_dist = world.agent_shapes[0].radius + _RAY_START_MARGIN
+        space = world.space  # read once: each read moves the bodies to the positions array (and reindexes)
+        robot = world.positions[0]
+        start_dist = world.radii[0] + _RAY_START_MARGIN
         angles = self.ray_angles(heading)
         ranges = np.full(len(angles), np.inf)
         hits = np.full(len(angles), -1, dtype=np.int64)

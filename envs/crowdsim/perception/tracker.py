@@ -16,6 +16,7 @@ call the Hungarian solver.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -29,6 +30,7 @@ _INFEASIBLE = 1e12
 #: columns of the track table: filter state [px, py, vx, vy, var_p, cov_pv, var_v] and bookkeeping
 #: [id, hits, misses, confirmed, source]
 _STATE, _BOOKS = 7, 5
+_NOT_FINITE, _COMPETING = -2, -1
 
 
 class Tracks(NamedTuple):
@@ -132,9 +134,7 @@ class MultiObjectTracker:
 
         :param sources: (K,) bookkeeping labels carried to the tracks (not used for association).
         """
-        z = np.asarray(detections, dtype=np.float64).reshape(-1, 2)
-        if not np.isfinite(z).all():
-            raise ValueError("detections must be finite")
+        z = np.ascontiguousarray(detections, dtype=np.float64).reshape(-1, 2)
         k = len(z)
         labels = np.full(k, -1, dtype=np.int64) if sources is None else np.asarray(sources, np.int64)
         n = self._n
@@ -142,20 +142,23 @@ class MultiObjectTracker:
             self._grow(2 * (n + k))
         if n > self._costs.shape[0] or k > self._costs.shape[1]:
             self._costs = np.empty((max(n, self._costs.shape[0]) * 2, max(k, self._costs.shape[1]) * 2))
-        if min(n, k) > len(self._pairs):
-            self._pairs = np.empty((2 * min(n, k), 2), dtype=np.int64)
-        pairs = self._pairs
-        count = _predict_and_gate(self._state, self._books, n, z, self._constants, self._costs, pairs)
-        if count < 0:  # detections compete for tracks: the Hungarian assignment decides
+            self._pairs = np.empty((len(self._costs), 2), dtype=np.int64)
+        status, *result = _step(
+            self._state, self._books, n, z, labels, self._constants, self._costs, self._pairs, self._next_id
+        )
+        if status == _NOT_FINITE:
+            raise ValueError("detections must be finite")
+        if status == _COMPETING:  # detections compete for tracks: the Hungarian assignment decides
             gated = self._costs[:n, :k]
             rows, cols = linear_sum_assignment(gated)
             ok = gated[rows, cols] < _INFEASIBLE
             count = int(ok.sum())
-            pairs[:count, 0], pairs[:count, 1] = rows[ok], cols[ok]
-        self._n, self._next_id, *tracks = _update_and_select(
-            self._state, self._books, n, z, labels, pairs, count, self._constants, self._next_id
-        )
-        return Tracks(*tracks)
+            self._pairs[:count, 0], self._pairs[:count, 1] = rows[ok], cols[ok]
+            result = _update_and_select(
+                self._state, self._books, n, z, labels, self._pairs, count, self._constants, self._next_id
+            )
+        self._n, self._next_id, motion, labels = result
+        return Tracks(labels[0], motion[:, :2], motion[:, 2:], labels[1], labels[2])
 
     def tracks(self) -> Tracks:
         """The confirmed tracks now (copies)."""
@@ -165,13 +168,31 @@ class MultiObjectTracker:
 
 
 @njit(cache=True)
+def _step(state, books, n, z, labels, constants, costs, pairs, next_id):
+    """One frame when no assignment is needed: (pairs, new count, next id, confirmed tracks, as
+    :func:`_update_and_select`); otherwise (``_COMPETING`` or ``_NOT_FINITE``, ...) with empty tracks after
+    :func:`_predict_and_gate`."""
+    count = _predict_and_gate(state, books, n, z, constants, costs, pairs)
+    if count < 0:
+        return count, n, next_id, np.zeros((0, 4)), np.zeros((3, 0), dtype=np.int64)
+    kept, next_id, motion, labels_out = _update_and_select(
+        state, books, n, z, labels, pairs, count, constants, next_id
+    )
+    return count, kept, next_id, motion, labels_out
+
+
+@njit(cache=True)
 def _predict_and_gate(state, books, n, z, constants, costs, pairs) -> int:
     """Predict the ``n`` tracks by ``dt`` and write the gated costs (n, K) of detections ``z`` to ``costs``.
 
     Returns the number of pairs written to ``pairs`` when the assignment is trivial (every track gates at
     most one detection and every detection at most one track: the optimum takes every gated pair, as
-    ``linear_sum_assignment`` on ``costs`` would), or -1 when the Hungarian solver must decide.
+    ``linear_sum_assignment`` on ``costs`` would), -1 when the Hungarian solver must decide, or
+    ``_NOT_FINITE`` (and nothing changed) when a detection is not finite.
     """
+    for j in range(z.shape[0]):
+        if not (math.isfinite(z[j, 0]) and math.isfinite(z[j, 1])):
+            return _NOT_FINITE
     dt, two_dt, dt2, q_pp, q_pv, q_vv = (
         constants[0],
         constants[1],
@@ -225,8 +246,8 @@ def _predict_and_gate(state, books, n, z, constants, costs, pairs) -> int:
 def _update_and_select(state, books, n, z, labels, pairs, count, constants, next_id):
     """Update the matched tracks, count misses, drop dead tracks, append the births of unmatched detections.
 
-    Returns the new number of tracks, the next track id, and the confirmed tracks' ids, positions,
-    velocities, misses and sources (fresh arrays).
+    Returns the new number of tracks, the next track id, and the confirmed tracks in two fresh arrays:
+    (C, 4) positions and velocities, (3, C) ids, misses and sources.
     """
     r, initial_var_v = constants[6], constants[9]
     birth_hits, death_misses = int(constants[10]), int(constants[11])
@@ -270,7 +291,14 @@ def _update_and_select(state, books, n, z, labels, pairs, count, constants, next
             books[kept, 3], books[kept, 4] = birth_hits <= 1, labels[j]
             next_id += 1
             kept += 1
-    confirmed = np.flatnonzero(books[:kept, 3])
-    ids, misses, sources = books[confirmed, 0], books[confirmed, 2], books[confirmed, 4]
-    positions, velocities = state[confirmed, :2], state[confirmed, 2:4]
-    return kept, next_id, ids, positions, velocities, misses, sources
+    confirmed = 0
+    for i in range(kept):
+        confirmed += books[i, 3]
+    motion, labels_out = np.empty((confirmed, 4)), np.empty((3, confirmed), dtype=np.int64)
+    row = 0
+    for i in range(kept):
+        if books[i, 3]:
+            motion[row] = state[i, :4]
+            labels_out[0, row], labels_out[1, row], labels_out[2, row] = books[i, 0], books[i, 2], books[i, 4]
+            row += 1
+    return kept, next_id, motion, labels_out

@@ -8,8 +8,9 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from numba import njit
 
-from crowdsim.observation import build_observation
+from crowdsim.observation import HUMAN_DIM, _fill_crowd
 from crowdsim.perception.detector import Detections
 from crowdsim.perception.presets import PerceptionConfig, perception_config
 from crowdsim.perception.tracker import MultiObjectTracker, Tracks
@@ -131,6 +132,8 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
         state = self.env.unwrapped.state()
         detections, tracks = self.perceive(state)
         self.last = _info(detections, tracks, len(state["human_positions"]))
+        if self.config.detector is None:
+            return observation  # the truth's rows are the env's own (every human fits: n <= max_humans)
         return self.crowd_observation(observation, state, tracks)
 
     # -- perception ---------------------------------------------------------------------------------------
@@ -146,24 +149,70 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
 
     def crowd_observation(self, observation: dict, state: dict, tracks: Tracks) -> dict[str, np.ndarray]:
         """``observation`` with its ``humans`` and ``mask`` built from ``tracks`` (nearest first if too many)."""
-        positions, velocities = tracks.positions, tracks.velocities
-        if len(positions) > self.max_humans:
-            keep = np.argsort(np.hypot(*(positions - state["robot_position"]).T), kind="stable")[
-                : self.max_humans
-            ]
-            positions, velocities = positions[keep], velocities[keep]
-        radii = np.full(len(positions), self.config.track_radius)
         if self.config.detector is None:
-            radii = state["human_radii"]
-        built = build_observation(
-            np.concatenate([state["robot_position"][None], positions])[None],
-            np.concatenate([state["robot_velocity"][None], velocities])[None],
-            np.concatenate([[state["robot_radius"]], radii])[None],
-            state["robot_goal"][None],
-            np.asarray([observation["robot"][1]], dtype=np.float64),
-            self.max_humans,
+            radius, positions, velocities = (
+                state["human_radii"],
+                state["human_positions"],
+                state["human_velocities"],
+            )
+        else:
+            radius = np.full(len(tracks.positions), self.config.track_radius)
+            positions, velocities = tracks.positions, tracks.velocities
+        robot = np.ascontiguousarray(state["robot_position"], dtype=np.float64)
+        goal = np.ascontiguousarray(state["robot_goal"], dtype=np.float64)
+        # the goal direction as :func:`crowdsim.observation.goal_frame` computes it: numpy's arctan2 (which
+        # may differ from libm's in the last bit), whose cos and sin equal libm's
+        angle = float(np.arctan2(goal[1] - robot[1], goal[0] - robot[0]))
+        humans = np.zeros((self.max_humans, HUMAN_DIM), dtype=np.float32)
+        mask = np.zeros(self.max_humans, dtype=np.float32)
+        _crowd_rows(
+            robot,
+            np.ascontiguousarray(state["robot_velocity"], dtype=np.float64),
+            float(state["robot_radius"]),
+            goal,
+            angle,
+            np.ascontiguousarray(positions, dtype=np.float64).reshape(-1, 2),
+            np.ascontiguousarray(velocities, dtype=np.float64).reshape(-1, 2),
+            np.ascontiguousarray(radius, dtype=np.float64),
+            humans,
+            mask,
         )
-        return {**observation, "humans": built["humans"][0], "mask": built["mask"][0]}
+        return {**observation, "humans": humans, "mask": mask}
+
+
+@njit(cache=True)
+def _crowd_rows(robot, robot_velocity, robot_radius, goal, angle, positions, velocities, radii, humans, mask):
+    """Fill ``humans`` and ``mask`` with the crowd's rows, the nearest ``len(humans)`` first if there are more
+    (stable order by centre distance), through the env's own row builder."""
+    rows = humans.shape[0]
+    order = np.arange(positions.shape[0])
+    if positions.shape[0] > rows:
+        distance = np.empty(positions.shape[0])
+        for i in range(positions.shape[0]):
+            distance[i] = math.hypot(positions[i, 0] - robot[0], positions[i, 1] - robot[1])
+        order = np.argsort(distance, kind="mergesort")[:rows]
+    count = order.shape[0]
+    all_positions, all_velocities = np.empty((1, 1 + count, 2)), np.empty((1, 1 + count, 2))
+    all_radii = np.empty((1, 1 + count))
+    all_positions[0, 0], all_velocities[0, 0], all_radii[0, 0] = robot, robot_velocity, robot_radius
+    for row in range(count):
+        all_positions[0, 1 + row] = positions[order[row]]
+        all_velocities[0, 1 + row] = velocities[order[row]]
+        all_radii[0, 1 + row] = radii[order[row]]
+    cos, sin = np.full(1, math.cos(angle)), np.full(1, math.sin(angle))
+    robot_row = np.empty((1, 6), dtype=np.float32)  # the env's robot row stands: only the crowd is perceived
+    _fill_crowd(
+        all_positions,
+        all_velocities,
+        all_radii,
+        goal.reshape(1, 2),
+        np.zeros(1),
+        cos,
+        sin,
+        robot_row,
+        humans.reshape(1, rows, humans.shape[1]),
+        mask.reshape(1, rows),
+    )
 
 
 def _heading(state: dict) -> float:
@@ -173,7 +222,7 @@ def _heading(state: dict) -> float:
 
 
 def _info(detections: Detections, tracks: Tracks, n_humans: int) -> PerceptionInfo:
-    followed = np.unique(tracks.sources[tracks.sources >= 0])
+    missed, false_tracks = _track_counts(tracks.sources, n_humans)
     return PerceptionInfo(
         detections=detections.positions,
         detection_sources=detections.sources,
@@ -181,6 +230,19 @@ def _info(detections: Detections, tracks: Tracks, n_humans: int) -> PerceptionIn
         track_positions=tracks.positions,
         track_velocities=tracks.velocities,
         track_sources=tracks.sources,
-        missed=int(n_humans - len(followed)),
-        false_tracks=int((tracks.sources < 0).sum()),
+        missed=missed,
+        false_tracks=false_tracks,
     )
+
+
+@njit(cache=True)
+def _track_counts(sources, n_humans) -> tuple[int, int]:
+    """(pedestrians no track follows, tracks whose last detection was clutter) from the tracks' sources."""
+    followed = np.zeros(n_humans, dtype=np.bool_)
+    false_tracks = 0
+    for source in sources:
+        if source < 0:
+            false_tracks += 1
+        elif source < n_humans:
+            followed[source] = True
+    return n_humans - followed.sum(), false_tracks
