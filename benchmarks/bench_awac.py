@@ -7,6 +7,11 @@ Both models train offline on the same random crowd transitions (5 humans, a rand
 - MLP: ``MlpPolicy`` on the same observation flattened to 46 numbers (gymnasium's ``FlattenObservation``).
 
 Usage: ``python benchmarks/bench_awac.py [--batch-size 256] [--steps 200] [--threads 1] [--device cpu]``
+
+To compare two versions of the code, run this script from both checkouts in alternation on the same machine
+and compare the medians (on a shared machine the load moves single runs by up to 2x). ``model.train`` draws
+its minibatches as offline ``learn()`` does (``sb3_crowdswitch.awac.sampling.BufferTensors``, rebuilt from the
+buffer filled below).
 """
 
 from __future__ import annotations

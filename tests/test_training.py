@@ -54,7 +54,9 @@ def test_cli_loads_an_sb3_zip_only_when_trusted(tmp_path, capsys):
     with pytest.raises(ValueError, match="unpickles.*--trust-zip"):
         cli_main(["evaluate", "--policy", str(out), "--cases", "2", "--no-progress"])
     with pytest.warns(UserWarning, match="SB3 zip"):
-        assert cli_main(["evaluate", "--policy", str(out), "--trust-zip", "--cases", "2", "--no-progress"]) == 0
+        assert (
+            cli_main(["evaluate", "--policy", str(out), "--trust-zip", "--cases", "2", "--no-progress"]) == 0
+        )
 
 
 @pytest.mark.slow
