@@ -33,11 +33,6 @@ _SENSOR_FILTER = pymunk.ShapeFilter(categories=0b11, mask=0b11)
 _RAY_START_MARGIN = 1e-3
 
 
-_NO_POINTS = np.zeros((0, 2))
-_NO_DRAWS = np.zeros(0)
-_NO_INDEX = np.zeros(0, dtype=np.int64)
-
-
 class Detections(NamedTuple):
     """One frame of detections in the world frame."""
 
@@ -103,37 +98,61 @@ def _in_view(points, x0, y0, heading, max_range, half_fov, limited) -> np.ndarra
 
 
 @njit(cache=True)
-def _passing(points, x0, y0, heading, max_range, half_fov, limited, draws, probability, below, out) -> int:
-    """Write to ``out`` the indices of the points in view (see :func:`_in_view`) whose draw is below
-    ``probability`` (``below``) or not; returns how many."""
+def _passing(points, x0, y0, heading, max_range, half_fov, limited, draws, probability, below) -> np.ndarray:
+    """Indices of the points in view (see :func:`_in_view`) whose draw is below ``probability``
+    (``below``) or not."""
     inside = _in_view(points, x0, y0, heading, max_range, half_fov, limited)
+    keep = np.empty(points.shape[0], dtype=np.int64)
     count = 0
     for i in range(points.shape[0]):
         if inside[i] and (draws[i] < probability) == below:
-            out[count] = i
+            keep[count] = i
             count += 1
-    return count
+    return keep[:count]
 
 
 @njit(cache=True)
-def _frame(
-    humans, found, noise, std, x0, y0, cos_h, sin_h, max_range, half_fov, sector, sites, fired, site_noise
-):
-    """One frame's detection positions (K, 2) and sources (K,): detected pedestrians with noise, per-frame
-    clutter from ``sector`` draws (radii, then angles as numpy's ``uniform(-half_fov, half_fov)``) rotated to
-    the heading, firing sites with noise."""
-    n_found, n_clutter, n_fired = found.shape[0], sector.shape[0] // 2, fired.shape[0]
+def parametric_frame(rng, humans, x0, y0, heading, params, sites):
+    """One frame of :class:`ParametricDetector` (its ``params``): detection positions (K, 2), sources (K,).
+
+    The draws, in the generator's order: misses, position noise, the clutter count, the clutter radii and
+    angles and the site firings (consecutive uniform draws), the sites' noise.  numba's ``Generator``
+    methods are numpy's algorithms on the same bit generator, so the frame is the one numpy's calls draw.
+    """
+    std, miss_prob, clutter_rate, site_prob, max_range, half_fov = (
+        params[0],
+        params[1],
+        params[2],
+        params[3],
+        params[4],
+        params[5],
+    )
+    limited = params[6] > 0
+    found = _passing(
+        humans, x0, y0, heading, max_range, half_fov, limited, rng.random(humans.shape[0]), miss_prob, False
+    )
+    noise = rng.normal(0.0, 1.0, (found.shape[0], 2))
+    n_clutter = rng.poisson(clutter_rate) if clutter_rate > 0 else 0
+    uniform = rng.random(2 * n_clutter + sites.shape[0])
+    fired = _passing(
+        sites, x0, y0, heading, max_range, half_fov, limited, uniform[2 * n_clutter :], site_prob, True
+    )
+    site_noise = rng.normal(0.0, 1.0, (fired.shape[0], 2))
+    n_found, n_fired = found.shape[0], fired.shape[0]
     positions = np.empty((n_found + n_clutter + n_fired, 2))
     sources = np.full(n_found + n_clutter + n_fired, -1, dtype=np.int64)
     for i in range(n_found):
         positions[i, 0] = humans[found[i], 0] + noise[i, 0] * std
         positions[i, 1] = humans[found[i], 1] + noise[i, 1] * std
         sources[i] = found[i]
+    # per-frame clutter: area-uniform radius, angle as numpy's uniform(-half_fov, half_fov), turned to the
+    # heading
+    cos_h, sin_h = math.cos(heading), math.sin(heading)
     low = -half_fov
     span = half_fov - low
     for i in range(n_clutter):
-        radius = max_range * math.sqrt(sector[i])
-        angle = low + span * sector[n_clutter + i]
+        radius = max_range * math.sqrt(uniform[i])
+        angle = low + span * uniform[n_clutter + i]
         x, y = radius * math.cos(angle), radius * math.sin(angle)
         positions[n_found + i, 0] = x0 + (x * cos_h - y * sin_h)
         positions[n_found + i, 1] = y0 + (x * sin_h + y * cos_h)
@@ -184,6 +203,12 @@ class ParametricDetector:
         _check_fov(self.fov_deg)
         if (self.clutter_rate > 0 or self.static_clutter > 0) and not math.isfinite(self.max_range):
             raise ValueError("clutter needs a finite max_range: false positives are spread over the sector")
+        # the settings as parametric_frame reads them (not a field: equality and replace() see the fields)
+        half_fov, limited = math.radians(self.fov_deg) / 2, 1.0 if self.fov_deg < 360.0 else 0.0
+        values = (self.position_std, self.miss_prob, self.clutter_rate, self.static_clutter_prob)
+        params = np.array([*values, self.max_range, half_fov, limited])
+        params.flags.writeable = False
+        object.__setattr__(self, "_params", params)
 
     def start(self, rng: np.random.Generator, robot_position: np.ndarray, heading: float) -> np.ndarray:
         """Draw this episode's persistent clutter sites (world frame, (S, 2))."""
@@ -210,47 +235,10 @@ class ParametricDetector:
         :param sites: (S, 2) this episode's persistent clutter sites (from :meth:`start`).
         :param world: unused (the LiDAR needs it); accepted so both detectors share one call.
         """
-        x0, y0 = float(robot_position[0]), float(robot_position[1])
-        humans = np.ascontiguousarray(human_positions, dtype=np.float64)
-        half, limited = math.radians(self.fov_deg) / 2, self.fov_deg < 360.0
-        # the draws, in this order: misses, position noise, clutter count, radii and angles, site firings,
-        # site noise (an empty draw takes nothing from the generator, so it is skipped)
-        view = (x0, y0, heading, self.max_range, half, limited)
-        # the draws, in the generator's order: misses, position noise, clutter count, clutter radii and
-        # angles with site firings (consecutive uniform draws, so one call), site noise; an empty draw takes
-        # nothing from the generator and is skipped
-        found = np.empty(len(humans), dtype=np.int64)
-        found = found[: _passing(humans, *view, rng.random(len(humans)), self.miss_prob, False, found)]
-        noise = rng.normal(0.0, 1.0, (len(found), 2)) if len(found) else _NO_POINTS
-        count = int(rng.poisson(self.clutter_rate)) if self.clutter_rate > 0 else 0
+        humans = np.ascontiguousarray(human_positions, dtype=np.float64).reshape(-1, 2)
         sites = np.ascontiguousarray(sites, dtype=np.float64).reshape(-1, 2)
-        uniform = rng.random(2 * count + len(sites)) if count or len(sites) else _NO_DRAWS
-        fired, site_noise = _NO_INDEX, _NO_POINTS
-        if len(sites):
-            fired = np.empty(len(sites), dtype=np.int64)
-            prob = self.static_clutter_prob
-            fired = fired[: _passing(sites, *view, uniform[2 * count :], prob, True, fired)]
-            if len(fired):
-                site_noise = rng.normal(0.0, 1.0, (len(fired), 2))
-        c, s = math.cos(heading), math.sin(heading)
-        sector = uniform[: 2 * count]
-        args = (
-            humans,
-            found,
-            noise,
-            self.position_std,
-            x0,
-            y0,
-            c,
-            s,
-            self.max_range,
-            half,
-            sector,
-            sites,
-            fired,
-            site_noise,
-        )
-        return Detections(*_frame(*args))
+        x0, y0 = float(robot_position[0]), float(robot_position[1])
+        return Detections(*parametric_frame(rng, humans, x0, y0, float(heading), self._params, sites))
 
 
 @dataclass(frozen=True)

@@ -135,30 +135,13 @@ class MultiObjectTracker:
         :param sources: (K,) bookkeeping labels carried to the tracks (not used for association).
         """
         z = np.ascontiguousarray(detections, dtype=np.float64).reshape(-1, 2)
-        k = len(z)
-        labels = np.full(k, -1, dtype=np.int64) if sources is None else np.asarray(sources, np.int64)
-        n = self._n
-        if n + k > len(self._state):
-            self._grow(2 * (n + k))
-        if n > self._costs.shape[0] or k > self._costs.shape[1]:
-            self._costs = np.empty((max(n, self._costs.shape[0]) * 2, max(k, self._costs.shape[1]) * 2))
-            self._pairs = np.empty((len(self._costs), 2), dtype=np.int64)
-        status, *result = _step(
-            self._state, self._books, n, z, labels, self._constants, self._costs, self._pairs, self._next_id
+        labels = np.full(len(z), -1, dtype=np.int64) if sources is None else np.asarray(sources, np.int64)
+        self._reserve(len(z))
+        count = self._assign(self._gate(z), len(z))
+        self._n, self._next_id, motion, books = _update_and_select(
+            self._state, self._books, self._n, z, labels, self._pairs, count, self._constants, self._next_id
         )
-        if status == _NOT_FINITE:
-            raise ValueError("detections must be finite")
-        if status == _COMPETING:  # detections compete for tracks: the Hungarian assignment decides
-            gated = self._costs[:n, :k]
-            rows, cols = linear_sum_assignment(gated)
-            ok = gated[rows, cols] < _INFEASIBLE
-            count = int(ok.sum())
-            self._pairs[:count, 0], self._pairs[:count, 1] = rows[ok], cols[ok]
-            result = _update_and_select(
-                self._state, self._books, n, z, labels, self._pairs, count, self._constants, self._next_id
-            )
-        self._n, self._next_id, motion, labels = result
-        return Tracks(labels[0], motion[:, :2], motion[:, 2:], labels[1], labels[2])
+        return tracks_from_table(motion, books)
 
     def tracks(self) -> Tracks:
         """The confirmed tracks now (copies)."""
@@ -166,19 +149,42 @@ class MultiObjectTracker:
         state, books = self._state[confirmed], self._books[confirmed]
         return Tracks(books[:, 0], state[:, :2], state[:, 2:4], books[:, 2], books[:, 4])
 
+    # -- the frame's parts, for callers that fuse them with detection (PerceivedCrowd) ----------------------
+    def _reserve(self, k: int) -> None:
+        """Room for ``k`` more tracks and an (n, k) cost matrix."""
+        n = self._n
+        if n + k > len(self._state):
+            self._grow(2 * (n + k))
+        if n > self._costs.shape[0] or k > self._costs.shape[1]:
+            self._costs = np.empty((max(n, self._costs.shape[0]) * 2, max(k, self._costs.shape[1]) * 2))
+            self._pairs = np.empty((len(self._costs), 2), dtype=np.int64)
 
-@njit(cache=True)
-def _step(state, books, n, z, labels, constants, costs, pairs, next_id):
-    """One frame when no assignment is needed: (pairs, new count, next id, confirmed tracks, as
-    :func:`_update_and_select`); otherwise (``_COMPETING`` or ``_NOT_FINITE``, ...) with empty tracks after
-    :func:`_predict_and_gate`."""
-    count = _predict_and_gate(state, books, n, z, constants, costs, pairs)
-    if count < 0:
-        return count, n, next_id, np.zeros((0, 4)), np.zeros((3, 0), dtype=np.int64)
-    kept, next_id, motion, labels_out = _update_and_select(
-        state, books, n, z, labels, pairs, count, constants, next_id
-    )
-    return count, kept, next_id, motion, labels_out
+    def _fits(self, k: int) -> bool:
+        return (
+            self._n + k <= len(self._state) and self._n <= self._costs.shape[0] and k <= self._costs.shape[1]
+        )
+
+    def _gate(self, z: np.ndarray) -> int:
+        """Predict and gate (see :func:`_predict_and_gate`); needs :meth:`_reserve` for ``len(z)``."""
+        count = _predict_and_gate(
+            self._state, self._books, self._n, z, self._constants, self._costs, self._pairs
+        )
+        if count == _NOT_FINITE:
+            raise ValueError("detections must be finite")
+        return count
+
+    def _assign(self, count: int, k: int) -> int:
+        """The pairs of this frame in ``_pairs``: the gate's when it found no competition, else the Hungarian
+        assignment's on the gated costs (pairs beyond the gate are never matched)."""
+        if count != _COMPETING:
+            return count
+        rows, cols = linear_sum_assignment(self._costs[: self._n, :k])
+        return _gated_pairs(self._costs, rows, cols, self._pairs)
+
+
+def tracks_from_table(motion: np.ndarray, books: np.ndarray) -> Tracks:
+    """:class:`Tracks` from :func:`_update_and_select`'s (C, 4) motion and (3, C) ids, misses, sources."""
+    return Tracks(books[0], motion[:, :2], motion[:, 2:], books[1], books[2])
 
 
 @njit(cache=True)
@@ -239,6 +245,17 @@ def _predict_and_gate(state, books, n, z, constants, costs, pairs) -> int:
             if costs[i, j] < _INFEASIBLE:
                 pairs[count, 0], pairs[count, 1] = i, j
                 count += 1
+    return count
+
+
+@njit(cache=True)
+def _gated_pairs(costs, rows, cols, pairs) -> int:
+    """Write the assigned pairs within the gate to ``pairs``; returns how many."""
+    count = 0
+    for p in range(rows.shape[0]):
+        if costs[rows[p], cols[p]] < _INFEASIBLE:
+            pairs[count, 0], pairs[count, 1] = rows[p], cols[p]
+            count += 1
     return count
 
 

@@ -10,10 +10,21 @@ import gymnasium as gym
 import numpy as np
 from numba import njit
 
+from crowdsim.batch import CrowdBatch
 from crowdsim.observation import HUMAN_DIM, _fill_crowd
-from crowdsim.perception.detector import Detections
+from crowdsim.perception._rng import generator_from, generator_handle
+from crowdsim.perception.detector import Detections, ParametricDetector, parametric_frame
 from crowdsim.perception.presets import PerceptionConfig, perception_config
-from crowdsim.perception.tracker import MultiObjectTracker, Tracks
+from crowdsim.perception.tracker import (
+    MultiObjectTracker,
+    Tracks,
+    _predict_and_gate,
+    _update_and_select,
+    tracks_from_table,
+)
+
+#: the fused kernel's status when the tracker needs room for the frame's detections first
+_RESERVE = -3
 
 
 @dataclass(frozen=True, eq=False)
@@ -104,6 +115,7 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
         self.tracker = MultiObjectTracker(self.config.tracker)
         self.last: PerceptionInfo | None = None
         self._rng = np.random.default_rng(self.seed)
+        self._rng_handle = generator_handle(self._rng)
         self._sites = np.zeros((0, 2))
         self._episodes = 0
 
@@ -115,6 +127,7 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
         key = [self.seed, 0, int(case_seed)] if case_seed is not None else [self.seed, 1, self._episodes]
         self._episodes += 1
         self._rng = np.random.default_rng(key)
+        self._rng_handle = generator_handle(self._rng)  # valid while self._rng lives: they change together
         self.tracker.reset()
         state = self.env.unwrapped.state()
         if self.config.detector is not None:
@@ -129,12 +142,70 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
 
     def observation(self, observation: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Perceive the current world and rebuild the crowd rows of ``observation`` from the tracks."""
+        if isinstance(self.config.detector, ParametricDetector):
+            return self._parametric_observation(observation)
         state = self.env.unwrapped.state()
         detections, tracks = self.perceive(state)
         self.last = _info(detections, tracks, len(state["human_positions"]))
         if self.config.detector is None:
             return observation  # the truth's rows are the env's own (every human fits: n <= max_humans)
         return self.crowd_observation(observation, state, tracks)
+
+    def _parametric_observation(self, observation: dict) -> dict[str, np.ndarray]:
+        """:meth:`perceive`, :func:`_info` and :meth:`crowd_observation` of a parametric detector in two
+        kernels (detect and gate; update, tracks, counts and rows) around the Hungarian assignment, which
+        runs only when detections compete: the same numbers, without the per-step Python of the parts."""
+        robot, velocity, radius, goal, humans = _snapshot(self.env.unwrapped)
+        tracker = self.tracker
+        x0, y0 = float(robot[0]), float(robot[1])
+        heading = math.atan2(float(goal[1]) - y0, float(goal[0]) - x0)  # as _heading
+        status, z, labels = _detect_and_gate(
+            self._rng_handle,
+            humans,
+            x0,
+            y0,
+            heading,
+            self.config.detector._params,
+            self._sites,
+            tracker._state,
+            tracker._books,
+            tracker._n,
+            tracker._constants,
+            tracker._costs,
+            tracker._pairs,
+        )
+        if status == _RESERVE:
+            tracker._reserve(len(z))
+            status = tracker._gate(z)
+        count = tracker._assign(status, len(z))
+        rows = np.zeros((self.max_humans, HUMAN_DIM), dtype=np.float32)
+        mask = np.zeros(self.max_humans, dtype=np.float32)
+        angle = float(np.arctan2(goal[1] - y0, goal[0] - x0))  # as goal_frame (see crowd_observation)
+        tracker._n, tracker._next_id, motion, books, missed, false_tracks = _update_and_rows(
+            tracker._state,
+            tracker._books,
+            tracker._n,
+            z,
+            labels,
+            tracker._pairs,
+            count,
+            tracker._constants,
+            tracker._next_id,
+            robot,
+            velocity,
+            radius,
+            goal,
+            angle,
+            self.config.track_radius,
+            len(humans),
+            rows,
+            mask,
+        )
+        tracks = tracks_from_table(motion, books)
+        self.last = PerceptionInfo(
+            z, labels, tracks.ids, tracks.positions, tracks.velocities, tracks.sources, missed, false_tracks
+        )
+        return {**observation, "humans": rows, "mask": mask}
 
     # -- perception ---------------------------------------------------------------------------------------
     def perceive(self, state: dict) -> tuple[Detections, Tracks]:
@@ -181,6 +252,53 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
 
 
 @njit(cache=True)
+def _detect_and_gate(
+    rng_handle, humans, x0, y0, heading, params, sites, state, books, n, constants, costs, pairs
+):
+    """A parametric frame and the tracker's predict and gate: (the gate's count, or ``_RESERVE`` with the
+    tracker untouched when its table or cost matrix has no room for the detections; detections, sources)."""
+    z, labels = parametric_frame(generator_from(rng_handle), humans, x0, y0, heading, params, sites)
+    k = z.shape[0]
+    if n + k > state.shape[0] or n > costs.shape[0] or k > costs.shape[1]:
+        return _RESERVE, z, labels
+    return _predict_and_gate(state, books, n, z, constants, costs, pairs), z, labels
+
+
+@njit(cache=True)
+def _update_and_rows(
+    state,
+    books,
+    n,
+    z,
+    labels,
+    pairs,
+    count,
+    constants,
+    next_id,
+    robot,
+    robot_velocity,
+    robot_radius,
+    goal,
+    angle,
+    track_radius,
+    n_humans,
+    rows,
+    mask,
+):
+    """The tracker's update (see :func:`_update_and_select`), the confirmed tracks' crowd rows (radius
+    ``track_radius``) and :class:`PerceptionInfo`'s counts."""
+    kept, next_id, motion, books_out = _update_and_select(
+        state, books, n, z, labels, pairs, count, constants, next_id
+    )
+    radii = np.full(motion.shape[0], track_radius)
+    _crowd_rows(
+        robot, robot_velocity, robot_radius, goal, angle, motion[:, :2], motion[:, 2:], radii, rows, mask
+    )
+    missed, false_tracks = _track_counts(books_out[2], n_humans)
+    return kept, next_id, motion, books_out, missed, false_tracks
+
+
+@njit(cache=True)
 def _crowd_rows(robot, robot_velocity, robot_radius, goal, angle, positions, velocities, radii, humans, mask):
     """Fill ``humans`` and ``mask`` with the crowd's rows, the nearest ``len(humans)`` first if there are more
     (stable order by centre distance), through the env's own row builder."""
@@ -213,6 +331,19 @@ def _crowd_rows(robot, robot_velocity, robot_radius, goal, angle, positions, vel
         humans.reshape(1, rows, humans.shape[1]),
         mask.reshape(1, rows),
     )
+
+
+def _snapshot(base) -> tuple[np.ndarray, np.ndarray, float, np.ndarray, np.ndarray]:
+    """(robot position, velocity, radius, goal, human positions) of the world now: views of a
+    :class:`~crowdsim.env.CrowdNavEnv`'s batch arrays, which the kernels only read (``state()`` copies), else
+    from ``state()``."""
+    sim = getattr(base, "sim", None)
+    if isinstance(sim, CrowdBatch) and sim.num_envs == 1:
+        positions = sim.positions[0]
+        return positions[0], sim.velocities[0, 0], float(sim.radii[0, 0]), sim.goals[0, 0], positions[1:]
+    state = base.state()
+    robot, goal = state["robot_position"], state["robot_goal"]
+    return robot, state["robot_velocity"], float(state["robot_radius"]), goal, state["human_positions"]
 
 
 def _heading(state: dict) -> float:
