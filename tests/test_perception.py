@@ -281,3 +281,84 @@ def test_lidar_detections_follow_the_moving_crowd():
     truth = state["human_positions"][detections.detection_sources[people]]
     # a cluster's centre estimate is within 10 cm of the body it came from
     assert np.hypot(*(detections.detections[people] - truth).T).max() < 0.1
+
+
+def test_kernel_generator_handle_draws_what_numpy_draws():
+    from crowdsim.perception._rng import generator_handle
+    from crowdsim.perception.detector import parametric_frame
+    from crowdsim.perception.wrapper import _detect_and_gate
+
+    detector = PRESETS["harsh"].detector
+    humans = _walkers(1)[0][0]
+    ours, theirs = np.random.default_rng(7), np.random.default_rng(7)
+    sites = detector.start(ours, np.zeros(2), 0.0)
+    detector.start(theirs, np.zeros(2), 0.0)
+    tracker = MultiObjectTracker(TrackerConfig())
+    handle = generator_handle(ours)
+    for _ in range(20):
+        _, z, labels = _detect_and_gate(
+            handle,
+            humans,
+            0.0,
+            0.0,
+            0.0,
+            detector._params,
+            sites,
+            tracker._state,
+            tracker._books,
+            0,
+            tracker._constants,
+            tracker._costs,
+            tracker._pairs,
+        )
+        expected = parametric_frame(theirs, humans, 0.0, 0.0, 0.0, detector._params, sites)  # unboxed
+        np.testing.assert_array_equal(z, expected[0])
+        np.testing.assert_array_equal(labels, expected[1])
+    assert ours.random() == theirs.random()  # the Python generator advanced as numpy's own calls would
+
+
+def test_gate_shortcut_takes_the_assignment_the_hungarian_solver_takes():
+    from scipy.optimize import linear_sum_assignment
+
+    from crowdsim.perception.tracker import _INFEASIBLE, _predict_and_gate
+
+    rng = np.random.default_rng(3)
+    shortcuts = 0
+    for _ in range(300):
+        tracker = MultiObjectTracker(dt=DT, measurement_std=0.2, birth_hits=2)
+        people = rng.uniform(-3, 3, (rng.integers(1, 7), 2))
+        for _ in range(3):
+            tracker.step(people + rng.normal(0, 0.1, people.shape))
+        z = np.vstack([people, rng.uniform(-3, 3, (rng.integers(0, 3), 2))]) + rng.normal(0, 0.3, (1, 2))
+        tracker._reserve(len(z))
+        state, books = tracker._state.copy(), tracker._books.copy()
+        count = _predict_and_gate(
+            state, books, len(tracker), z, tracker._constants, tracker._costs, tracker._pairs
+        )
+        gated = tracker._costs[: len(tracker), : len(z)]
+        rows, cols = linear_sum_assignment(gated)
+        hungarian = {(r, c) for r, c in zip(rows, cols, strict=True) if gated[r, c] < _INFEASIBLE}
+        if count >= 0:
+            shortcuts += 1
+            assert {tuple(pair) for pair in tracker._pairs[:count].tolist()} == hungarian
+    assert 0 < shortcuts < 300  # both the shortcut and the solver were exercised
+
+
+def test_fused_parametric_path_equals_the_parts():
+    fused = PerceivedCrowd(gym.make("crowdsim/CircleCrossing-v0"), level="harsh", seed=2)
+    parts = PerceivedCrowd(gym.make("crowdsim/CircleCrossing-v0"), level="harsh", seed=2)
+    fused.reset(seed=1004)
+    parts.reset(seed=1004)
+    for _ in range(25):
+        obs, _, terminated, truncated, info = fused.step(np.array([0.6, 0.1]))
+        raw, *_ = parts.env.step(np.array([0.6, 0.1]))
+        state = parts.unwrapped.state()
+        detections, tracks = parts.perceive(state)
+        expected = parts.crowd_observation(raw, state, tracks)
+        for key in expected:
+            np.testing.assert_array_equal(obs[key], expected[key])
+        np.testing.assert_array_equal(info["perception"].detections, detections.positions)
+        np.testing.assert_array_equal(info["perception"].track_ids, tracks.ids)
+        np.testing.assert_array_equal(info["perception"].track_velocities, tracks.velocities)
+        if terminated or truncated:
+            break
