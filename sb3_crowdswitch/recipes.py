@@ -1,21 +1,65 @@
-"""Locating and reading the YAML recipes under ``zoo/`` (the only copy of experiment numbers)."""
+"""Locating and reading the YAML recipes under ``zoo/`` (the only copy of experiment numbers).
+
+The recipes live once, in the repository's ``zoo/`` folder; the wheel ships that folder as the data package
+:data:`RECIPE_PACKAGE` (``pyproject.toml`` maps it onto ``zoo/``), read with :mod:`importlib.resources`. A
+source checkout (an editable install included) reads ``zoo/`` beside the package; ``$CROWDSWITCH_ZOO`` points
+anywhere else (your own copy of the recipes).
+"""
 
 from __future__ import annotations
 
+import importlib.resources
 import os
 from pathlib import Path
 
 import yaml
 
 ZOO_ENV = "CROWDSWITCH_ZOO"
+#: the import name under which an installed wheel holds the ``zoo/`` files
+RECIPE_PACKAGE = "sb3_crowdswitch.zoo_recipes"
+#: the recipe files the package ships (paths relative to the recipe folder)
+RECIPE_FILES = (
+    "experiments/reproduce.yml",
+    "experiments/online_agents.yml",
+    "hyperparams/awac.yml",
+    "hyperparams/flow.yml",
+    "hyperparams/ppo.yml",
+    "hyperparams/sac.yml",
+    "hyperparams/tqc.yml",
+)
+
+
+def _installed_dir() -> Path | None:
+    """The wheel's recipe folder, or None when the package data is absent (a source checkout)."""
+    try:
+        folder = importlib.resources.files(RECIPE_PACKAGE)
+    except ModuleNotFoundError:
+        return None
+    path = Path(str(folder))
+    return path if path.is_dir() else None
 
 
 def zoo_dir() -> Path:
-    """The recipe folder: ``$CROWDSWITCH_ZOO``, else the repository's ``zoo/`` next to the package."""
+    """The recipe folder: ``$CROWDSWITCH_ZOO``, else the installed package data, else ``zoo/`` beside the
+    source tree.
+
+    :raises FileNotFoundError: the chosen folder does not exist
+    """
     override = os.environ.get(ZOO_ENV)
-    path = Path(override) if override else Path(__file__).resolve().parent.parent / "zoo"
+    if override:
+        path = Path(override).expanduser()
+        if not path.is_dir():
+            raise FileNotFoundError(f"${ZOO_ENV} = {override!r} is not a folder")
+        return path
+    installed = _installed_dir()
+    if installed is not None:
+        return installed
+    path = Path(__file__).resolve().parent.parent / "zoo"
     if not path.is_dir():
-        raise FileNotFoundError(f"recipe folder {path} not found; set ${ZOO_ENV} to the zoo/ directory")
+        raise FileNotFoundError(
+            f"no recipe folder: the package data {RECIPE_PACKAGE} is missing and {path} does not exist; "
+            f"reinstall the package or set ${ZOO_ENV} to a zoo/ directory"
+        )
     return path
 
 
@@ -29,6 +73,20 @@ def load_recipe(relative: str) -> dict:
     if not isinstance(data, dict):
         raise ValueError(f"recipe {path} must hold a mapping, got {type(data).__name__}")
     return data
+
+
+def check_recipes() -> dict[str, Path]:
+    """Read every recipe of :data:`RECIPE_FILES` (and each reproduction preset); returns name -> path.
+
+    :raises FileNotFoundError | ValueError: the first recipe that is missing or malformed
+    """
+    found = {}
+    for relative in RECIPE_FILES:
+        load_recipe(relative)
+        found[relative] = zoo_dir() / relative
+    for name in load_recipe("experiments/reproduce.yml").get("presets", {}):
+        preset(name)
+    return found
 
 
 def preset(name: str) -> dict:

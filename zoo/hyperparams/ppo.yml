@@ -1,0 +1,23 @@
+# rl_zoo3 hyperparameter schema, keyed by env id: online PPO on the paper's training scenario.
+#   python -m rl_zoo3.train --algo ppo --env crowdsim/SquareCrossing-v0 --gym-packages crowdsim -conf zoo/hyperparams/ppo.yml
+# 8 envs side by side: PPO's rollouts are cheap next to its updates, and more envs decorrelate a batch.
+# policy_kwargs is evaluated by rl_zoo3 (its schema): importlib.import_module reaches our graph extractor
+# without extra --gym-packages. ProgressReward adds 1 per metre towards the goal (the sparse CrowdNav reward
+# alone is almost never reached by exploration); evaluation reads the env's own is_success.
+# Budget: not yet measured.
+crowdsim/SquareCrossing-v0:
+  policy: MultiInputPolicy
+  n_timesteps: 300000
+  n_envs: 8
+  n_steps: 256
+  batch_size: 256
+  n_epochs: 5
+  learning_rate: 3.0e-4
+  gamma: 0.95
+  gae_lambda: 0.95
+  clip_range: 0.2
+  ent_coef: 0.0
+  env_wrapper:
+    - sb3_crowdswitch.rewards.ProgressReward: {weight: 1.0}
+  monitor_kwargs: "dict(info_keywords=('is_success',))"
+  policy_kwargs: "dict(features_extractor_class=importlib.import_module('sb3_crowdswitch.extractors').RelationalGraphExtractor, net_arch=[64, 64])"
