@@ -162,6 +162,93 @@ def parametric_frame(rng, humans, x0, y0, heading, params, sites):
     return positions, sources
 
 
+@njit(cache=True)
+def _cast_at_discs(centers, radii, x0, y0, start_dist, max_range, cos, sin, ranges, hits) -> None:
+    """Rays from (x0, y0) along (cos, sin) from ``start_dist`` to ``max_range`` against discs: the range
+    and the disc of each ray's first hit, as pymunk's ``segment_query_first`` with radius 0 reports it
+    (chipmunk's circle point and segment queries, the nearest disc by query fraction, a ray starting inside
+    a disc hitting it at once)."""
+    for k in range(cos.shape[0]):
+        ax, ay = x0 + start_dist * cos[k], y0 + start_dist * sin[k]
+        bx, by = x0 + max_range * cos[k], y0 + max_range * sin[k]
+        best, best_disc = 1.0, -1
+        for i in range(centers.shape[0]):
+            dax, day = ax - centers[i, 0], ay - centers[i, 1]
+            dbx, dby = bx - centers[i, 0], by - centers[i, 1]
+            aa = dax * dax + day * day
+            if math.sqrt(aa) - radii[i] <= 0.0:
+                alpha = 0.0
+            else:
+                ab, bb = dax * dbx + day * dby, dbx * dbx + dby * dby
+                qa = aa - 2.0 * ab + bb
+                qb = ab - aa
+                det = qb * qb - qa * (aa - radii[i] * radii[i])
+                if det < 0.0:
+                    continue
+                alpha = (-qb - math.sqrt(det)) / qa
+                if not 0.0 <= alpha <= 1.0:
+                    continue
+            if alpha < best:  # chipmunk keeps the first of equal fractions; a hit at the far end is none
+                best, best_disc = alpha, i
+        if best_disc >= 0:
+            ranges[k] = start_dist + best * (max_range - start_dist)
+            hits[k] = best_disc
+
+
+@njit(cache=True)
+def _people(
+    ranges, hits, cos, sin, x0, y0, full_circle, gap, min_points, min_width, max_width, person_radius
+):
+    """Person detections of a scan: runs of consecutive returns closer than ``gap`` (a full circle's last
+    run joined to its first when they touch), those of ``min_points`` and a width (first to last return)
+    within [min_width, max_width]; each at its centroid pushed one ``person_radius`` away from the sensor
+    (the returns lie on the body's near side), its source the agent behind most of its returns when they
+    are more than half (else -1).  numpy's arithmetic: sequential sums, as numpy's mean over axis 0."""
+    n_rays = ranges.shape[0]
+    px, py = x0 + ranges * cos, y0 + ranges * sin
+    index = np.flatnonzero(np.isfinite(ranges))
+    m = index.shape[0]
+    if m == 0:
+        return np.empty((0, 2)), np.empty(0, dtype=np.int64)
+    starts = [0]
+    for j in range(1, m):
+        i, h = index[j], index[j - 1]
+        if math.hypot(px[i] - px[h], py[i] - py[h]) > gap or i - h > 1:
+            starts.append(j)
+    starts.append(m)
+    runs = [index[starts[r] : starts[r + 1]] for r in range(len(starts) - 1)]
+    if full_circle and len(runs) > 1 and index[0] == 0 and index[m - 1] == n_rays - 1:
+        first, last = index[0], index[m - 1]
+        if math.hypot(px[first] - px[last], py[first] - py[last]) <= gap:
+            runs = [np.concatenate((runs[-1], runs[0]))] + runs[1:-1]
+    positions = np.empty((len(runs), 2))
+    sources = np.empty(len(runs), dtype=np.int64)
+    count = 0
+    for rays in runs:
+        size = rays.shape[0]
+        width = math.hypot(px[rays[-1]] - px[rays[0]], py[rays[-1]] - py[rays[0]])
+        if size < min_points or not min_width <= width <= max_width:
+            continue
+        cx, cy = px[rays[0]], py[rays[0]]
+        for r in range(1, size):
+            cx += px[rays[r]]
+            cy += py[rays[r]]
+        cx, cy = cx / size, cy / size
+        ax, ay = cx - x0, cy - y0
+        norm = max(math.hypot(ax, ay), 1e-9)
+        positions[count, 0] = cx + ax / norm * person_radius
+        positions[count, 1] = cy + ay / norm * person_radius
+        votes = np.zeros(hits.max() + 1, dtype=np.int64)
+        people = 0
+        for r in range(size):
+            if hits[rays[r]] > 0:
+                votes[hits[rays[r]]] += 1
+                people += 1
+        sources[count] = np.argmax(votes) - 1 if people * 2 > size else -1
+        count += 1
+    return positions[:count], sources[:count]
+
+
 def _sample_sector(rng: np.random.Generator, count: int, max_range: float, fov_deg: float) -> np.ndarray:
     """``count`` points uniform over the sensed sector (area-uniform), as offsets for heading 0."""
     half = math.radians(fov_deg) / 2
@@ -302,21 +389,26 @@ class LidarDetector:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Cast the rays: (ranges (R,), inf where nothing was hit; hit agent index (R,), -1 for obstacles
         and misses; ray angles (R,)). The robot is agent 0 and its own disc is never reported."""
-        space = world.space  # read once: each read moves the bodies to the positions array (and reindexes)
         robot = world.positions[0]
         start_dist = world.radii[0] + _RAY_START_MARGIN
         angles = self.ray_angles(heading)
+        cos, sin = np.cos(angles), np.sin(angles)
         ranges = np.full(len(angles), np.inf)
         hits = np.full(len(angles), -1, dtype=np.int64)
-        query = space.segment_query_first
         x0, y0 = float(robot[0]), float(robot[1])
-        for k, (c, s) in enumerate(zip(np.cos(angles).tolist(), np.sin(angles).tolist(), strict=True)):
-            start = (x0 + start_dist * c, y0 + start_dist * s)
-            info = query(start, (x0 + self.max_range * c, y0 + self.max_range * s), 0.0, _SENSOR_FILTER)
-            if info is None:
-                continue
-            ranges[k] = start_dist + info.alpha * (self.max_range - start_dist)
-            hits[k] = getattr(info.shape, "agent_index", -1)
+        if not world.has_obstacles:  # discs only: chipmunk's circle query, all rays in one kernel
+            radii = np.asarray(world.radii, dtype=np.float64)
+            _cast_at_discs(world.positions, radii, x0, y0, start_dist, self.max_range, cos, sin, ranges, hits)
+        else:
+            space = world.space  # read once: each read moves the bodies to the positions array
+            query = space.segment_query_first
+            for k, (c, s) in enumerate(zip(cos.tolist(), sin.tolist(), strict=True)):
+                start = (x0 + start_dist * c, y0 + start_dist * s)
+                info = query(start, (x0 + self.max_range * c, y0 + self.max_range * s), 0.0, _SENSOR_FILTER)
+                if info is None:
+                    continue
+                ranges[k] = start_dist + info.alpha * (self.max_range - start_dist)
+                hits[k] = getattr(info.shape, "agent_index", -1)
         hit = np.isfinite(ranges)
         ranges[hit] += rng.normal(0.0, self.range_std, int(hit.sum())) if self.range_std > 0 else 0.0
         return ranges, hits, angles
@@ -335,37 +427,13 @@ class LidarDetector:
         if world is None:
             raise ValueError("the LiDAR detector casts rays in the world: pass world=env.unwrapped.world")
         ranges, hits, angles = self.scan(world, rng, heading)
-        robot_position = np.asarray(robot_position, dtype=np.float64)
-        points = robot_position + ranges[:, None] * np.stack([np.cos(angles), np.sin(angles)], axis=1)
-        positions, sources = [], []
-        for rays in self._clusters(points, np.isfinite(ranges)):
-            cluster = points[rays]
-            width = float(np.hypot(*(cluster[-1] - cluster[0])))
-            if len(rays) < self.min_points or not self.min_width <= width <= self.max_width:
-                continue
-            centroid = cluster.mean(axis=0)
-            away = centroid - robot_position
-            # the returns lie on the near side of the body: its centre is one radius further away
-            centre = centroid + away / max(float(np.hypot(*away)), 1e-9) * self.person_radius
-            labels = hits[rays]
-            people = labels[labels > 0]
-            positions.append(centre)
-            sources.append(int(np.bincount(people).argmax()) - 1 if len(people) * 2 > len(labels) else -1)
-        if not positions:
+        x0, y0 = float(robot_position[0]), float(robot_position[1])
+        settings = (self.cluster_gap, self.min_points, self.min_width, self.max_width, self.person_radius)
+        full_circle = self.fov_deg >= 360.0
+        positions, sources = _people(
+            ranges, hits, np.cos(angles), np.sin(angles), x0, y0, full_circle, *settings
+        )
+        if not len(positions):
             return Detections.empty()
         keep = rng.random(len(positions)) >= self.miss_prob
-        return Detections(np.asarray(positions)[keep], np.asarray(sources, dtype=np.int64)[keep])
-
-    def _clusters(self, points: np.ndarray, valid: np.ndarray) -> list[np.ndarray]:
-        """Runs of consecutive valid returns whose neighbours are closer than ``cluster_gap``; a full
-        circle scan joins its last run to its first."""
-        index = np.flatnonzero(valid)
-        if len(index) == 0:
-            return []
-        gaps = np.hypot(*(points[index[1:]] - points[index[:-1]]).T)
-        breaks = (gaps > self.cluster_gap) | (np.diff(index) > 1)
-        runs = np.split(index, np.flatnonzero(breaks) + 1)
-        wraps = self.fov_deg >= 360.0 and len(runs) > 1 and index[0] == 0 and index[-1] == self.n_rays - 1
-        if wraps and np.hypot(*(points[index[0]] - points[index[-1]])) <= self.cluster_gap:
-            runs = [np.concatenate([runs[-1], runs[0]])] + runs[1:-1]
-        return runs
+        return Detections(positions[keep], sources[keep])
