@@ -74,7 +74,7 @@ def test_orca_fails_safe_on_non_finite_observations():
 
 def test_bad_observations_raise():
     obs = _observations(1)[0]
-    with pytest.raises(KeyError, match="mask"):
+    with pytest.raises(ValueError, match="mask"):
         ORCAPolicy().predict({"robot": obs["robot"], "humans": obs["humans"]})
     with pytest.raises(ValueError, match="robot"):
         ORCAPolicy().predict({**obs, "robot": obs["robot"][:4]})
@@ -91,3 +91,20 @@ def test_orca_policy_with_obstacles_is_independent_of_batch_composition():
             (alone,) = rollout(ORCAPolicy(), [seed], env_kwargs={"scenario": scenario})
             np.testing.assert_array_equal(alone.robot, episode.robot)
             np.testing.assert_array_equal(alone.humans, episode.humans)
+
+
+def test_orca_policy_stops_on_impossible_rows_and_takes_empty_batches():
+    env = CrowdNavEnv()
+    obs, _ = env.reset(seed=1000)
+    batch = stack_observations([obs, obs, obs])
+    batch["robot"][1, 3] = -0.3  # negative robot radius
+    batch["humans"][2, 0, 4] = -0.1  # negative radius of a present human
+    policy = ORCAPolicy()
+    actions, _ = policy.predict(batch)
+    np.testing.assert_array_equal(actions[1:], 0.0)
+    assert policy.last_unplanned.tolist() == [False, True, True]
+    np.testing.assert_array_equal(actions[0], policy.predict(obs)[0])
+    empty = {key: value[:0] for key, value in batch.items()}
+    for fallback in (ORCAPolicy(), LinearPolicy()):
+        actions, _ = fallback.predict(empty)
+        assert actions.shape == (0, 2)

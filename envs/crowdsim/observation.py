@@ -165,6 +165,8 @@ def finite_rows(obs: dict[str, np.ndarray]) -> np.ndarray:
     """(B,) rows whose real entries are all finite; padded human / obstacle rows (mask 0) are ignored."""
     batch = len(next(iter(obs.values())))
     ok = np.ones(batch, dtype=bool)
+    if batch == 0:
+        return ok
     masks = {"humans": "mask", "obstacles": "obstacle_mask"}
     for key, value in obs.items():
         value = np.asarray(value)

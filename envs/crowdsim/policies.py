@@ -24,7 +24,7 @@ def as_batch(observation: dict) -> tuple[dict[str, np.ndarray], bool]:
         raise TypeError(f"expected a dict crowd observation, got {type(observation).__name__}")
     missing = {"robot", "humans", "mask"} - set(observation)
     if missing:
-        raise KeyError(f"crowd observation lacks key(s) {sorted(missing)}")
+        raise ValueError(f"crowd observation lacks key(s) {sorted(missing)}")
     robot = np.asarray(observation["robot"], dtype=np.float64)
     single = robot.ndim == 1
     batched = {key: np.asarray(value, dtype=np.float64) for key, value in observation.items()}
@@ -61,8 +61,9 @@ class ORCAPolicy:
     ``policy/orca.py``; the robot's max speed is its v_pref, the humans' ``human_max_speed``.  Obstacle edges
     in the observation (extra scenarios) become two-sided ORCA segments.
 
-    Fails safe: a row whose observation is not finite gets the zero action (stop) instead of a plan, and
-    ``last_unplanned`` records which rows that happened to.
+    Fails safe: a row whose observation is not finite, or has a negative radius or v_pref, gets the zero action
+    (stop) instead of a plan, and ``last_unplanned`` records which rows that happened to. An empty batch gives
+    an empty (0, 2) action array.
 
     :param safety_space: extra clearance added to every radius (CrowdNav trains its invisible robot with 0.15).
     :param time_step: the simulator step ORCA plans for (s).
@@ -96,7 +97,7 @@ class ORCAPolicy:
 
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
         obs, single = as_batch(observation)
-        ok = finite_rows(obs)
+        ok = finite_rows(obs) & _physical_rows(obs["robot"], obs["humans"], obs["mask"])
         safe = obs if ok.all() else {k: np.where(_row_mask(ok, v), v, 0.0) for k, v in obs.items()}
         velocities = self._plan(safe)
         actions = _to_actions(velocities, safe["robot"], ok)
@@ -206,6 +207,20 @@ def _robot_problem(robot, humans, mask, pad, human_max_speed):
             radii[b, 1 + j] = h[H.RADIUS] + pad
             present[b, 1 + j] = mask[b, j] > 0.5
     return positions, velocities, radii, pref, max_speeds, present, update
+
+
+@njit(cache=True)
+def _physical_rows(robot, humans, mask):
+    """Rows whose robot radius and v_pref and present humans' radii are not negative (NaN rows are left to
+    :func:`~crowdsim.observation.finite_rows`)."""
+    ok = np.ones(robot.shape[0], dtype=np.bool_)
+    for b in range(robot.shape[0]):
+        if robot[b, RobotColumn.RADIUS] < 0 or robot[b, RobotColumn.V_PREF] < 0:
+            ok[b] = False
+        for j in range(humans.shape[1]):
+            if mask[b, j] > 0.5 and humans[b, j, HumanColumn.RADIUS] < 0:
+                ok[b] = False
+    return ok
 
 
 @njit(cache=True)
