@@ -22,6 +22,7 @@ from minari.dataset.minari_dataset import parse_dataset_id
 
 import crowdsim
 from crowdsim import LinearPolicy, ORCAPolicy
+from crowdsim.observation import ROBOT_DIM
 from crowdsim.rollout import TRAIN_SEED_OFFSET, Episode, rollout
 from sb3_crowdswitch.dataset_files import open_dataset
 
@@ -67,7 +68,7 @@ class Behavior:
         self._rows = self._rng.choice(len(self.names), size=len(case_seeds), p=self.probs)
 
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
-        batch = np.asarray(observation["robot"]).reshape(-1, 6).shape[0]
+        batch = np.asarray(observation["robot"]).reshape(-1, ROBOT_DIM).shape[0]
         if len(self._rows) != batch:
             self.start(range(batch))
         actions = np.zeros((batch, 2))

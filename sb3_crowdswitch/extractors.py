@@ -20,9 +20,9 @@ from gymnasium import spaces
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
+from crowdsim.observation import HUMAN_DIM, ROBOT_DIM
+
 CROWD_KEYS = ("robot", "humans", "mask")
-ROBOT_DIM = 6
-HUMAN_DIM = 7
 
 
 def _crowd_space_problem(

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
-DIST_COLUMN = 5  # centre distance to the robot in the crowd observation's human rows
+from crowdsim.observation import HumanColumn
 
 
 def fit_to_space(observation: Any, space: spaces.Space | None) -> Any:
@@ -42,7 +42,7 @@ def fit_to_space(observation: Any, space: spaces.Space | None) -> Any:
         humans, mask = padded_humans, padded_mask
     else:
         # padded rows sort last; among real ones the nearest come first
-        distance = np.where(mask > 0.5, humans[..., DIST_COLUMN], np.inf)
+        distance = np.where(mask > 0.5, humans[..., HumanColumn.DISTANCE], np.inf)
         keep = np.argsort(distance, axis=1, kind="stable")[:, :slots]
         index = np.arange(len(humans))[:, None]
         humans, mask = humans[index, keep], mask[index, keep]
