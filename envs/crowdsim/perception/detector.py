@@ -249,6 +249,31 @@ def _people(
     return positions[:count], sources[:count]
 
 
+@njit(cache=True)
+def lidar_frame(rng, centers, radii, x0, y0, start_dist, cos, sin, params):
+    """One :class:`LidarDetector` scan of discs only (its ``params``; see :meth:`LidarDetector.disc_scene`):
+    person detections (K, 2) and sources (K,), with the draws of :meth:`LidarDetector.scan` and
+    :meth:`LidarDetector.detect` in their order (range noise on the hits, then the classifier's misses)."""
+    max_range, range_std, miss_prob, full_circle, gap, min_points, min_width, max_width, person_radius = (
+        params
+    )
+    ranges = np.full(cos.shape[0], np.inf)
+    hits = np.full(cos.shape[0], -1, dtype=np.int64)
+    _cast_at_discs(centers, radii, x0, y0, start_dist, max_range, cos, sin, ranges, hits)
+    if range_std > 0:
+        hit = np.flatnonzero(np.isfinite(ranges))
+        noise = rng.normal(0.0, range_std, hit.shape[0])
+        for j in range(hit.shape[0]):
+            ranges[hit[j]] += noise[j]
+    positions, sources = _people(
+        ranges, hits, cos, sin, x0, y0, full_circle, gap, min_points, min_width, max_width, person_radius
+    )
+    if positions.shape[0] == 0:
+        return positions, sources
+    keep = np.flatnonzero(rng.random(positions.shape[0]) >= miss_prob)
+    return positions[keep], sources[keep]
+
+
 def _sample_sector(rng: np.random.Generator, count: int, max_range: float, fov_deg: float) -> np.ndarray:
     """``count`` points uniform over the sensed sector (area-uniform), as offsets for heading 0."""
     half = math.radians(fov_deg) / 2
@@ -372,6 +397,15 @@ class LidarDetector:
             raise ValueError(f"min_width ({self.min_width}) must not exceed max_width ({self.max_width})")
         _check_non_negative("person_radius", self.person_radius)
         _check_probability("miss_prob", self.miss_prob)
+        # the rays' directions relative to the heading (not fields: equality and replace() see the fields)
+        fov = math.radians(self.fov_deg)
+        if self.fov_deg >= 360.0:
+            shift, offsets = math.pi, fov * np.arange(self.n_rays) / self.n_rays
+        else:
+            shift, offsets = fov / 2, fov * (np.arange(self.n_rays) + 0.5) / self.n_rays
+        offsets.flags.writeable = False
+        object.__setattr__(self, "_ray_shift", shift)
+        object.__setattr__(self, "_ray_offsets", offsets)
 
     def start(self, rng: np.random.Generator, robot_position: np.ndarray, heading: float) -> np.ndarray:
         """No per-episode state: clutter comes from the map."""
@@ -379,10 +413,7 @@ class LidarDetector:
 
     def ray_angles(self, heading: float) -> np.ndarray:
         """World-frame directions of the scan's rays, in scan order."""
-        fov = math.radians(self.fov_deg)
-        if self.fov_deg >= 360.0:
-            return heading - math.pi + fov * np.arange(self.n_rays) / self.n_rays
-        return heading - fov / 2 + fov * (np.arange(self.n_rays) + 0.5) / self.n_rays
+        return heading - self._ray_shift + self._ray_offsets
 
     def scan(
         self, world, rng: np.random.Generator, heading: float
@@ -426,14 +457,39 @@ class LidarDetector:
         the pymunk ``world``, whose agent 0 is the robot."""
         if world is None:
             raise ValueError("the LiDAR detector casts rays in the world: pass world=env.unwrapped.world")
-        ranges, hits, angles = self.scan(world, rng, heading)
         x0, y0 = float(robot_position[0]), float(robot_position[1])
+        if not world.has_obstacles:
+            return Detections(*lidar_frame(rng, *self.disc_scene(world, heading), self.params))
+        ranges, hits, angles = self.scan(world, rng, heading)
         settings = (self.cluster_gap, self.min_points, self.min_width, self.max_width, self.person_radius)
-        full_circle = self.fov_deg >= 360.0
         positions, sources = _people(
-            ranges, hits, np.cos(angles), np.sin(angles), x0, y0, full_circle, *settings
+            ranges, hits, np.cos(angles), np.sin(angles), x0, y0, self.fov_deg >= 360.0, *settings
         )
         if not len(positions):
             return Detections.empty()
         keep = rng.random(len(positions)) >= self.miss_prob
         return Detections(positions[keep], sources[keep])
+
+    def disc_scene(self, world, heading: float) -> tuple:
+        """What :func:`lidar_frame` casts at in a world without obstacles: agent centres (A, 2), radii (A,),
+        the robot's position, the rays' start distance, their cosines and sines."""
+        angles = self.ray_angles(heading)
+        robot = world.positions[0]
+        radii = np.asarray(world.radii, dtype=np.float64)
+        start = float(radii[0]) + _RAY_START_MARGIN
+        return world.positions, radii, float(robot[0]), float(robot[1]), start, np.cos(angles), np.sin(angles)
+
+    @property
+    def params(self) -> tuple:
+        """The settings as :func:`lidar_frame` reads them."""
+        return (
+            self.max_range,
+            self.range_std,
+            self.miss_prob,
+            self.fov_deg >= 360.0,
+            self.cluster_gap,
+            self.min_points,
+            self.min_width,
+            self.max_width,
+            self.person_radius,
+        )

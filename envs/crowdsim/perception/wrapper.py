@@ -13,7 +13,13 @@ from numba import njit
 from crowdsim.batch import CrowdBatch
 from crowdsim.observation import HUMAN_DIM, _fill_crowd
 from crowdsim.perception._rng import generator_from, generator_handle
-from crowdsim.perception.detector import Detections, ParametricDetector, parametric_frame
+from crowdsim.perception.detector import (
+    Detections,
+    LidarDetector,
+    ParametricDetector,
+    lidar_frame,
+    parametric_frame,
+)
 from crowdsim.perception.presets import PerceptionConfig, perception_config
 from crowdsim.perception.tracker import (
     MultiObjectTracker,
@@ -142,8 +148,8 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
 
     def observation(self, observation: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Perceive the current world and rebuild the crowd rows of ``observation`` from the tracks."""
-        if isinstance(self.config.detector, ParametricDetector):
-            return self._parametric_observation(observation)
+        if self._fuses():
+            return self._fused_observation(observation)
         state = self.env.unwrapped.state()
         detections, tracks = self.perceive(state)
         self.last = _info(detections, tracks, len(state["human_positions"]))
@@ -151,22 +157,25 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
             return observation  # the truth's rows are the env's own (every human fits: n <= max_humans)
         return self.crowd_observation(observation, state, tracks)
 
-    def _parametric_observation(self, observation: dict) -> dict[str, np.ndarray]:
-        """:meth:`perceive`, :func:`_info` and :meth:`crowd_observation` of a parametric detector in two
-        kernels (detect and gate; update, tracks, counts and rows) around the Hungarian assignment, which
-        runs only when detections compete: the same numbers, without the per-step Python of the parts."""
-        robot, velocity, radius, goal, humans = _snapshot(self.env.unwrapped)
-        tracker = self.tracker
+    def _fuses(self) -> bool:
+        """Whether this step runs as :meth:`_fused_observation`: a parametric detector, or a LiDAR in a
+        world of discs only (walls and pillars are cast at by pymunk, in :meth:`perceive`)."""
+        detector = self.config.detector
+        if isinstance(detector, ParametricDetector):
+            return True
+        world = getattr(self.env.unwrapped, "world", None)
+        return isinstance(detector, LidarDetector) and world is not None and not world.has_obstacles
+
+    def _fused_observation(self, observation: dict) -> dict[str, np.ndarray]:
+        """:meth:`perceive`, :func:`_info` and :meth:`crowd_observation` in two kernels (detect and gate;
+        update, tracks, counts and rows) around the Hungarian assignment, which runs only when detections
+        compete: the same numbers, without the per-step Python of the parts."""
+        base = self.env.unwrapped
+        robot, velocity, radius, goal, humans = _snapshot(base)
+        tracker, detector = self.tracker, self.config.detector
         x0, y0 = float(robot[0]), float(robot[1])
         heading = math.atan2(float(goal[1]) - y0, float(goal[0]) - x0)  # as _heading
-        status, z, labels = _detect_and_gate(
-            self._rng_handle,
-            humans,
-            x0,
-            y0,
-            heading,
-            self.config.detector._params,
-            self._sites,
+        table = (
             tracker._state,
             tracker._books,
             tracker._n,
@@ -174,6 +183,12 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
             tracker._costs,
             tracker._pairs,
         )
+        if isinstance(detector, ParametricDetector):
+            frame = (humans, x0, y0, heading, detector._params, self._sites)
+            status, z, labels = _detect_and_gate(self._rng_handle, *frame, *table)
+        else:
+            scene = detector.disc_scene(base.world, heading)
+            status, z, labels = _scan_and_gate(self._rng_handle, *scene, detector.params, *table)
         if status == _RESERVE:
             tracker._reserve(len(z))
             status = tracker._gate(z)
@@ -258,10 +273,26 @@ def _detect_and_gate(
     """A parametric frame and the tracker's predict and gate: (the gate's count, or ``_RESERVE`` with the
     tracker untouched when its table or cost matrix has no room for the detections; detections, sources)."""
     z, labels = parametric_frame(generator_from(rng_handle), humans, x0, y0, heading, params, sites)
+    return _gate_frame(z, state, books, n, constants, costs, pairs), z, labels
+
+
+@njit(cache=True)
+def _scan_and_gate(
+    rng_handle, centers, radii, x0, y0, start, cos, sin, params, state, books, n, constants, costs, pairs
+):
+    """A LiDAR scan of discs (:func:`lidar_frame`) and the tracker's predict and gate, as
+    :func:`_detect_and_gate`."""
+    z, labels = lidar_frame(generator_from(rng_handle), centers, radii, x0, y0, start, cos, sin, params)
+    return _gate_frame(z, state, books, n, constants, costs, pairs), z, labels
+
+
+@njit(cache=True)
+def _gate_frame(z, state, books, n, constants, costs, pairs) -> int:
+    """The gate's count for detections ``z``, or ``_RESERVE`` (tracker untouched) when there is no room."""
     k = z.shape[0]
     if n + k > state.shape[0] or n > costs.shape[0] or k > costs.shape[1]:
-        return _RESERVE, z, labels
-    return _predict_and_gate(state, books, n, z, constants, costs, pairs), z, labels
+        return _RESERVE
+    return _predict_and_gate(state, books, n, z, constants, costs, pairs)
 
 
 @njit(cache=True)
