@@ -284,37 +284,29 @@ def test_lidar_detections_follow_the_moving_crowd():
 
 
 def test_kernel_generator_handle_draws_what_numpy_draws():
-    from crowdsim.perception._rng import generator_handle
+    from numba import njit
+
+    from crowdsim.perception._rng import generator_from, generator_handle
     from crowdsim.perception.detector import parametric_frame
-    from crowdsim.perception.wrapper import _detect_and_gate
+
+    @njit
+    def frame_from_handle(handle, humans, params, sites):
+        return parametric_frame(generator_from(handle), humans, 0.0, 0.0, 0.0, params, sites)
 
     detector = PRESETS["harsh"].detector
     humans = _walkers(1)[0][0]
     ours, theirs = np.random.default_rng(7), np.random.default_rng(7)
     sites = detector.start(ours, np.zeros(2), 0.0)
     detector.start(theirs, np.zeros(2), 0.0)
-    tracker = MultiObjectTracker(TrackerConfig())
     handle = generator_handle(ours)
     for _ in range(20):
-        _, z, labels = _detect_and_gate(
-            handle,
-            humans,
-            0.0,
-            0.0,
-            0.0,
-            detector._params,
-            sites,
-            tracker._state,
-            tracker._books,
-            0,
-            tracker._constants,
-            tracker._costs,
-            tracker._pairs,
-        )
-        expected = parametric_frame(theirs, humans, 0.0, 0.0, 0.0, detector._params, sites)  # unboxed
-        np.testing.assert_array_equal(z, expected[0])
-        np.testing.assert_array_equal(labels, expected[1])
+        z, labels = frame_from_handle(handle, humans, detector._params, sites)
+        expected = detector.detect(theirs, np.zeros(2), 0.0, humans, sites)  # numba unboxes the generator
+        np.testing.assert_array_equal(z, expected.positions)
+        np.testing.assert_array_equal(labels, expected.sources)
     assert ours.random() == theirs.random()  # the Python generator advanced as numpy's own calls would
+    with pytest.raises(TypeError, match="numpy Generator"):
+        generator_handle(np.random.RandomState(0))
 
 
 def test_gate_shortcut_takes_the_assignment_the_hungarian_solver_takes():
@@ -362,3 +354,16 @@ def test_fused_parametric_path_equals_the_parts():
         np.testing.assert_array_equal(info["perception"].track_velocities, tracks.velocities)
         if terminated or truncated:
             break
+
+
+def test_parametric_frame_is_what_numpys_own_calls_draw():
+    # the kernel draws with numba's Generator methods: the frame must be numpy's, draw for draw
+    detector = ParametricDetector(position_std=0.1, miss_prob=0.3)
+    humans = np.random.default_rng(5).uniform(-5.0, 5.0, (40, 2))
+    ours, theirs = np.random.default_rng(11), np.random.default_rng(11)
+    for _ in range(10):
+        found = detector.detect(ours, np.zeros(2), 0.0, humans, np.zeros((0, 2)))
+        seen = np.flatnonzero(theirs.random(len(humans)) >= 0.3)
+        expected = humans[seen] + theirs.normal(0.0, 1.0, (len(seen), 2)) * 0.1
+        np.testing.assert_array_equal(found.sources, seen)
+        np.testing.assert_array_equal(found.positions, expected)

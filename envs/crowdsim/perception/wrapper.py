@@ -175,6 +175,9 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
         tracker, detector = self.tracker, self.config.detector
         x0, y0 = float(robot[0]), float(robot[1])
         heading = math.atan2(float(goal[1]) - y0, float(goal[0]) - x0)  # as _heading
+        rows = np.zeros((self.max_humans, HUMAN_DIM), dtype=np.float32)
+        mask = np.zeros(self.max_humans, dtype=np.float32)
+        angle = float(np.arctan2(goal[1] - y0, goal[0] - x0))  # as goal_frame (see crowd_observation)
         table = (
             tracker._state,
             tracker._books,
@@ -183,39 +186,35 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
             tracker._costs,
             tracker._pairs,
         )
+        crowd = (robot, velocity, radius, goal, angle, self.config.track_radius, len(humans), rows, mask)
         if isinstance(detector, ParametricDetector):
             frame = (humans, x0, y0, heading, detector._params, self._sites)
-            status, z, labels = _detect_and_gate(self._rng_handle, *frame, *table)
+            status, z, labels, *done = _detect_and_track(
+                self._rng_handle, *frame, *table, tracker._next_id, *crowd
+            )
         else:
-            scene = detector.disc_scene(base.world, heading)
-            status, z, labels = _scan_and_gate(self._rng_handle, *scene, detector.params, *table)
-        if status == _RESERVE:
-            tracker._reserve(len(z))
-            status = tracker._gate(z)
-        count = tracker._assign(status, len(z))
-        rows = np.zeros((self.max_humans, HUMAN_DIM), dtype=np.float32)
-        mask = np.zeros(self.max_humans, dtype=np.float32)
-        angle = float(np.arctan2(goal[1] - y0, goal[0] - x0))  # as goal_frame (see crowd_observation)
-        tracker._n, tracker._next_id, motion, books, missed, false_tracks = _update_and_rows(
-            tracker._state,
-            tracker._books,
-            tracker._n,
-            z,
-            labels,
-            tracker._pairs,
-            count,
-            tracker._constants,
-            tracker._next_id,
-            robot,
-            velocity,
-            radius,
-            goal,
-            angle,
-            self.config.track_radius,
-            len(humans),
-            rows,
-            mask,
-        )
+            scene = (*detector.disc_scene(base.world, heading), detector.params)
+            status, z, labels, *done = _scan_and_track(
+                self._rng_handle, *scene, *table, tracker._next_id, *crowd
+            )
+        if status < 0:  # no room for the detections, or detections compete: the Hungarian solver decides
+            if status == _RESERVE:
+                tracker._reserve(len(z))
+                status = tracker._gate(z)
+            count = tracker._assign(status, len(z))
+            done = _update_and_rows(
+                tracker._state,
+                tracker._books,
+                tracker._n,
+                z,
+                labels,
+                tracker._pairs,
+                count,
+                tracker._constants,
+                tracker._next_id,
+                *crowd,
+            )
+        tracker._n, tracker._next_id, motion, books, missed, false_tracks = done
         tracks = tracks_from_table(motion, books)
         self.last = PerceptionInfo(
             z, labels, tracks.ids, tracks.positions, tracks.velocities, tracks.sources, missed, false_tracks
@@ -267,23 +266,66 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
 
 
 @njit(cache=True)
-def _detect_and_gate(
-    rng_handle, humans, x0, y0, heading, params, sites, state, books, n, constants, costs, pairs
+def _detect_and_track(
+    rng_handle,
+    humans,
+    x0,
+    y0,
+    heading,
+    params,
+    sites,
+    state,
+    books,
+    n,
+    constants,
+    costs,
+    pairs,
+    next_id,
+    *crowd,
 ):
-    """A parametric frame and the tracker's predict and gate: (the gate's count, or ``_RESERVE`` with the
-    tracker untouched when its table or cost matrix has no room for the detections; detections, sources)."""
+    """A parametric frame (:func:`parametric_frame`) and, unless the Hungarian solver must decide, the
+    tracker's whole step with the crowd rows: see :func:`_track_unless_competing`."""
     z, labels = parametric_frame(generator_from(rng_handle), humans, x0, y0, heading, params, sites)
-    return _gate_frame(z, state, books, n, constants, costs, pairs), z, labels
+    return _track_unless_competing(z, labels, state, books, n, constants, costs, pairs, next_id, *crowd)
 
 
 @njit(cache=True)
-def _scan_and_gate(
-    rng_handle, centers, radii, x0, y0, start, cos, sin, params, state, books, n, constants, costs, pairs
+def _scan_and_track(
+    rng_handle,
+    centers,
+    radii,
+    x0,
+    y0,
+    start,
+    cos,
+    sin,
+    params,
+    state,
+    books,
+    n,
+    constants,
+    costs,
+    pairs,
+    next_id,
+    *crowd,
 ):
-    """A LiDAR scan of discs (:func:`lidar_frame`) and the tracker's predict and gate, as
-    :func:`_detect_and_gate`."""
+    """A LiDAR scan of discs (:func:`lidar_frame`), then as :func:`_detect_and_track`."""
     z, labels = lidar_frame(generator_from(rng_handle), centers, radii, x0, y0, start, cos, sin, params)
-    return _gate_frame(z, state, books, n, constants, costs, pairs), z, labels
+    return _track_unless_competing(z, labels, state, books, n, constants, costs, pairs, next_id, *crowd)
+
+
+@njit(cache=True)
+def _track_unless_competing(z, labels, state, books, n, constants, costs, pairs, next_id, *crowd):
+    """(status, z, labels, then :func:`_update_and_rows`'s results): the frame tracked and the rows
+    written when the gate found no competition (status >= 0); otherwise status ``_RESERVE`` (tracker
+    untouched) or ``_COMPETING`` (tracks predicted, costs written) with placeholders, for the caller to
+    finish."""
+    status = _gate_frame(z, state, books, n, constants, costs, pairs)
+    if status < 0:
+        empty = np.zeros((3, 0), dtype=np.int64)
+        return status, z, labels, n, next_id, np.zeros((0, 4)), empty, 0, 0
+    done = _update_and_rows(state, books, n, z, labels, pairs, status, constants, next_id, *crowd)
+    return (status, z, labels) + done
 
 
 @njit(cache=True)
