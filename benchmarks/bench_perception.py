@@ -1,9 +1,11 @@
 """Perception overhead: steps/s of the bare circle-crossing env and of it wrapped in ``PerceivedCrowd``.
 
-Run: ``python benchmarks/bench_perception.py [--steps N]``.  Every figure is measured in the same run and
-the ratio column is wrapped / bare (target: >= 0.5 for the parametric levels, i.e. at most twice the cost
-of a bare step).  The ``lidar`` level casts its rays one pymunk query at a time and is shown for what it
-costs, not held to the target.
+Run: ``python benchmarks/bench_perception.py [--steps N] [--rounds R]``.  Every figure is measured in the
+same run: the envs take turns for ``R`` rounds and each keeps its best rate, so that load from other
+processes on a shared machine hits the baseline and the wrapped envs alike.  The ratio column is
+wrapped / bare (target: >= 0.5 for the parametric levels, i.e. at most twice the cost of a bare step).
+The ``lidar`` level casts its rays one pymunk query at a time and is shown for what it costs, not held to
+the target.
 """
 
 from __future__ import annotations
@@ -36,12 +38,18 @@ def _rate(env, n_steps: int) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=2000)
+    parser.add_argument("--steps", type=int, default=1000, help="steps per env and round")
+    parser.add_argument("--rounds", type=int, default=5)
     args = parser.parse_args()
-    bare = _rate(CrowdNavEnv(), args.steps)
+    envs = {"bare": CrowdNavEnv(), **{level: PerceivedCrowd(CrowdNavEnv(), level=level) for level in LEVELS}}
+    best = dict.fromkeys(envs, 0.0)
+    for _ in range(args.rounds):
+        for name, env in envs.items():
+            best[name] = max(best[name], _rate(env, args.steps))
+    bare = best["bare"]
     print(f"{'bare CrowdNavEnv':28s} {bare:9.0f} steps/s   1.00x")
     for level in LEVELS:
-        rate = _rate(PerceivedCrowd(CrowdNavEnv(), level=level), args.steps)
+        rate = best[level]
         ratio = rate / bare
         held = level != "lidar"
         verdict = ("ok" if ratio >= TARGET else "BELOW TARGET") if held else "(not held to the target)"

@@ -26,7 +26,6 @@ from crowdsim.perception.tracker import (
     Tracks,
     _predict_and_gate,
     _update_and_select,
-    tracks_from_table,
 )
 
 #: the fused kernel's status when the tracker needs room for the frame's detections first
@@ -215,9 +214,9 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
                 *crowd,
             )
         tracker._n, tracker._next_id, motion, books, missed, false_tracks = done
-        tracks = tracks_from_table(motion, books)
+        # the confirmed tracks as tracks_from_table lays them out: ids, misses, sources in books' rows
         self.last = PerceptionInfo(
-            z, labels, tracks.ids, tracks.positions, tracks.velocities, tracks.sources, missed, false_tracks
+            z, labels, books[0], motion[:, :2], motion[:, 2:], books[2], missed, false_tracks
         )
         return {**observation, "humans": rows, "mask": mask}
 
