@@ -367,3 +367,23 @@ def test_parametric_frame_is_what_numpys_own_calls_draw():
         expected = humans[seen] + theirs.normal(0.0, 1.0, (len(seen), 2)) * 0.1
         np.testing.assert_array_equal(found.sources, seen)
         np.testing.assert_array_equal(found.positions, expected)
+
+
+def test_numpy_trig_is_libm_where_the_kernels_rely_on_it():
+    # the kernels take libm's cos and sin (math.cos in numba) where the numpy code they replace took
+    # np.cos / np.sin (clutter angles, the goal frame's rotation): bit-identical only while they agree
+    import math
+
+    from numba import njit
+
+    @njit
+    def trig(values):
+        out = np.empty((2, values.shape[0]))
+        for i in range(values.shape[0]):
+            out[0, i], out[1, i] = math.cos(values[i]), math.sin(values[i])
+        return out
+
+    values = np.random.default_rng(0).uniform(-4.0, 4.0, 20000)
+    ours = trig(values)
+    np.testing.assert_array_equal(ours[0], np.cos(values))
+    np.testing.assert_array_equal(ours[1], np.sin(values))

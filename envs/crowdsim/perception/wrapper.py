@@ -166,9 +166,9 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
         return isinstance(detector, LidarDetector) and world is not None and not world.has_obstacles
 
     def _fused_observation(self, observation: dict) -> dict[str, np.ndarray]:
-        """:meth:`perceive`, :func:`_info` and :meth:`crowd_observation` in two kernels (detect and gate;
-        update, tracks, counts and rows) around the Hungarian assignment, which runs only when detections
-        compete: the same numbers, without the per-step Python of the parts."""
+        """:meth:`perceive`, :func:`_info` and :meth:`crowd_observation` in one kernel call, or in two around
+        the Hungarian assignment when detections compete (or the tracker needs room): the same numbers,
+        without the per-step Python of the parts."""
         base = self.env.unwrapped
         robot, velocity, radius, goal, humans = _snapshot(base)
         tracker, detector = self.tracker, self.config.detector
