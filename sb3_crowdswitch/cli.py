@@ -31,8 +31,79 @@ def load_policy(name: str, trust_zip: bool = False):
 def _reproduce(args: argparse.Namespace) -> int:
     from sb3_crowdswitch.reproduce import run
 
-    run(args.out, preset=args.preset, progress=not args.no_progress)
+    run(
+        args.out,
+        preset=args.preset,
+        progress=not args.no_progress,
+        executor=args.executor,
+        address=args.address,
+        seed=args.seed,
+        storage=args.storage,
+        num_cpus=args.num_cpus,
+    )
     return 0
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    from sb3_crowdswitch.sweep import run_sweep
+
+    run_sweep(
+        args.out,
+        preset=args.preset,
+        seeds=args.seeds,
+        executor=args.executor,
+        address=args.address,
+        storage=args.storage,
+        num_cpus=args.num_cpus,
+        progress=not args.no_progress,
+    )
+    return 0
+
+
+def _preset_names() -> list[str] | None:
+    """The presets of ``zoo/experiments/reproduce.yml`` (None without a recipe folder: the other commands
+    still work, and ``reproduce`` says what is missing)."""
+    from sb3_crowdswitch.recipes import load_recipe
+
+    try:
+        return sorted(load_recipe("experiments/reproduce.yml").get("presets", {}))
+    except FileNotFoundError:
+        return None
+
+
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {value}")
+    return value
+
+
+def _execution_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--executor",
+        default="local",
+        choices=["local", "ray"],
+        help="local: this machine (the preset's worker processes); ray: Ray tasks (pip install "
+        "'sb3-crowdswitch[ray]')",
+    )
+    parser.add_argument(
+        "--address",
+        default=None,
+        help="Ray cluster to use with --executor ray: 'auto' (the cluster this machine belongs to) or "
+        "'ray://HOST:10001'; without it a private Ray instance starts on 127.0.0.1",
+    )
+    parser.add_argument(
+        "--num-cpus",
+        type=_positive,
+        default=None,
+        help="CPUs of the private Ray instance (default: all cores)",
+    )
+    parser.add_argument(
+        "--storage",
+        default=None,
+        help="directory of the cached stage products (default: OUT); on a cluster, one every node mounts at "
+        "the same path",
+    )
 
 
 def _collect(args: argparse.Namespace) -> int:
@@ -92,9 +163,23 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", required=True)
     reproduce = commands.add_parser("reproduce", help="rerun the paper's simulation study")
     reproduce.add_argument("--out", required=True, help="output directory")
-    reproduce.add_argument("--preset", default="paper", choices=["paper", "quick"])
+    reproduce.add_argument("--preset", default="paper", choices=_preset_names())
+    reproduce.add_argument("--seed", type=int, default=None, help="the seed (default: the preset's)")
     reproduce.add_argument("--no-progress", action="store_true", help="no progress bars")
+    _execution_options(reproduce)
     reproduce.set_defaults(handler=_reproduce)
+
+    sweep = commands.add_parser(
+        "sweep", help="the reproduction over several seeds (mean +- std tables), locally or on Ray"
+    )
+    sweep.add_argument("--out", required=True, help="output directory")
+    sweep.add_argument("--preset", default="quick", choices=_preset_names())
+    sweep.add_argument(
+        "--seeds", type=int, nargs="+", default=None, help="seeds to sweep (default: the preset's list)"
+    )
+    sweep.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _execution_options(sweep)
+    sweep.set_defaults(handler=_sweep)
 
     collect = commands.add_parser("collect", help="roll out a behaviour policy into a local Minari dataset")
     collect.add_argument("--env", default="crowdsim/SquareCrossing-v0", help="crowdsim environment id")

@@ -24,6 +24,10 @@ if [ ! -f "$STAMP" ] || [ "$(cat "$STAMP")" != "$WANT" ]; then
   if ! "$VENV/bin/python" -m pip install -q --disable-pip-version-check -e "$ROOT[ros]"; then
     echo "[setup] ROS 2 Python client (the [ros] extra) not installed: the ROS tests will be skipped"
   fi
+  # Ray (the [ray] extra) for the sweep's Ray executor; without it tests/test_sweep.py skips its Ray tests
+  if ! "$VENV/bin/python" -m pip install -q --disable-pip-version-check -e "$ROOT[ray]"; then
+    echo "[setup] Ray (the [ray] extra) not installed: the Ray sweep tests will be skipped"
+  fi
   echo "$WANT" > "$STAMP"
 fi
 export PATH="$VENV/bin:$PATH"

@@ -6,9 +6,10 @@ presets:
     batch_size: 500       # cases simulated side by side
     scenarios: [circle_crossing, square_crossing, pillar_crossing, corridor, dense_circle_crossing]
     train_env: crowdsim/SquareCrossing-v0
-    train_seed: 0
+    seeds: [0]            # seed s: AWAC seed s, flow seed s (`crowdswitch sweep --seeds` replaces the list)
     n_timesteps: null     # null: the AWAC recipe's n_timesteps (zoo/hyperparams/awac.yml)
     flow_overrides: {}    # on top of zoo/hyperparams/flow.yml
+    orca: {}              # ORCAPolicy options of the ORCA method and the switching fallback ({}: CrowdNav's)
     random_switch_seeds: {circle_crossing: 100, default: 10}   # the paper averages 100 seeds (circle)
     random_switch_match: [paper, local_ensemble]   # random switching at each of these settings' measured rates
     trajectory_examples: 4
@@ -18,13 +19,27 @@ presets:
     batch_size: 30
     scenarios: [circle_crossing, square_crossing, pillar_crossing]
     train_env: crowdsim/SquareCrossing-v0
-    train_seed: 0
+    seeds: [0]
     n_timesteps: 200
     flow_overrides: {max_epochs: 3, hidden: 32}
     random_switch_seeds: {default: 2}
     random_switch_match: [paper, local_ensemble]
     trajectory_examples: 4
     workers: auto
+  tiny:                   # the test suite's sweep: every stage, as small as it runs
+    n_cases: 4
+    batch_size: 4
+    scenarios: [circle_crossing, square_crossing]
+    train_env: crowdsim/SquareCrossing-v0
+    seeds: [0, 1]
+    n_timesteps: 10
+    dataset_overrides: {n_episodes: 8}   # on top of the recipes' dataset blocks
+    flow_overrides: {max_epochs: 1, hidden: 16, patience: 1}
+    flow_settings: [paper, local]        # null or absent: every setting of flow.yml
+    random_switch_seeds: {default: 1}
+    random_switch_match: [paper]
+    trajectory_examples: 2
+    workers: 1
 
 # scenario name -> CrowdNavEnv options
 scenarios:

@@ -1,0 +1,220 @@
+"""Executors of a sweep's task graph: ``local`` (this process, or a pool of local processes) and ``ray``.
+
+Neither schedules anything of its own: the local executor runs the tasks in the graph's topological order
+(a pool takes one dependency level at a time); the Ray executor hands every task to Ray as a remote task
+whose upstream results are its arguments, and Ray runs each when its inputs exist.  Both skip the tasks whose
+outputs are in the storage already, show one progress bar (tasks done / total) and print one line per
+finished task.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+from collections.abc import Iterable
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any
+
+from tqdm.auto import tqdm
+
+from sb3_crowdswitch.sweep.tasks import Storage, Task, run_task
+
+EXECUTORS = ("local", "ray")
+RAY_MISSING = (
+    "the ray executor needs Ray, which is not installed: pip install 'sb3-crowdswitch[ray]' "
+    "(or pip install ray), or run with --executor local"
+)
+
+
+class TaskFailed(RuntimeError):
+    """Some tasks of a sweep failed; what finished is in the storage, and a rerun resumes from there."""
+
+
+def levels(tasks: dict[str, Task]) -> list[list[Task]]:
+    """The tasks grouped by dependency depth (each group needs only earlier groups)."""
+    depth: dict[str, int] = {}
+    for key, task in tasks.items():  # tasks come in a topological order: dependencies first
+        depth[key] = 1 + max((depth[d] for d in task.deps if d in depth), default=-1)
+    grouped: list[list[Task]] = [[] for _ in range(max(depth.values(), default=-1) + 1)]
+    for key, task in tasks.items():
+        grouped[depth[key]].append(task)
+    return grouped
+
+
+class Progress:
+    """One bar over the sweep's tasks and one log line per finished task."""
+
+    def __init__(self, total: int, cached: int, enabled: bool) -> None:
+        self.bar = tqdm(total=total, initial=cached, desc="sweep tasks", unit="task", disable=not enabled)
+        self.computed: list[dict[str, Any]] = []
+        self.failed: list[str] = []
+
+    def finished(self, report: dict[str, Any]) -> None:
+        self.computed.append(report)
+        self.bar.write(f"[sweep] done   {report['label']} ({report['seconds']:.1f} s)")
+        self.bar.update(1)
+
+    def fail(self, task: Task, error: BaseException) -> None:
+        self.failed.append(task.key)
+        self.bar.write(f"[sweep] FAILED {task.label}: {type(error).__name__}: {error}")
+
+    def close(self) -> None:
+        self.bar.close()
+
+    def raise_failures(self) -> None:
+        if self.failed:
+            raise TaskFailed(
+                f"{len(self.failed)} task(s) failed (and the tasks depending on them did not run); "
+                "finished tasks are stored: rerun the same command to resume"
+            )
+
+
+def worker_count(requested: int | str, n_jobs: int) -> int:
+    """``auto`` is one worker per core; never more workers than jobs."""
+    if requested == "auto":
+        requested = os.cpu_count() or 1
+    if not isinstance(requested, int) or isinstance(requested, bool) or requested < 1:
+        raise ValueError(f"workers must be a positive integer or 'auto', got {requested!r}")
+    return max(1, min(requested, n_jobs))
+
+
+def _pending(tasks: dict[str, Task], storage: Storage) -> dict[str, Task]:
+    return {key: task for key, task in tasks.items() if not task.done(storage)}
+
+
+class LocalExecutor:
+    """Runs the tasks here: in this process (``workers=1``) or in a pool of spawned local processes.
+
+    :param workers: processes (``auto``: one per core).
+    """
+
+    def __init__(self, workers: int | str = 1) -> None:
+        worker_count(workers, 1)  # checks the value
+        self.workers = workers
+
+    def run(self, tasks: dict[str, Task], storage: Storage, progress: bool = True) -> list[dict[str, Any]]:
+        """Compute every task not stored yet; returns the reports of those it ran, in the order they finished
+        (``key``, ``label``, ``computed``: False where another worker had stored it meanwhile, ``seconds``)."""
+        pending = _pending(tasks, storage)
+        bar = Progress(len(tasks), len(tasks) - len(pending), progress)
+        failed: set[str] = set()
+        pool = None
+        try:
+            for level in levels(pending):
+                runnable = [t for t in level if not failed.intersection(t.deps)]
+                failed.update(t.key for t in level if t not in runnable)
+                workers = worker_count(self.workers, len(runnable)) if runnable else 1
+                if workers == 1:
+                    for task in runnable:
+                        self._one(task, storage, bar, failed)
+                    continue
+                if pool is None:  # spawn: no fork after torch has started its threads
+                    context = multiprocessing.get_context("spawn")
+                    pool = ProcessPoolExecutor(worker_count(self.workers, len(pending)), mp_context=context)
+                futures = {pool.submit(run_task, t, storage): t for t in runnable}
+                for future, task in futures.items():
+                    try:
+                        bar.finished(future.result())
+                    except Exception as error:
+                        bar.fail(task, error)
+                        failed.add(task.key)
+        finally:
+            if pool is not None:
+                pool.shutdown()
+            bar.close()
+        bar.raise_failures()
+        return bar.computed
+
+    @staticmethod
+    def _one(task: Task, storage: Storage, bar: Progress, failed: set[str]) -> None:
+        try:
+            bar.finished(run_task(task, storage))
+        except Exception as error:
+            bar.fail(task, error)
+            failed.add(task.key)
+
+
+def import_ray():
+    """Ray, or an ImportError that says how to install it."""
+    try:
+        import ray
+    except ImportError as error:
+        raise ImportError(RAY_MISSING) from error
+    return ray
+
+
+class RayExecutor:
+    """Runs every task as a Ray remote task (one CPU each), dependencies passed as Ray object references.
+
+    :param address: ``None``: start a private Ray instance on this machine, listening on 127.0.0.1 only;
+        ``auto``: the running cluster this machine belongs to; ``ray://host:10001``: a cluster's client port.
+    :param num_cpus: CPUs of the private instance (``None``: all cores); ignored with an address.
+    """
+
+    def __init__(self, address: str | None = None, num_cpus: int | None = None) -> None:
+        self.ray = import_ray()
+        self.address = address
+        self.num_cpus = num_cpus
+
+    def _init(self) -> bool:
+        """Connect (or start); True if this call started the connection and must shut it down."""
+        if self.ray.is_initialized():
+            return False
+        options: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
+        if self.address is None:
+            # Ray lowers its workers' priority (nice 15) by default; a sweep's workers are the work itself
+            options.update(num_cpus=self.num_cpus, _system_config={"worker_niceness": 0})
+        self.ray.init(address=self.address, **options)
+        return True
+
+    def run(self, tasks: dict[str, Task], storage: Storage, progress: bool = True) -> list[dict[str, Any]]:
+        """Compute every task not stored yet; returns the reports of those it ran, in the order they finished
+        (``key``, ``label``, ``computed``: False where another worker had stored it meanwhile, ``seconds``)."""
+        pending = _pending(tasks, storage)
+        bar = Progress(len(tasks), len(tasks) - len(pending), progress)
+        started = self._init()
+        try:
+            remote = self.ray.remote(num_cpus=1, max_retries=0)(_ray_task)
+            refs: dict[str, Any] = {}
+            for key, task in pending.items():  # topological order: upstream references exist already
+                upstream = [refs[d] for d in task.deps if d in refs]
+                refs[key] = remote.options(name=task.label[:100]).remote(task, storage, *upstream)
+            by_ref = {ref: pending[key] for key, ref in refs.items()}
+            waiting = list(refs.values())
+            while waiting:
+                ready, waiting = self.ray.wait(waiting, num_returns=1)
+                task = by_ref[ready[0]]
+                try:
+                    bar.finished(self.ray.get(ready[0]))
+                except Exception as error:  # a failed upstream task fails its dependents the same way
+                    bar.fail(task, _cause(error))
+        finally:
+            bar.close()
+            if started:
+                self.ray.shutdown()
+        bar.raise_failures()
+        return bar.computed
+
+
+def _cause(error: BaseException) -> BaseException:
+    """The task's own exception inside Ray's wrapper, when Ray kept it."""
+    cause = getattr(error, "cause", None)
+    return cause if isinstance(cause, BaseException) else error
+
+
+def _ray_task(task: Task, storage: Storage, *upstream: Iterable[Any]) -> dict[str, Any]:
+    """A Ray worker's task: ``upstream`` only orders it after the tasks it reads (their reports)."""
+    return run_task(task, storage)
+
+
+def make_executor(
+    name: str, address: str | None = None, workers: int | str = 1, num_cpus: int | None = None
+) -> LocalExecutor | RayExecutor:
+    """The executor named ``name`` (:data:`EXECUTORS`)."""
+    if name not in EXECUTORS:
+        raise ValueError(f"unknown executor {name!r}; known: {EXECUTORS}")
+    if name == "local":
+        if address is not None:
+            raise ValueError("--address names a Ray cluster: use it with --executor ray")
+        return LocalExecutor(workers)
+    return RayExecutor(address, num_cpus)

@@ -1,0 +1,203 @@
+"""Sweeps: the typed preset and method record, cache keys from the whole configuration, the local and Ray
+executors giving identical results, and a failed sweep resuming with only what was missing."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import importlib.util
+import json
+import sys
+
+import numpy as np
+import pytest
+from safetensors.numpy import load_file
+
+from sb3_crowdswitch import cli
+from sb3_crowdswitch.sweep import Method, Preset, Storage, TaskFailed, build_graph, execute, run_sweep
+from sb3_crowdswitch.sweep import tasks as sweep_tasks
+from sb3_crowdswitch.sweep.executors import RAY_MISSING, levels, make_executor
+
+HAS_RAY = importlib.util.find_spec("ray") is not None
+NO_RAY = (
+    "Ray is not installed (pip install 'sb3-crowdswitch[ray]'; scripts/setup.sh installs it where it can)"
+)
+
+
+@pytest.fixture
+def tiny() -> Preset:
+    return Preset.load("tiny")
+
+
+def test_presets_are_typed_and_own_their_seeds(tiny):
+    paper = Preset.load("paper")
+    assert paper.seeds == (0,) and paper.n_cases == 500 and "circle_crossing" in paper.scenarios
+    assert tiny.seeds == (0, 1) and Preset.load("tiny", [3, 4, 5]).seeds == (3, 4, 5)
+    assert tiny.with_seeds([7]).seeds == (7,)
+    assert tiny.orca_options()["time_horizon"] == 5.0  # the full ORCA configuration, defaults included
+    with pytest.raises(ValueError, match="repeat"):
+        tiny.with_seeds([1, 1])
+    with pytest.raises(ValueError, match="orca has unknown option"):
+        dataclasses.replace(tiny, orca={"horizon": 3})
+    with pytest.raises(ValueError, match="unknown preset"):
+        Preset.load("huge")
+
+
+def test_method_record_names():
+    assert Method("proposed", "paper").name == "proposed (paper)"
+    assert Method("random", "local").name == "random switching (local rate)"
+    assert not Method("orca").per_seed and Method("learning").per_seed
+    with pytest.raises(ValueError, match="unknown method kind"):
+        Method("oracle")
+    with pytest.raises(ValueError, match="setting"):
+        Method("proposed")
+
+
+def test_graph_dependencies_and_shared_rule_based_tasks(tiny):
+    graph = build_graph(tiny)
+    assert [t.stage for t in levels(graph.tasks)[0]] == ["dataset", "eval", "eval", "eval", "eval"]
+    position = {key: i for i, key in enumerate(graph.tasks)}
+    for key, task in graph.tasks.items():  # topological: every dependency comes first
+        assert all(position[d] < position[key] for d in task.deps)
+    # 1 dataset, 2 AWAC, 2 x 2 flows, per scenario 2 rule-based + 2 seeds x (learning, 2 proposed, random)
+    assert len(graph.tasks) == 1 + 2 + 4 + 2 * (2 + 2 * 4)
+    assert graph.evals[0, "circle_crossing", "ORCA"] == graph.evals[1, "circle_crossing", "ORCA"]
+    assert graph.evals[0, "circle_crossing", "learning"] != graph.evals[1, "circle_crossing", "learning"]
+
+
+def _keys(preset: Preset) -> dict:
+    graph = build_graph(preset)
+    return {**graph.evals, **{("awac", s): k for s, k in graph.awac.items()}}
+
+
+def test_cache_keys_follow_the_whole_configuration(tiny, monkeypatch):
+    base = _keys(tiny)
+    cell = (0, "circle_crossing")
+    # an ORCA setting reaches the ORCA method and every switching method's fallback, nothing else
+    orca = _keys(dataclasses.replace(tiny, orca={"safety_space": 0.05}))
+    for method in ("ORCA", "proposed (paper)", "random switching (paper rate)"):
+        assert orca[(*cell, method)] != base[(*cell, method)], method
+    for method in ("Linear", "learning"):
+        assert orca[(*cell, method)] == base[(*cell, method)], method
+    # an administrator setting reaches the switching methods, not the learned policy alone
+    flow = _keys(dataclasses.replace(tiny, flow_overrides={**tiny.flow_overrides, "hidden": 8}))
+    assert flow[(*cell, "proposed (local)")] != base[(*cell, "proposed (local)")]
+    assert flow[(*cell, "learning")] == base[(*cell, "learning")]
+    assert _keys(dataclasses.replace(tiny, n_cases=5))[(*cell, "Linear")] != base[(*cell, "Linear")]
+    # a stage's code version: changed evaluation code invalidates evaluations only
+    real = sweep_tasks.code_version
+    monkeypatch.setattr(
+        sweep_tasks, "code_version", lambda stage: real(stage) + ("x" if stage == "eval" else "")
+    )
+    code = _keys(tiny)
+    assert code[(*cell, "ORCA")] != base[(*cell, "ORCA")] and code["awac", 0] == base["awac", 0]
+
+
+def test_ray_missing_says_how_to_install(monkeypatch, tmp_path, capsys):
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray now raises ImportError
+    with pytest.raises(ImportError, match=r"pip install 'sb3-crowdswitch\[ray\]'"):
+        make_executor("ray")
+    with pytest.raises(ImportError, match="--executor local"):
+        cli.main(["sweep", "--out", str(tmp_path), "--preset", "tiny", "--executor", "ray"])
+    assert not (tmp_path / "cache").exists()  # refused before any work
+    assert "pip install" in RAY_MISSING
+    with pytest.raises(ValueError, match="--executor ray"):
+        make_executor("local", address="auto")
+
+
+def _fail_one_flow(monkeypatch, setting: str, seed: int) -> None:
+    real = sweep_tasks._RUNNERS["flow"]
+
+    def flaky(params, key, cache, progress):
+        if params["setting"] == setting and params["hparams"]["seed"] == seed:
+            raise RuntimeError("simulated worker failure")
+        return real(params, key, cache, progress)
+
+    monkeypatch.setitem(sweep_tasks._RUNNERS, "flow", flaky)
+
+
+def _descendants(graph, key: str) -> set[str]:
+    found = {key}
+    for other, task in graph.tasks.items():  # topological order: one pass reaches every descendant
+        if found.intersection(task.deps):
+            found.add(other)
+    return found
+
+
+def test_failed_sweep_resumes_with_only_what_was_missing(tiny, tmp_path, monkeypatch):
+    preset = dataclasses.replace(tiny, scenarios={"circle_crossing": tiny.scenarios["circle_crossing"]})
+    storage = Storage.at(tmp_path)
+    graph = build_graph(preset)
+    failed = graph.flows[1, "paper"]
+    missing = _descendants(graph, failed)
+    assert len(missing) == 3  # the flow, its proposed evaluation and the random switching at its rate
+    with monkeypatch.context() as patch:
+        _fail_one_flow(patch, "paper", 1)
+        with pytest.raises(TaskFailed, match="rerun"):
+            execute(preset, storage, progress=False)
+    assert {k for k, t in graph.tasks.items() if not t.done(storage)} == missing
+    _, timings = execute(preset, storage, progress=False)
+    assert timings["flow"] > 0 and "awac" not in timings  # only the missing stages ran
+    assert all(t.done(storage) for t in graph.tasks.values())
+    stamps = {p: p.stat().st_mtime_ns for p in (tmp_path / "cache").iterdir()}
+    _, timings = execute(preset, storage, progress=False)
+    assert set(timings) == {"tasks (wall)"}  # a complete sweep reruns nothing
+    assert {p: p.stat().st_mtime_ns for p in (tmp_path / "cache").iterdir()} == stamps
+
+
+def _results(out) -> dict:
+    document = json.loads((out / "results.json").read_text())
+    document.pop("meta")
+    return document
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not HAS_RAY, reason=NO_RAY)
+def test_ray_sweep_equals_the_local_one(tmp_path, monkeypatch):
+    monkeypatch.delenv("MINARI_DATASETS_PATH", raising=False)
+    local = run_sweep(tmp_path / "local", preset="tiny", progress=False)
+    ray_run = run_sweep(tmp_path / "ray", preset="tiny", executor="ray", num_cpus=2, progress=False)
+    assert ray_run["meta"]["executor"] == "ray"
+    assert _results(tmp_path / "ray") == _results(tmp_path / "local")
+    assert set(local["per_seed"]) == {"0", "1"}
+    tables = (tmp_path / "ray" / "tables.md").read_text()
+    assert "± " in tables and "seed 1" in tables
+    assert all((tmp_path / "ray" / f).stat().st_size > 10_000 for f in ray_run["meta"]["figures"])
+
+
+@pytest.mark.skipif(not HAS_RAY, reason=NO_RAY)
+def test_ray_tasks_equal_local_tasks(tiny, tmp_path):
+    """The fast variant: the rule-based evaluations and one AWAC model, on Ray with 2 CPUs and here."""
+    preset = dataclasses.replace(
+        tiny, seeds=(0,), scenarios={"circle_crossing": tiny.scenarios["circle_crossing"]}
+    )
+    graph = build_graph(preset)
+    wanted = {graph.evals[0, "circle_crossing", m] for m in ("ORCA", "Linear")} | {graph.awac[0]}
+    chosen = {k: t for k, t in graph.tasks.items() if k in wanted or t.stage == "dataset"}
+    outputs = {}
+    for name in ("local", "ray"):
+        storage = Storage(str(tmp_path / name / "cache"), str(tmp_path / name / "datasets"))
+        executor = make_executor(name, num_cpus=2) if name == "ray" else make_executor(name)
+        reports = executor.run(chosen, storage, progress=False)
+        assert {r["key"] for r in reports} == set(chosen)
+        outputs[name] = _contents(tmp_path / name / "cache", chosen.values())
+    assert outputs["ray"] == outputs["local"]
+
+
+def _contents(root, tasks) -> dict[str, str]:
+    """A digest of every array a task stored (zip archives carry write times: compare what is inside)."""
+    digests = {}
+    for task in tasks:
+        for name in task.outputs:
+            if name.endswith(".npz"):
+                with np.load(root / name, allow_pickle=False) as data:
+                    arrays = {k: data[k] for k in data.files}
+            elif name.endswith(".safetensors"):
+                arrays = load_file(root / name)
+            else:
+                continue
+            digest = hashlib.sha256()
+            for key in sorted(arrays):
+                digest.update(key.encode() + np.ascontiguousarray(arrays[key]).tobytes())
+            digests[name] = digest.hexdigest()
+    return digests
