@@ -387,3 +387,37 @@ def test_numpy_trig_is_libm_where_the_kernels_rely_on_it():
     ours = trig(values)
     np.testing.assert_array_equal(ours[0], np.cos(values))
     np.testing.assert_array_equal(ours[1], np.sin(values))
+
+
+@pytest.mark.parametrize("scenario", ["CircleCrossing", "PillarCrossing"])
+def test_lidar_scan_is_what_pymunk_reports_for_every_ray(scenario):
+    # rays are cast against the discs in a kernel, and through pymunk only near obstacles: the scan must be
+    # pymunk's segment_query_first ray by ray
+    from crowdsim.perception.detector import _RAY_START_MARGIN, _SENSOR_FILTER
+
+    env = PerceivedCrowd(gym.make(f"crowdsim/{scenario}-v0"), level="lidar")
+    env.reset(seed=1001)
+    detector = env.config.detector
+    obstacle_returns = 0
+    for step in range(12):
+        env.step(np.array([0.6, 0.3 * np.sin(step)]))
+        world, heading = env.unwrapped.world, 0.4 * step
+        ranges, hits, angles = detector.scan(world, np.random.default_rng(step), heading)
+        noise = np.random.default_rng(step)
+        space, (x0, y0) = world.space, world.positions[0].tolist()
+        start, far = world.radii[0] + _RAY_START_MARGIN, detector.max_range
+        expected = np.full(len(angles), np.inf)
+        labels = np.full(len(angles), -1)
+        for k, (c, s) in enumerate(zip(np.cos(angles).tolist(), np.sin(angles).tolist(), strict=True)):
+            info = space.segment_query_first(
+                (x0 + start * c, y0 + start * s), (x0 + far * c, y0 + far * s), 0.0, _SENSOR_FILTER
+            )
+            if info is not None:
+                expected[k] = start + info.alpha * (far - start)
+                labels[k] = getattr(info.shape, "agent_index", -1)
+        hit = np.isfinite(expected)
+        expected[hit] += noise.normal(0.0, detector.range_std, int(hit.sum()))
+        np.testing.assert_array_equal(hits, labels)
+        np.testing.assert_array_equal(ranges, expected)
+        obstacle_returns += int((hit & (labels == -1)).sum())
+    assert (obstacle_returns > 0) == (scenario == "PillarCrossing")  # the pillar was in the rays' way

@@ -31,6 +31,8 @@ from numba import njit
 _SENSOR_FILTER = pymunk.ShapeFilter(categories=0b11, mask=0b11)
 #: rays start this far outside the robot's disc so that they never report the robot itself (m)
 _RAY_START_MARGIN = 1e-3
+#: obstacle bounding boxes are grown by this much before deciding that a ray cannot touch them (m)
+_BOX_MARGIN = 1e-6
 
 
 class Detections(NamedTuple):
@@ -274,6 +276,35 @@ def lidar_frame(rng, centers, radii, x0, y0, start_dist, cos, sin, params):
     return positions[keep], sources[keep]
 
 
+@njit(cache=True)
+def _near_boxes(boxes, x0, y0, start_dist, max_range, cos, sin, margin) -> np.ndarray:
+    """(R,) whether each ray's segment meets one of the boxes (B, 4) [left, bottom, right, top] grown by
+    ``margin`` (slab test): a ray that meets none cannot hit the shapes inside them."""
+    near = np.zeros(cos.shape[0], dtype=np.bool_)
+    for k in range(cos.shape[0]):
+        ax, ay = x0 + start_dist * cos[k], y0 + start_dist * sin[k]
+        dx, dy = (max_range - start_dist) * cos[k], (max_range - start_dist) * sin[k]
+        for b in range(boxes.shape[0]):
+            low, high = 0.0, 1.0
+            for origin, delta, lo, hi in (
+                (ax, dx, boxes[b, 0], boxes[b, 2]),
+                (ay, dy, boxes[b, 1], boxes[b, 3]),
+            ):
+                lo, hi = lo - margin, hi + margin
+                if abs(delta) < 1e-300:
+                    if origin < lo or origin > hi:
+                        low, high = 1.0, 0.0
+                    continue
+                t0, t1 = (lo - origin) / delta, (hi - origin) / delta
+                if t0 > t1:
+                    t0, t1 = t1, t0
+                low, high = max(low, t0), min(high, t1)
+            if low <= high:
+                near[k] = True
+                break
+    return near
+
+
 def _sample_sector(rng: np.random.Generator, count: int, max_range: float, fov_deg: float) -> np.ndarray:
     """``count`` points uniform over the sensed sector (area-uniform), as offsets for heading 0."""
     half = math.radians(fov_deg) / 2
@@ -427,19 +458,24 @@ class LidarDetector:
         ranges = np.full(len(angles), np.inf)
         hits = np.full(len(angles), -1, dtype=np.int64)
         x0, y0 = float(robot[0]), float(robot[1])
-        if not world.has_obstacles:  # discs only: chipmunk's circle query, all rays in one kernel
-            radii = np.asarray(world.radii, dtype=np.float64)
-            _cast_at_discs(world.positions, radii, x0, y0, start_dist, self.max_range, cos, sin, ranges, hits)
-        else:
+        radii = np.asarray(world.radii, dtype=np.float64)
+        # every ray against the discs in one kernel (chipmunk's circle queries, what pymunk reports) ...
+        _cast_at_discs(world.positions, radii, x0, y0, start_dist, self.max_range, cos, sin, ranges, hits)
+        if world.has_obstacles:
+            # ... and pymunk's own query, against everything, for the rays that may touch an obstacle's
+            # bounding box (grown by a margin far above rounding): the others see the discs only
             space = world.space  # read once: each read moves the bodies to the positions array
+            boxes = np.array([[s.bb.left, s.bb.bottom, s.bb.right, s.bb.top] for s in world.obstacle_shapes])
             query = space.segment_query_first
-            for k, (c, s) in enumerate(zip(cos.tolist(), sin.tolist(), strict=True)):
+            near = _near_boxes(boxes, x0, y0, start_dist, self.max_range, cos, sin, _BOX_MARGIN)
+            for k in np.flatnonzero(near).tolist():
+                c, s = float(cos[k]), float(sin[k])
                 start = (x0 + start_dist * c, y0 + start_dist * s)
                 info = query(start, (x0 + self.max_range * c, y0 + self.max_range * s), 0.0, _SENSOR_FILTER)
-                if info is None:
-                    continue
-                ranges[k] = start_dist + info.alpha * (self.max_range - start_dist)
-                hits[k] = getattr(info.shape, "agent_index", -1)
+                ranges[k], hits[k] = np.inf, -1
+                if info is not None:
+                    ranges[k] = start_dist + info.alpha * (self.max_range - start_dist)
+                    hits[k] = getattr(info.shape, "agent_index", -1)
         hit = np.isfinite(ranges)
         ranges[hit] += rng.normal(0.0, self.range_std, int(hit.sum())) if self.range_std > 0 else 0.0
         return ranges, hits, angles
