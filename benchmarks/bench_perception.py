@@ -1,11 +1,11 @@
-"""Perception overhead: steps/s of the bare circle-crossing env and of it wrapped in ``PerceivedCrowd``.
+"""Perception overhead: steps/s of a bare crowdsim env and of it wrapped in ``PerceivedCrowd``.
 
-Run: ``python benchmarks/bench_perception.py [--steps N] [--rounds R]``.  Every figure is measured in the
-same run: the envs take turns for ``R`` rounds and each keeps its best rate, so that load from other
-processes on a shared machine hits the baseline and the wrapped envs alike.  The ratio column is
-wrapped / bare (target: >= 0.5 for the parametric levels, i.e. at most twice the cost of a bare step).
-The ``lidar`` level casts its rays one pymunk query at a time and is shown for what it costs, not held to
-the target.
+Run: ``python benchmarks/bench_perception.py [--steps N] [--rounds R] [--scenario NAME]`` (default circle
+crossing).  Every figure is measured in the same run: the envs take turns for ``R`` rounds and each keeps
+its best rate, so that load from other processes on a shared machine hits the baseline and the wrapped
+envs alike.  The ratio column is wrapped / bare (target: >= 0.5 for the parametric levels, i.e. at most
+twice the cost of a bare step).  The ``lidar`` level is shown for what it costs, not held to the target:
+with obstacles (``--scenario pillar_crossing``) the rays near them go through pymunk one query at a time.
 """
 
 from __future__ import annotations
@@ -40,14 +40,20 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=1000, help="steps per env and round")
     parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--scenario", default="circle_crossing", help="crowdsim scenario of every env")
     args = parser.parse_args()
-    envs = {"bare": CrowdNavEnv(), **{level: PerceivedCrowd(CrowdNavEnv(), level=level) for level in LEVELS}}
+    if args.steps < 1 or args.rounds < 1:
+        parser.error("--steps and --rounds must be >= 1")
+    envs = {
+        "bare": CrowdNavEnv(args.scenario),
+        **{level: PerceivedCrowd(CrowdNavEnv(args.scenario), level=level) for level in LEVELS},
+    }
     best = dict.fromkeys(envs, 0.0)
     for _ in range(args.rounds):
         for name, env in envs.items():
             best[name] = max(best[name], _rate(env, args.steps))
     bare = best["bare"]
-    print(f"{'bare CrowdNavEnv':28s} {bare:9.0f} steps/s   1.00x")
+    print(f"{'bare CrowdNavEnv ' + args.scenario:28s} {bare:9.0f} steps/s   1.00x")
     for level in LEVELS:
         rate = best[level]
         ratio = rate / bare
