@@ -159,11 +159,6 @@ class MultiObjectTracker:
             self._costs = np.empty((max(n, self._costs.shape[0]) * 2, max(k, self._costs.shape[1]) * 2))
             self._pairs = np.empty((len(self._costs), 2), dtype=np.int64)
 
-    def _fits(self, k: int) -> bool:
-        return (
-            self._n + k <= len(self._state) and self._n <= self._costs.shape[0] and k <= self._costs.shape[1]
-        )
-
     def _gate(self, z: np.ndarray) -> int:
         """Predict and gate (see :func:`_predict_and_gate`); needs :meth:`_reserve` for ``len(z)``."""
         count = _predict_and_gate(

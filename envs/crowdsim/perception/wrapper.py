@@ -9,6 +9,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from numba import njit
+from scipy.optimize import linear_sum_assignment
 
 from crowdsim.batch import CrowdBatch
 from crowdsim.observation import HUMAN_DIM, _fill_crowd
@@ -22,14 +23,17 @@ from crowdsim.perception.detector import (
 )
 from crowdsim.perception.presets import PerceptionConfig, perception_config
 from crowdsim.perception.tracker import (
+    _COMPETING,
     MultiObjectTracker,
     Tracks,
+    _gated_pairs,
     _predict_and_gate,
     _update_and_select,
 )
 
 #: the fused kernel's status when the tracker needs room for the frame's detections first
 _RESERVE = -3
+_NO_PAIRS = np.zeros(0, dtype=np.int64)
 
 
 @dataclass(frozen=True, eq=False)
@@ -200,15 +204,20 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
             if status == _RESERVE:
                 tracker._reserve(len(z))
                 status = tracker._gate(z)
-            count = tracker._assign(status, len(z))
-            done = _update_and_rows(
+            assigned_rows, assigned_cols = _NO_PAIRS, _NO_PAIRS
+            if status == _COMPETING:
+                assigned_rows, assigned_cols = linear_sum_assignment(tracker._costs[: tracker._n, : len(z)])
+            done = _assigned_update_and_rows(
+                status,
+                assigned_rows,
+                assigned_cols,
+                tracker._costs,
                 tracker._state,
                 tracker._books,
                 tracker._n,
                 z,
                 labels,
                 tracker._pairs,
-                count,
                 tracker._constants,
                 tracker._next_id,
                 *crowd,
@@ -334,6 +343,16 @@ def _gate_frame(z, state, books, n, constants, costs, pairs) -> int:
     if n + k > state.shape[0] or n > costs.shape[0] or k > costs.shape[1]:
         return _RESERVE
     return _predict_and_gate(state, books, n, z, constants, costs, pairs)
+
+
+@njit(cache=True)
+def _assigned_update_and_rows(
+    status, rows, cols, costs, state, books, n, z, labels, pairs, constants, next_id, *crowd
+):
+    """:func:`_update_and_rows` after the gate (``status``: its pair count, or ``_COMPETING`` with the
+    Hungarian assignment ``rows``, ``cols`` on the gated costs, whose pairs beyond the gate are dropped)."""
+    count = _gated_pairs(costs, rows, cols, pairs) if status == _COMPETING else status
+    return _update_and_rows(state, books, n, z, labels, pairs, count, constants, next_id, *crowd)
 
 
 @njit(cache=True)
