@@ -1,9 +1,9 @@
 """Perception overhead: steps/s of a bare crowdsim env and of it wrapped in ``PerceivedCrowd``.
 
 Run: ``python benchmarks/bench_perception.py [--steps N] [--rounds R] [--scenario NAME]`` (default circle
-crossing).  Every figure is measured in the same run: the envs take turns for ``R`` rounds and each keeps
-its best rate, so that load from other processes on a shared machine hits the baseline and the wrapped
-envs alike.  The ratio column is wrapped / bare (target: >= 0.5 for the parametric levels, i.e. at most
+crossing).  Every figure is measured in the same run, in CPU time of this process (time spent waiting for
+a core while other jobs run does not count): the envs take turns for ``R`` rounds and each keeps its best
+rate, so that what load remains (caches, memory bandwidth) hits the baseline and the wrapped envs alike.  The ratio column is wrapped / bare (target: >= 0.5 for the parametric levels, i.e. at most
 twice the cost of a bare step).  The ``lidar`` level is shown for what it costs, not held to the target:
 with obstacles (``--scenario pillar_crossing``) the rays near them go through pymunk one query at a time.
 """
@@ -28,12 +28,12 @@ def _rate(env, n_steps: int) -> float:
     for _ in range(20):  # warm-up: numba kernels, scipy imports
         env.step(action)
     env.reset(seed=1000)
-    start = time.perf_counter()
+    start = time.process_time()
     for _ in range(n_steps):
         _, _, terminated, truncated, _ = env.step(action)
         if terminated or truncated:
             env.reset()
-    return n_steps / (time.perf_counter() - start)
+    return n_steps / (time.process_time() - start)
 
 
 def main() -> None:
