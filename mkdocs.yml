@@ -61,6 +61,7 @@ nav:
       - Perceived crowds: perception.md
   - Reproduction:
       - Running it: reproduce.md
+      - Sweeps (local and Ray): sweeps.md
       - Results: results.md
   - Extending: extending.md
   - API reference:

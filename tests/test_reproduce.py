@@ -152,3 +152,9 @@ def test_score_histograms_leave_infinite_scores_off_the_axis(tmp_path):
     assert path.stat().st_size > 10_000
     with pytest.raises(ValueError, match="no finite"):
         plots.score_histograms({"pillar": np.full(3, np.inf)}, {}, tmp_path / "t.png", "scores")
+
+
+def test_reproduce_runs_one_seed(tmp_path):
+    with pytest.raises(ValueError, match="crowdswitch sweep"):
+        run(tmp_path, preset="tiny", progress=False)  # refused before any work
+    assert not (tmp_path / "cache").exists()

@@ -84,6 +84,8 @@ def test_cache_keys_follow_the_whole_configuration(tiny, monkeypatch):
     assert flow[(*cell, "proposed (local)")] != base[(*cell, "proposed (local)")]
     assert flow[(*cell, "learning")] == base[(*cell, "learning")]
     assert _keys(dataclasses.replace(tiny, n_cases=5))[(*cell, "Linear")] != base[(*cell, "Linear")]
+    threads = _keys(dataclasses.replace(tiny, train_threads=2))  # a fit's numbers depend on its threads
+    assert threads["awac", 0] != base["awac", 0] and threads[(*cell, "ORCA")] == base[(*cell, "ORCA")]
     # a stage's code version: changed evaluation code invalidates evaluations only
     real = sweep_tasks.code_version
     monkeypatch.setattr(

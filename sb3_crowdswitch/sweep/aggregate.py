@@ -184,4 +184,3 @@ def errorbar_figures(summary: dict, figures: Path) -> list[Path]:
         plt.close(fig)
         written.append(path)
     return written
-

@@ -71,6 +71,9 @@ class Preset:
     :param random_switch_seeds: random-switching seeds per scenario, or ``default``.
     :param random_switch_match: settings whose measured rate random switching copies.
     :param trajectory_examples: episodes per method in the trajectory figures.
+    :param train_threads: torch threads of the AWAC and administrator fits. A fit's numbers depend on it
+        (floating-point sums split across threads), so it is fixed by the preset, not taken from the machine,
+        and is part of those tasks' keys; evaluations run on one thread.
     :param workers: local worker processes (a positive integer or ``auto``: one per core).
     :param paper_results: the published Tables I-II printed beside ours.
     :param paper_outcome_changes: the published Table III.
@@ -90,12 +93,13 @@ class Preset:
     random_switch_seeds: dict = field(default_factory=lambda: {"default": 1})
     random_switch_match: tuple[str, ...] = ()
     trajectory_examples: int = 4
+    train_threads: int = 1
     workers: int | str = "auto"
     paper_results: dict = field(default_factory=dict)
     paper_outcome_changes: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        for name in ("n_cases", "batch_size", "trajectory_examples"):
+        for name in ("n_cases", "batch_size", "trajectory_examples", "train_threads"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"preset {self.name!r}: {name} must be a positive integer, got {value!r}")

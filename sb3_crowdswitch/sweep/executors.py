@@ -144,7 +144,8 @@ def import_ray():
 
 
 class RayExecutor:
-    """Runs every task as a Ray remote task (one CPU each), dependencies passed as Ray object references.
+    """Runs every task as a Ray remote task (as many CPUs as its torch threads), dependencies passed as Ray
+    object references.
 
     :param address: ``None``: start a private Ray instance on this machine, listening on 127.0.0.1 only;
         ``auto``: the running cluster this machine belongs to; ``ray://host:10001``: a cluster's client port.
@@ -174,11 +175,13 @@ class RayExecutor:
         bar = Progress(len(tasks), len(tasks) - len(pending), progress)
         started = self._init()
         try:
-            remote = self.ray.remote(num_cpus=1, max_retries=0)(_ray_task)
+            remote = self.ray.remote(max_retries=0)(_ray_task)
+            cpus = max(1, int(self.ray.cluster_resources().get("CPU", 1)))
             refs: dict[str, Any] = {}
             for key, task in pending.items():  # topological order: upstream references exist already
                 upstream = [refs[d] for d in task.deps if d in refs]
-                refs[key] = remote.options(name=task.label[:100]).remote(task, storage, *upstream)
+                options = {"name": task.label[:100], "num_cpus": min(task.threads, cpus)}
+                refs[key] = remote.options(**options).remote(task, storage, *upstream)
             by_ref = {ref: pending[key] for key, ref in refs.items()}
             waiting = list(refs.values())
             while waiting:

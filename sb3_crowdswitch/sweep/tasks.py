@@ -117,6 +117,11 @@ class Task:
         suffix = ".json" if self.stage == "dataset" else ".npz"
         return (f"{self.stage}-{self.key}{suffix}",)
 
+    @property
+    def threads(self) -> int:
+        """Torch threads (and CPUs) the task uses."""
+        return int(self.params.get("threads", 1))
+
     def done(self, storage: Storage) -> bool:
         return all((Path(storage.cache) / name).is_file() for name in self.outputs)
 
@@ -199,6 +204,7 @@ def build_graph(preset: Preset) -> Graph:
             "seed": seed,
             "dataset": awac_data,
             "file_version": MODEL_FILE_VERSION,
+            "threads": preset.train_threads,
         }
         graph.awac[seed] = graph.add(_task("awac", f"awac seed {seed}", params, (awac_data,)))
         for setting in settings:
@@ -214,6 +220,7 @@ def build_graph(preset: Preset) -> Graph:
                 "dataset_spec": {**entry["dataset"], **preset.dataset_overrides},
                 "env_id": env_id,
                 "file_versions": versions,
+                "threads": preset.train_threads,
             }
             label = f"flow {setting} seed {seed}"
             graph.flows[seed, setting] = graph.add(_task("flow", label, params, (flow_data,)))
@@ -229,6 +236,7 @@ def _add_evaluations(graph: Graph, scenario: str, options: dict) -> None:
         "options": options,
         "n_cases": preset.n_cases,
         "batch_size": preset.batch_size,
+        "threads": 1,
     }
     orca = preset.orca_options()
     shared = {
@@ -263,18 +271,17 @@ def _add_evaluations(graph: Graph, scenario: str, options: dict) -> None:
 # --- running one task (in the driver, a local worker process or a Ray worker) ---------------------------
 
 
-def run_task(task: Task, storage: Storage, threads: int | None = 1, progress: bool = False) -> dict[str, Any]:
+def run_task(task: Task, storage: Storage, progress: bool = False) -> dict[str, Any]:
     """Compute ``task`` into ``storage`` unless its outputs are there; returns a small report.
 
-    :param threads: torch threads while it runs (None: leave torch's setting): one per task, so that a task
-        computes the same numbers whichever executor runs it.
+    Torch runs on the task's own thread count (``params["threads"]``, one by default), so that a task computes
+    the same numbers whichever executor or machine runs it.
     """
     if task.done(storage):
         return {"key": task.key, "label": task.label, "computed": False, "seconds": 0.0}
     import torch
 
-    if threads is not None:
-        torch.set_num_threads(threads)
+    torch.set_num_threads(task.threads)
     cache = storage.open()
     start = time.perf_counter()
     _RUNNERS[task.stage](task.params, task.key, cache, progress)

@@ -13,7 +13,8 @@ presets:
     random_switch_seeds: {circle_crossing: 100, default: 10}   # the paper averages 100 seeds (circle)
     random_switch_match: [paper, local_ensemble]   # random switching at each of these settings' measured rates
     trajectory_examples: 4
-    workers: auto         # scenarios evaluated in parallel processes, one per core
+    train_threads: 2      # torch threads of the AWAC and flow fits (their numbers depend on it)
+    workers: auto         # local worker processes, one per core
   quick:
     n_cases: 30
     batch_size: 30
@@ -25,6 +26,7 @@ presets:
     random_switch_seeds: {default: 2}
     random_switch_match: [paper, local_ensemble]
     trajectory_examples: 4
+    train_threads: 2
     workers: auto
   tiny:                   # the test suite's sweep: every stage, as small as it runs
     n_cases: 4
