@@ -17,12 +17,14 @@ import os
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch as th
 from minari.serialization import deserialize_space, serialize_space
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
 from sb3_crowdswitch.model_files import ACTIVATIONS, EXTRACTORS, SUFFIX, _json_value, _name_of, content_digest
 
@@ -46,6 +48,14 @@ CLASS_KWARGS = {"features_extractor_class": EXTRACTORS, "activation_fn": ACTIVAT
 def algorithm_name(model: BaseAlgorithm) -> str:
     """rl_zoo3's name of ``model``'s algorithm (``sac`` for a SAC model), or a ValueError."""
     return _name_of(type(model), ALGORITHMS, "algorithm")
+
+
+def policy_alias(model: BaseAlgorithm) -> str:
+    """The alias (``MultiInputPolicy``, ``MlpPolicy``) under which ``model``'s algorithm knows its policy class."""
+    for alias, cls in type(model).policy_aliases.items():
+        if type(model.policy) is cls:
+            return alias
+    raise ValueError(f"policy class {type(model.policy).__qualname__} has no alias in {type(model).__name__}")
 
 
 def describe_policy_kwargs(policy_kwargs: dict[str, Any]) -> dict[str, Any]:
@@ -72,6 +82,22 @@ def resolve_policy_kwargs(described: dict[str, Any], where: str) -> dict[str, An
     return kwargs
 
 
+def _representatives(state_dict: dict[str, th.Tensor]) -> dict[str, str]:
+    """Each ``state_dict`` entry -> the first name (sorted) of the entries sharing its storage.
+
+    PPO's policy shares one features extractor under three names (``features_extractor``,
+    ``pi_features_extractor``, ``vf_features_extractor``); safetensors stores each storage once, so the file
+    holds the representatives and loading fills the aliases from them.
+    """
+    first: dict[tuple[int, int, tuple[int, ...]], str] = {}
+    names = {}
+    for name in sorted(state_dict):
+        tensor = state_dict[name]
+        ident = (tensor.data_ptr(), tensor.storage_offset(), tuple(tensor.shape))
+        names[name] = first.setdefault(ident, name)
+    return names
+
+
 def save_online_model(model: BaseAlgorithm, path: str | os.PathLike, env_id: str | None = None) -> Path:
     """
     Write ``model``'s policy weights and description (``.safetensors`` appended if missing).
@@ -87,7 +113,7 @@ def save_online_model(model: BaseAlgorithm, path: str | os.PathLike, env_id: str
     config = {
         "format_version": FORMAT_VERSION,
         "algo": algorithm_name(model),
-        "policy": type(model.policy).__name__,
+        "policy": policy_alias(model),
         "observation_space": serialize_space(model.observation_space),
         "action_space": serialize_space(model.action_space),
         "policy_kwargs": describe_policy_kwargs(model.policy_kwargs),
@@ -95,7 +121,9 @@ def save_online_model(model: BaseAlgorithm, path: str | os.PathLike, env_id: str
         "num_timesteps": int(model.num_timesteps),
     }
     text = json.dumps(config, sort_keys=True)
-    tensors = {name: t.detach().cpu().contiguous() for name, t in model.policy.state_dict().items()}
+    state = model.policy.state_dict()
+    kept = sorted(set(_representatives(state).values()))
+    tensors = {name: state[name].detach().cpu().contiguous() for name in kept}
     metadata = {"format": FORMAT, "config": text, "sha256": content_digest(text, tensors)}
     tmp = path.with_name(path.name + ".tmp")
     save_file(tensors, str(tmp), metadata=metadata)
@@ -141,7 +169,7 @@ def load_online_model(path: str | os.PathLike, env: Any = None, device: str = "c
     if algo not in ALGORITHMS:
         raise ValueError(f"{where}: unknown algorithm {algo!r}; known: {sorted(ALGORITHMS)}")
     cls = ALGORITHMS[algo]
-    if config.get("policy") not in cls.policy_aliases:  # SB3's class names equal their alias names
+    if config.get("policy") not in cls.policy_aliases:
         raise ValueError(
             f"{where}: unknown policy {config.get('policy')!r}; known: {sorted(cls.policy_aliases)}"
         )
@@ -151,6 +179,10 @@ def load_online_model(path: str | os.PathLike, env: Any = None, device: str = "c
     except (KeyError, ValueError, TypeError, NotImplementedError) as error:
         raise ValueError(f"{where}: unreadable spaces ({error})") from None
     policy_kwargs = resolve_policy_kwargs(config.get("policy_kwargs", {}), where)
+    inference = {}
+    if issubclass(cls, OffPolicyAlgorithm):
+        # no env to read the entropy target from, and a one-slot replay buffer: nothing trains on this model
+        inference = {"buffer_size": 1, "target_entropy": -float(np.prod(action_space.shape))}
     try:
         model = cls(
             policy=config["policy"],
@@ -158,10 +190,14 @@ def load_online_model(path: str | os.PathLike, env: Any = None, device: str = "c
             device=device,
             policy_kwargs=policy_kwargs,
             _init_setup_model=False,
+            **inference,
         )
         model.observation_space, model.action_space, model.n_envs = observation_space, action_space, 1
         model._setup_model()
-        model.policy.load_state_dict(tensors, strict=True)
+        aliases = _representatives(model.policy.state_dict())
+        if set(tensors) != set(aliases.values()):
+            raise ValueError(f"tensor names {sorted(set(tensors) ^ set(aliases.values()))} do not match")
+        model.policy.load_state_dict({name: tensors[rep] for name, rep in aliases.items()}, strict=True)
     except (RuntimeError, ValueError, TypeError, KeyError) as error:
         raise ValueError(f"{where}: its tensors do not fit the architecture it describes ({error})") from None
     model.num_timesteps = int(config.get("num_timesteps", 0))

@@ -35,8 +35,9 @@ def _installed_dir() -> Path | None:
         folder = importlib.resources.files(RECIPE_PACKAGE)
     except ModuleNotFoundError:
         return None
-    path = Path(str(folder))
-    return path if path.is_dir() else None
+    # a wheel installs the package as plain files; a zipped install would give no folder to hand to rl_zoo3
+    path = Path(str(folder)) if isinstance(folder, Path) else None
+    return path if path is not None and path.is_dir() else None
 
 
 def zoo_dir() -> Path:

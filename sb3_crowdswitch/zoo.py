@@ -6,7 +6,7 @@
 - ``awac`` registered in rl_zoo3's ``ALGOS`` (and an Optuna sampler for ``-optimize``), ``crowdsim`` imported so
   its environments are registered;
 - ``--algo awac`` by default; for ``train``, our recipe ``zoo/hyperparams/<algo>.yml`` as ``--conf-file`` when no
-  conf file is given; for ``enjoy`` / ``record_video``, ``-f logs`` (rl_zoo3's training folder) instead of
+  conf file is given (``awac``, and the online ``ppo``, ``sac``, ``tqc``); for ``enjoy`` / ``record_video``, ``-f logs`` (rl_zoo3's training folder) instead of
   ``rl-trained-agents``, which would try to download from the Hugging Face hub;
 - an offline-aware :class:`OfflineExperimentManager`: the recipe's ``dataset:`` block (ours, not rl_zoo3's) is
   turned into a local Minari dataset (built or reused by :func:`sb3_crowdswitch.training.recipe_dataset`) before
@@ -24,12 +24,18 @@ Hooks into rl_zoo3 (each set only for the duration of one command, then restored
 (in ``rl_zoo3``, ``rl_zoo3.utils`` and ``rl_zoo3.enjoy``) prepends the shield to the run's ``env_wrapper``.
 Called in-process, :func:`main` also sets ``sys.orig_argv`` so that ``command.txt`` records this command.
 
+Runs save rl_zoo3's zip and, beside it, ``<env>.safetensors``, a model file that loads without unpickling
+(:mod:`~sb3_crowdswitch.model_files` for AWAC, :mod:`~sb3_crowdswitch.online_models` for PPO / SAC / TQC); enjoy
+and record_video read that file (a bare zip only with ``--trust-zip``).
+
 Outputs keep rl_zoo3's layout: ``logs/awac/<env>_<n>/<env>.zip`` and ``logs/awac/<env>_<n>/<env>/{config.yml,
 args.yml, command.txt}``; videos go to ``<run>/videos/`` (``<run>/videos-shielded/`` with a shield).
 
 Examples::
 
     python -m sb3_crowdswitch.zoo train --env crowdsim/SquareCrossing-v0 -n 2500
+    python -m sb3_crowdswitch.zoo train --algo sac --env crowdsim/SquareCrossing-v0
+    python -m sb3_crowdswitch.zoo enjoy --algo sac --env crowdsim/SquareCrossing-v0 --shield-flow flow.pt -n 200
     python -m sb3_crowdswitch.zoo enjoy --env crowdsim/SquareCrossing-v0 --no-render -n 200
     python -m sb3_crowdswitch.zoo enjoy --env crowdsim/SquareCrossing-v0 --shield-flow flow.pt -n 200
     python -m sb3_crowdswitch.zoo record_video --env crowdsim/SquareCrossing-v0 --shield-flow flow.pt -n 100
@@ -68,7 +74,9 @@ except ImportError as error:  # pragma: no cover - depends on the optional extra
 
 from crowdsim import LinearPolicy, ORCAPolicy
 from sb3_crowdswitch.awac import AWAC
-from sb3_crowdswitch.model_files import SUFFIX, load_model, load_sb3_zip, save_model
+from sb3_crowdswitch.model_files import SUFFIX, ZIP_WARNING, load_model, load_sb3_zip, save_model
+from sb3_crowdswitch.online_models import ALGORITHMS as ONLINE_ALGORITHMS
+from sb3_crowdswitch.online_models import load_online_model, save_online_model
 from sb3_crowdswitch.recipes import zoo_dir
 from sb3_crowdswitch.training import recipe_dataset
 
@@ -195,10 +203,14 @@ class OfflineExperimentManager(ExperimentManager):
         return processed
 
     def save_trained_model(self, model: Any) -> None:
-        """rl_zoo3's zip, plus the same model as a model file beside it (loads without unpickling)."""
+        """rl_zoo3's zip, plus the same model as a model file beside it (loads without unpickling): AWAC's
+        :mod:`~sb3_crowdswitch.model_files` format, PPO / SAC / TQC :mod:`~sb3_crowdswitch.online_models`."""
         super().save_trained_model(model)
+        path = os.path.join(self.save_path, f"{self.env_name}{SUFFIX}")
         if self._is_awac():
-            save_model(model, os.path.join(self.save_path, f"{self.env_name}{SUFFIX}"))
+            save_model(model, path)
+        elif self.algo in ONLINE_ALGORITHMS:
+            save_online_model(model, path, env_id=self.env_name.gym_id)
 
     def _load_pretrained_agent(self, hyperparams: dict[str, Any], env: Any) -> Any:
         # AWAC.load(**kwargs) would only set a `dataset` attribute: load the conf's dataset explicitly
@@ -342,20 +354,41 @@ def _patched_item(mapping: dict, key: str, value: Any) -> Iterator[None]:
         mapping[key] = old
 
 
-def model_file_loader(trust_zip: bool = False) -> type:
-    """What rl_zoo3's enjoy / record_video get as ``ALGOS["awac"]``: its ``load`` reads the model file saved
-    beside the run's zip (no unpickling); a zip without one (e.g. ``best_model.zip``) only with ``trust_zip``."""
+def model_file_loader(trust_zip: bool = False, algo: str = ALGO_NAME) -> type:
+    """What rl_zoo3's enjoy / record_video get as ``ALGOS[algo]`` (``awac``, ``ppo``, ``sac`` or ``tqc``): its
+    ``load`` reads the model file saved beside the run's zip (no unpickling); a zip without one (e.g.
+    ``best_model.zip``, or a run of plain ``rl_zoo3.train``) only with ``trust_zip``."""
+    if algo != ALGO_NAME and algo not in ONLINE_ALGORITHMS:
+        raise ValueError(f"no model file format for {algo!r}; known: {[ALGO_NAME, *ONLINE_ALGORITHMS]}")
 
     class ModelFileLoader:
         @staticmethod
-        def load(path: str | os.PathLike, env: Any = None, device: Any = "auto", **kwargs: Any) -> AWAC:
+        def load(path: str | os.PathLike, env: Any = None, device: Any = "auto", **kwargs: Any) -> Any:
             model_file = Path(path).with_suffix(SUFFIX)
+            device = "cpu" if device == "auto" else device
             if model_file.is_file():
                 print(f"Loading {model_file} (model file, no unpickling)")
-                return load_model(model_file, env=env, device="cpu" if device == "auto" else device)
-            return load_sb3_zip(path, trust=trust_zip, env=env, device=device, **kwargs)
+                if algo == ALGO_NAME:
+                    return load_model(model_file, env=env, device=device)
+                return load_online_model(model_file, env=env, device=device)
+            if algo == ALGO_NAME:
+                return load_sb3_zip(path, trust=trust_zip, env=env, device=device, **kwargs)
+            if not trust_zip:
+                raise ValueError(
+                    ZIP_WARNING.format(path=path)
+                    + " Refusing to load it without an explicit trust option (--trust-zip)."
+                )
+            warnings.warn(ZIP_WARNING.format(path=path), UserWarning, stacklevel=2)
+            return ONLINE_ALGORITHMS[algo].load(path, env=env, device=device, **kwargs)
 
     return ModelFileLoader
+
+
+def _loader_patch(algo: str, trust_zip: bool) -> contextlib.AbstractContextManager:
+    """``ALGOS[algo]`` swapped for :func:`model_file_loader` where we have a model file format."""
+    if algo != ALGO_NAME and algo not in ONLINE_ALGORITHMS:
+        return contextlib.nullcontext()  # any other algorithm: rl_zoo3's own loading
+    return _patched_item(rl_zoo3.utils.ALGOS, algo, model_file_loader(trust_zip, algo))
 
 
 @contextlib.contextmanager
@@ -474,11 +507,11 @@ def _shield_envs(shield: dict[str, Any] | None) -> Iterator[None]:
 def enjoy(args: Sequence[str]) -> None:
     """``rl_zoo3.enjoy.enjoy()`` with AWAC registered, ``-f logs`` by default and the optional shield."""
     shield, trust_zip, rest = _split_shield_options(args)
-    full, _ = _defaults(rest, ("-f", "--folder"))
+    full, seen = _defaults(rest, ("-f", "--folder"))
     with (
         _argv("python -m sb3_crowdswitch.zoo enjoy", full),
         _shield_envs(shield),
-        _patched_item(rl_zoo3.utils.ALGOS, ALGO_NAME, model_file_loader(trust_zip)),
+        _loader_patch(seen.algo, trust_zip),
     ):
         rl_zoo3.enjoy.enjoy()
 
@@ -520,7 +553,7 @@ def record_video(args: Sequence[str]) -> None:
     with (
         _argv("python -m sb3_crowdswitch.zoo record_video", full),
         _shield_envs(shield),
-        _patched_item(rl_zoo3.utils.ALGOS, ALGO_NAME, model_file_loader(trust_zip)),
+        _loader_patch(seen.algo, trust_zip),
     ):
         runpy.run_module("rl_zoo3.record_video", run_name="__main__")
 
@@ -528,8 +561,8 @@ def record_video(args: Sequence[str]) -> None:
 USAGE = """usage: python -m sb3_crowdswitch.zoo {train,enjoy,record_video} [rl_zoo3 arguments]
 
 rl_zoo3's train / enjoy / record_video with AWAC registered (--algo awac by default), the crowdsim envs and
-zoo/hyperparams/awac.yml as default conf file. enjoy and record_video also take --shield-flow PATH
-(see `python -m sb3_crowdswitch.zoo enjoy --help`).
+zoo/hyperparams/<algo>.yml as default conf file (awac, ppo, sac, tqc). enjoy and record_video also take
+--shield-flow PATH (see `python -m sb3_crowdswitch.zoo enjoy --help`).
 """
 
 

@@ -191,3 +191,77 @@ def test_python_m_entry_point_shielded(run_dir, flow_file):
     )
     assert done.returncode == 0, done.stderr[-2000:]
     assert "Shield: the fallback drove" in done.stdout
+
+
+# ------------------------------------------------------------------------ online recipes (PPO, SAC, TQC)
+# a few hundred steps with small batches: enough to exercise the recipe end to end, not to learn
+ONLINE_FAST = {
+    "sac": ["learning_starts:100", "batch_size:32", "gradient_steps:1"],
+    "ppo": ["n_envs:2", "n_steps:64", "batch_size:64", "n_epochs:1"],
+}
+
+
+def test_rl_zoo3_command_line_trains_the_sac_recipe_and_the_model_is_shielded(tmp_path, flow_file):
+    """The command of docs/agents.md, as written, then the saved model behind SwitchingPolicy."""
+    from stable_baselines3 import SAC
+
+    from sb3_crowdswitch import FlowAdministrator, SwitchingPolicy
+    from sb3_crowdswitch.recipes import zoo_dir
+
+    command = [sys.executable, "-m", "rl_zoo3.train", "--algo", "sac", "--env", ENV_ID]
+    command += ["--gym-packages", "crowdsim", "-conf", str(zoo_dir() / "hyperparams" / "sac.yml")]
+    command += ["-n", "300", "--seed", "0", "--eval-freq", "-1", "--num-threads", "1", "-f", "logs"]
+    command += ["-params", *ONLINE_FAST["sac"]]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    done = subprocess.run(command, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    run = tmp_path / "logs" / "sac" / f"{RUN_NAME}_1"
+    config = read_yaml(run / RUN_NAME / "config.yml")
+    assert config["policy"] == "MultiInputPolicy" and "RelationalGraphExtractor" in config["policy_kwargs"]
+    monitor = (run / "0.monitor.csv").read_text().splitlines()
+    assert monitor[1].split(",")[-1] == "is_success"  # success is traced per episode
+
+    model = SAC.load(run / f"{RUN_NAME}.zip", device="cpu")  # made by this test: trusted
+    assert type(model.policy.actor.features_extractor).__name__ == "RelationalGraphExtractor"
+    policy = SwitchingPolicy(model, FlowAdministrator.load(flow_file))
+    vector = gym.make_vec(ENV_ID, num_envs=3, vectorization_mode="vector_entry_point")
+    observation, _ = vector.reset(seed=1000)
+    actions, _ = policy.predict(observation, deterministic=True)
+    assert actions.shape == (3, 2) and np.isfinite(actions).all() and policy.last_active.shape == (3,)
+    vector.close()
+
+
+def test_zoo_entry_trains_ppo_with_a_model_file_then_enjoys_and_records_it_shielded(
+    tmp_path, flow_file, capsys, monkeypatch
+):
+    from sb3_crowdswitch.online_models import load_online_model
+
+    monkeypatch.chdir(tmp_path)
+    threads = torch.get_num_threads()
+    args = ["train", "--algo", "ppo", "--env", ENV_ID, "-n", "256", "--seed", "0", "--eval-freq", "-1"]
+    try:
+        assert zoo.main([*args, "--num-threads", "1", "-params", *ONLINE_FAST["ppo"]]) == 0
+    finally:
+        torch.set_num_threads(threads)
+    run = tmp_path / "logs" / "ppo" / f"{RUN_NAME}_1"
+    assert (
+        Path(read_yaml(run / RUN_NAME / "args.yml")["conf_file"]).name == "ppo.yml"
+    )  # our recipe by default
+    model = load_online_model(run / f"{RUN_NAME}.safetensors")
+    assert model.n_envs == 1 and model.num_timesteps >= 256
+    capsys.readouterr()
+    base = ["--algo", "ppo", "--env", ENV_ID, "--exp-id", "1", "-n", "20", "--shield-flow", str(flow_file)]
+    assert zoo.main(["enjoy", *base, "--no-render", "--shield-threshold=-1e9"]) == 0
+    out = capsys.readouterr().out
+    assert "model file, no unpickling" in out and "Shield: the fallback drove 20/20 steps" in out
+    assert zoo.main(["record_video", *base]) == 0
+    clips = list((run / "videos-shielded").glob("*.mp4"))
+    assert len(clips) == 1 and clips[0].stat().st_size > 0
+
+
+def test_online_zip_without_a_model_file_needs_trust(tmp_path):
+    loader = zoo.model_file_loader(trust_zip=False, algo="sac")
+    with pytest.raises(ValueError, match="explicit trust option"):
+        loader.load(tmp_path / "missing.zip")
+    with pytest.raises(ValueError, match="no model file format"):
+        zoo.model_file_loader(algo="dqn")

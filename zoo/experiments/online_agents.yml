@@ -7,7 +7,9 @@ presets:
     algos: [ppo, sac, tqc]
     seed: 0
     n_timesteps: {}            # algo -> steps; absent: the recipe's n_timesteps
-    shield_settings: [paper, calibrated, local, local_ensemble]   # entries of zoo/hyperparams/flow.yml
+    # entries of zoo/hyperparams/flow.yml: the paper's rule and our best (the two the reproduction's random
+    # switching is matched to); calibrated and local are left out to keep the study's evaluation short
+    shield_settings: [paper, local_ensemble]
   quick:
     algos: [ppo, sac, tqc]
     seed: 0

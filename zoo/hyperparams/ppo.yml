@@ -7,7 +7,7 @@
 # Budget: not yet measured.
 crowdsim/SquareCrossing-v0:
   policy: MultiInputPolicy
-  n_timesteps: 300000
+  n_timesteps: 200000
   n_envs: 8
   n_steps: 256
   batch_size: 256

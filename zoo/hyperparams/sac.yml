@@ -6,7 +6,7 @@
 # Budget: not yet measured.
 crowdsim/SquareCrossing-v0:
   policy: MultiInputPolicy
-  n_timesteps: 30000
+  n_timesteps: 20000
   learning_rate: 1.0e-3
   buffer_size: 100000
   batch_size: 128
