@@ -421,3 +421,16 @@ def test_lidar_scan_is_what_pymunk_reports_for_every_ray(scenario):
         np.testing.assert_array_equal(ranges, expected)
         obstacle_returns += int((hit & (labels == -1)).sum())
     assert (obstacle_returns > 0) == (scenario == "PillarCrossing")  # the pillar was in the rays' way
+
+
+def test_a_copied_wrapper_draws_from_its_own_generator():
+    import copy
+
+    env = PerceivedCrowd(gym.make("crowdsim/CircleCrossing-v0"), level="harsh")
+    env.reset(seed=1002)
+    twin = copy.deepcopy(env)
+    assert twin._rng is not env._rng and not np.array_equal(twin._rng_handle, env._rng_handle)
+    for _ in range(6):
+        ours, *_ = env.step(np.array([0.5, 0.1]))
+        theirs, *_ = twin.step(np.array([0.5, 0.1]))
+        np.testing.assert_array_equal(ours["humans"], theirs["humans"])

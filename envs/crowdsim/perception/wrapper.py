@@ -128,6 +128,16 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
         self._sites = np.zeros((0, 2))
         self._episodes = 0
 
+    def __getstate__(self) -> dict:
+        # the handle holds addresses into this object's generator: a copy or an unpickled wrapper gets its own
+        state = self.__dict__.copy()
+        del state["_rng_handle"]
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._rng_handle = generator_handle(self._rng)
+
     # -- gymnasium ----------------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
