@@ -110,7 +110,7 @@ def build_observation(
     robot = np.empty((batch, ROBOT_DIM), dtype=np.float32)
     humans = np.zeros((batch, max_humans, HUMAN_DIM), dtype=np.float32)
     mask = np.zeros((batch, max_humans), dtype=np.float32)
-    _fill_crowd(positions, velocities, radii, robot_goal, robot_v_pref, cos, sin, robot, humans, mask)
+    fill_crowd_rows(positions, velocities, radii, robot_goal, robot_v_pref, cos, sin, robot, humans, mask)
     obs = {"robot": robot, "humans": humans, "mask": mask}
     if max_segments > 0:
         obs["obstacles"], obs["obstacle_mask"] = _segments_in_goal_frame(
@@ -120,10 +120,13 @@ def build_observation(
 
 
 @njit(cache=True)
-def _fill_crowd(
+def fill_crowd_rows(
     positions, velocities, radii, robot_goal, robot_v_pref, cos, sin, robot, humans, mask
 ) -> None:
-    """Write the robot row and the human rows (CrowdNav's rotation, in float64, stored as float32)."""
+    """Write the robot rows and the human rows (CrowdNav's rotation, in float64, stored as float32) of a batch
+    from world-frame positions/velocities (B, 1 + n, 2), radii (B, 1 + n), goals (B, 2), v_prefs (B,) and the
+    goal frame's ``cos``/``sin`` (B,) (:func:`goal_frame`), into ``robot`` (B, 6), ``humans`` (B, >= n, 7)
+    and ``mask`` (B, >= n); rows beyond n are left as they are. The one writer of the observation's layout."""
     R, H = RobotColumn, HumanColumn
     for b in range(positions.shape[0]):
         px, py, c, s = positions[b, 0, 0], positions[b, 0, 1], cos[b], sin[b]

@@ -12,7 +12,7 @@ from numba import njit
 from scipy.optimize import linear_sum_assignment
 
 from crowdsim.batch import CrowdBatch
-from crowdsim.observation import HUMAN_DIM, _fill_crowd
+from crowdsim.observation import HUMAN_DIM, fill_crowd_rows
 from crowdsim.perception._rng import generator_from, generator_handle
 from crowdsim.perception.detector import (
     Detections,
@@ -420,7 +420,7 @@ def _crowd_rows(robot, robot_velocity, robot_radius, goal, angle, positions, vel
         all_radii[0, 1 + row] = radii[order[row]]
     cos, sin = np.full(1, math.cos(angle)), np.full(1, math.sin(angle))
     robot_row = np.empty((1, 6), dtype=np.float32)  # the env's robot row stands: only the crowd is perceived
-    _fill_crowd(
+    fill_crowd_rows(
         all_positions,
         all_velocities,
         all_radii,
