@@ -82,8 +82,8 @@ def _fit_flows(settings: Preset | dict, cache: Cache, progress: bool = False) ->
     """The administrators of the preset's first seed, fitted unless cached: ``{setting: (admin, key)}``."""
     graph = _stage_outputs(settings, cache, ("dataset", "flow"), progress)
     flows = {}
-    for (_, setting), key in graph.flows.items():
-        flows[setting] = (load_flow(cache, graph.tasks[key].outputs[0]), key)
+    for (seed, setting), key in graph.flows.items():
+        flows[setting] = (load_flow(cache, graph.flow_file(seed, setting)), key)
         print(f"  flow {setting}: threshold {flows[setting][0].threshold:.3f}", flush=True)
     return flows
 
@@ -225,10 +225,7 @@ def run(
     for scenario, methods in found.results.items():
         for method, m in methods.items():
             _report(scenario, method, m)
-    flows = {
-        s: (load_flow(cache, graph.tasks[graph.flows[seed, s]].outputs[0]), graph.flows[seed, s])
-        for s in graph.settings
-    }
+    flows = {s: (load_flow(cache, graph.flow_file(seed, s)), graph.flows[seed, s]) for s in graph.settings}
     start = time.perf_counter()
     figures = _figures(out, chosen, found.episodes, flows)
     timings["figures"] = time.perf_counter() - start

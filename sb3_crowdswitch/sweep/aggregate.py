@@ -110,10 +110,11 @@ def summarize_changes(per_seed: dict[int, SeedResults]) -> dict[str, dict[str, d
     }
 
 
-def _pm(cell: dict) -> str:
+def _pm(cell: dict, seeds: int) -> str:
+    """``mean ± std``, with the number of seeds behind it when some had no value (no success: no time)."""
     if cell["n"] == 0:
         return "-"
-    return f"{cell['mean']:.3f} ± {cell['std']:.3f}"
+    return f"{cell['mean']:.3f} ± {cell['std']:.3f}" + ("" if cell["n"] == seeds else f" (n={cell['n']})")
 
 
 def render_sweep_tables(summary: dict, changes: dict, per_seed: dict[int, SeedResults], meta: dict) -> str:
@@ -135,14 +136,16 @@ def render_sweep_tables(summary: dict, changes: dict, per_seed: dict[int, SeedRe
             "|" + "---|" * (len(columns) + 1),
         ]
         for method, m in methods.items():
-            cells = [_pm(m[c]) if c in m else "-" for c in columns]
+            cells = [_pm(m[c], len(seeds)) if c in m else "-" for c in columns]
             lines.append(f"| {method} | " + " | ".join(cells) + " |")
         lines.append("")
     lines += ["## Outcome changes against learning-only (mean ± std over seeds)", ""]
     lines += ["| scenario | method | " + " | ".join(OUTCOMES) + " |", "|---|---|---|---|---|---|"]
     for scenario, methods in changes.items():
         for method, c in methods.items():
-            lines.append(f"| {scenario} | {method} | " + " | ".join(_pm(c[k]) for k in OUTCOMES) + " |")
+            lines.append(
+                f"| {scenario} | {method} | " + " | ".join(_pm(c[k], len(seeds)) for k in OUTCOMES) + " |"
+            )
     lines += ["", "## Success per seed", ""]
     lines += ["| scenario | method | " + " | ".join(f"seed {s}" for s in seeds) + " |"]
     lines.append("|---|---|" + "---|" * len(seeds))

@@ -12,7 +12,7 @@ from __future__ import annotations
 import multiprocessing
 import os
 from collections.abc import Iterable
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import Any
 
 from tqdm.auto import tqdm
@@ -112,7 +112,8 @@ class LocalExecutor:
                     context = multiprocessing.get_context("spawn")
                     pool = ProcessPoolExecutor(worker_count(self.workers, len(pending)), mp_context=context)
                 futures = {pool.submit(run_task, t, storage): t for t in runnable}
-                for future, task in futures.items():
+                for future in as_completed(futures):
+                    task = futures[future]
                     try:
                         bar.finished(future.result())
                     except Exception as error:
@@ -161,10 +162,12 @@ class RayExecutor:
         """Connect (or start); True if this call started the connection and must shut it down."""
         if self.ray.is_initialized():
             return False
-        options: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
+        options: dict[str, Any] = {"log_to_driver": False}  # the driver prints one line per task instead
         if self.address is None:
             # Ray lowers its workers' priority (nice 15) by default; a sweep's workers are the work itself
-            options.update(num_cpus=self.num_cpus, _system_config={"worker_niceness": 0})
+            options.update(
+                num_cpus=self.num_cpus, include_dashboard=False, _system_config={"worker_niceness": 0}
+            )
         self.ray.init(address=self.address, **options)
         return True
 

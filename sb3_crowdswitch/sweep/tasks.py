@@ -147,9 +147,9 @@ class Graph:
         self.tasks.setdefault(task.key, task)
         return task.key
 
-    def flow_file(self, seed: int, setting: str) -> Path:
-        task = self.tasks[self.flows[seed, setting]]
-        return Path(task.outputs[0])
+    def flow_file(self, seed: int, setting: str) -> str:
+        """The administrator file of ``seed`` and ``setting`` (under the cache folder)."""
+        return self.tasks[self.flows[seed, setting]].outputs[0]
 
 
 def flow_recipe(preset: Preset) -> tuple[dict, list[str]]:
