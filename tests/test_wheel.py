@@ -114,8 +114,9 @@ def test_installed_wheel_reads_every_recipe(tmp_path):
     assert len(lines) == 2 + len(recipes.RECIPE_FILES) + 1
     assert "circle_crossing" in lines[-1]
 
-    # `crowdswitch reproduce --preset quick` until it has read its preset and the AWAC recipe (the dataset stage
-    # is done and training starts); then it is stopped
+    # `crowdswitch reproduce --preset quick` until it has read its preset and the AWAC recipe (its first stage
+    # starts); then it is stopped: the stages themselves are test_reproduce's, and a fresh install would first
+    # compile the simulator's kernels
     reproduce = [python, "-m", "sb3_crowdswitch.cli", "reproduce", "--preset", "quick", "--no-progress"]
     env["MINARI_DATASETS_PATH"] = str(tmp_path / "datasets")
     with subprocess.Popen(
@@ -130,11 +131,12 @@ def test_installed_wheel_reads_every_recipe(tmp_path):
         try:
             for line in process.stdout:
                 seen.append(line)
-                if "stage train ..." in line:
+                if "stage dataset ..." in line:
                     break
         finally:
             process.kill()
-    assert any("stage dataset:" in line for line in seen), "".join(seen)[-3000:]
+    assert any("preset 'quick'" in line for line in seen), "".join(seen)[-3000:]
+    assert "stage dataset ..." in seen[-1], "".join(seen)[-3000:]
     done = subprocess.run(
         [python, "-m", "sb3_crowdswitch.zoo", "train", "--help"],
         cwd=run_dir,

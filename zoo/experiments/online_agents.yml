@@ -7,9 +7,9 @@ presets:
     algos: [ppo, sac, tqc]
     seed: 0
     n_timesteps: {}            # algo -> steps; absent: the recipe's n_timesteps
-    # entries of zoo/hyperparams/flow.yml: the paper's rule and our best (the two the reproduction's random
-    # switching is matched to); calibrated and local are left out to keep the study's evaluation short
-    shield_settings: [paper, local_ensemble]
+    # entries of zoo/hyperparams/flow.yml; only the paper's rule: on the shared 2-core machine the study's
+    # evaluation had to stay short (add calibrated, local, local_ensemble to measure them too)
+    shield_settings: [paper]
   quick:
     algos: [ppo, sac, tqc]
     seed: 0

@@ -3,7 +3,9 @@
 # policy_kwargs is evaluated by rl_zoo3 (its schema): importlib.import_module reaches our graph extractor
 # without extra --gym-packages. ProgressReward adds 1 per metre towards the goal (the sparse CrowdNav reward
 # alone is almost never reached by exploration); evaluation reads the env's own is_success.
-# Budget: not yet measured.
+# Budget: 20,000 env steps; 1121 s wall on one thread of the shared, loaded 2-core machine (load average
+# 8-11): over the 15-minute budget there. Deterministic success on the 500 square-crossing test cases: 0.954
+# (seed 0; docs/agents.md).
 crowdsim/SquareCrossing-v0:
   policy: MultiInputPolicy
   n_timesteps: 20000
