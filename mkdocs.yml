@@ -57,6 +57,7 @@ nav:
       - AWAC: awac.md
       - Datasets: datasets.md
       - Administrator and shield: shield.md
+      - Agents to shield (PPO, SAC, TQC): agents.md
       - On a robot (ROS 2): ros.md
       - Perceived crowds: perception.md
   - Reproduction:
