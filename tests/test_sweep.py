@@ -7,6 +7,9 @@ import dataclasses
 import hashlib
 import importlib.util
 import json
+import os
+import shutil
+import subprocess
 import sys
 
 import numpy as np
@@ -203,3 +206,24 @@ def _contents(root, tasks) -> dict[str, str]:
                 digest.update(key.encode() + np.ascontiguousarray(arrays[key]).tobytes())
             digests[name] = digest.hexdigest()
     return digests
+
+
+@pytest.mark.skipif(not HAS_RAY, reason=NO_RAY)
+@pytest.mark.skipif(shutil.which("ss") is None, reason="needs `ss` (iproute2) to list listening sockets")
+def test_private_ray_instance_listens_on_loopback_only():
+    executor = make_executor("ray", num_cpus=1)
+    assert executor._init()
+    try:
+        ray = executor.ray
+        assert ray.get(ray.remote(lambda: 1).remote()) == 1
+        listening = subprocess.run(["ss", "-Hltnp"], capture_output=True, text=True, check=True).stdout
+        ray_sockets = [
+            line.split()[3]
+            for line in listening.splitlines()
+            if any(name in line for name in ("raylet", "gcs_server", "ray::", f"pid={os.getpid()},"))
+        ]
+    finally:
+        ray.shutdown()
+    assert ray_sockets, "no Ray socket found"
+    outside = [addr for addr in ray_sockets if not addr.rsplit(":", 1)[0].strip("[]").endswith("127.0.0.1")]
+    assert not outside, f"Ray listens beyond loopback: {outside}"

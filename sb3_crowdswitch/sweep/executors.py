@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import sys
 from collections.abc import Iterable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import Any
@@ -135,6 +136,19 @@ class LocalExecutor:
             failed.add(task.key)
 
 
+def _loopback_only() -> None:
+    """Keep a private Ray instance on 127.0.0.1: with its "cluster" mode off (the mode Ray uses on macOS and
+    Windows) Ray takes the loopback address as the node's and its servers listen there only; otherwise it
+    swaps 127.0.0.1 for the machine's address and listens on every interface. The variable is read when ray
+    is imported, here and in the processes it starts (they inherit it)."""
+    os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+    ray_module = sys.modules.get("ray")
+    if ray_module is not None:  # imported before: its constant was read already
+        ray_module._private.ray_constants.ENABLE_RAY_CLUSTER = (
+            os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] != "0"
+        )
+
+
 def import_ray():
     """Ray, or an ImportError that says how to install it."""
     try:
@@ -154,6 +168,8 @@ class RayExecutor:
     """
 
     def __init__(self, address: str | None = None, num_cpus: int | None = None) -> None:
+        if address is None:
+            _loopback_only()
         self.ray = import_ray()
         self.address = address
         self.num_cpus = num_cpus
@@ -166,7 +182,10 @@ class RayExecutor:
         if self.address is None:
             # Ray lowers its workers' priority (nice 15) by default; a sweep's workers are the work itself
             options.update(
-                num_cpus=self.num_cpus, include_dashboard=False, _system_config={"worker_niceness": 0}
+                num_cpus=self.num_cpus,
+                include_dashboard=False,
+                _node_ip_address="127.0.0.1",
+                _system_config={"worker_niceness": 0},
             )
         self.ray.init(address=self.address, **options)
         return True
