@@ -41,6 +41,15 @@ def _reproduce(args: argparse.Namespace) -> int:
         storage=args.storage,
         num_cpus=args.num_cpus,
     )
+    out = Path(args.out)
+    if args.with_perception:
+        from sb3_crowdswitch.perception_study import run as run_perception
+
+        run_perception(out / "perception", preset=args.preset, reuse=out, progress=not args.no_progress)
+    if args.with_online_agents:
+        from sb3_crowdswitch.online_agents import run_online_agents
+
+        run_online_agents(out, args.preset, cache_dir=out / "cache", progress=not args.no_progress)
     return 0
 
 
@@ -166,6 +175,16 @@ def build_parser() -> argparse.ArgumentParser:
     reproduce.add_argument("--preset", default="paper", choices=_preset_names())
     reproduce.add_argument("--seed", type=int, default=None, help="the seed (default: the preset's)")
     reproduce.add_argument("--no-progress", action="store_true", help="no progress bars")
+    reproduce.add_argument(
+        "--with-perception",
+        action="store_true",
+        help="then Table II in circle crossing under each perception level (OUT/perception/)",
+    )
+    reproduce.add_argument(
+        "--with-online-agents",
+        action="store_true",
+        help="then train PPO/SAC/TQC from zoo/hyperparams and evaluate them (and AWAC) raw and shielded",
+    )
     _execution_options(reproduce)
     reproduce.set_defaults(handler=_reproduce)
 

@@ -158,3 +158,27 @@ def test_reproduce_runs_one_seed(tmp_path):
     with pytest.raises(ValueError, match="crowdswitch sweep"):
         run(tmp_path, preset="tiny", progress=False)  # refused before any work
     assert not (tmp_path / "cache").exists()
+
+
+def test_reproduce_options_run_the_perception_and_online_agents_stages(tmp_path, monkeypatch):
+    from sb3_crowdswitch import cli, online_agents, perception_study, reproduce
+
+    calls = []
+    monkeypatch.setattr(
+        reproduce, "run", lambda out, **kw: calls.append(("reproduce", Path(out), kw["preset"]))
+    )
+    monkeypatch.setattr(
+        perception_study, "run", lambda out, preset, reuse, progress: calls.append(("perception", out, reuse))
+    )
+    monkeypatch.setattr(
+        online_agents,
+        "run_online_agents",
+        lambda out, preset, cache_dir, progress: calls.append(("online", out)),
+    )
+    out = tmp_path / "out"
+    assert cli.main(["reproduce", "--out", str(out), "--preset", "quick", "--no-progress"]) == 0
+    assert [c[0] for c in calls] == ["reproduce"]
+    calls.clear()
+    args = ["reproduce", "--out", str(out), "--preset", "quick", "--with-perception", "--with-online-agents"]
+    assert cli.main([*args, "--no-progress"]) == 0
+    assert calls == [("reproduce", out, "quick"), ("perception", out / "perception", out), ("online", out)]
