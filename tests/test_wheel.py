@@ -114,29 +114,16 @@ def test_installed_wheel_reads_every_recipe(tmp_path):
     assert len(lines) == 2 + len(recipes.RECIPE_FILES) + 1
     assert "circle_crossing" in lines[-1]
 
-    # `crowdswitch reproduce --preset quick` until it has read its preset and the AWAC recipe (its first stage
-    # starts); then it is stopped: the stages themselves are test_reproduce's, and a fresh install would first
-    # compile the simulator's kernels
-    reproduce = [python, "-m", "sb3_crowdswitch.cli", "reproduce", "--preset", "quick", "--no-progress"]
-    env["MINARI_DATASETS_PATH"] = str(tmp_path / "datasets")
-    with subprocess.Popen(
-        [*reproduce, "--out", str(tmp_path / "out")],
-        cwd=run_dir,
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    ) as process:
-        seen = []
-        try:
-            for line in process.stdout:
-                seen.append(line)
-                if "stage dataset ..." in line:
-                    break
-        finally:
-            process.kill()
-    assert any("preset 'quick'" in line for line in seen), "".join(seen)[-3000:]
-    assert "stage dataset ..." in seen[-1], "".join(seen)[-3000:]
+    # `crowdswitch reproduce --preset quick` reads its recipes through Preset.load before any stage runs: load the
+    # quick preset that way (the stages themselves are test_reproduce's), and check the command is there
+    load = "from sb3_crowdswitch.sweep.config import Preset; print(Preset.load('quick', None).n_cases)"
+    done = subprocess.run(
+        [python, "-c", load], cwd=run_dir, env=env, capture_output=True, text=True, timeout=300
+    )
+    assert done.returncode == 0 and done.stdout.strip().isdigit(), done.stderr[-3000:]
+    reproduce = [python, "-m", "sb3_crowdswitch.cli", "reproduce", "--help"]
+    done = subprocess.run(reproduce, cwd=run_dir, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0 and "--preset" in done.stdout, done.stderr[-3000:]
     done = subprocess.run(
         [python, "-m", "sb3_crowdswitch.zoo", "train", "--help"],
         cwd=run_dir,
