@@ -483,16 +483,6 @@ def run_online_agents(
     return document
 
 
-def add_reproduce_option(parser: argparse.ArgumentParser) -> None:
-    """Add ``--with-online-agents`` to ``crowdswitch reproduce``'s parser; when set, the reproduction calls
-    ``run_online_agents(out, preset, cache_dir=out / "cache", progress=...)`` after its own stages."""
-    parser.add_argument(
-        "--with-online-agents",
-        action="store_true",
-        help="also train PPO/SAC/TQC from zoo/hyperparams and evaluate them (and AWAC) raw and shielded",
-    )
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m sb3_crowdswitch.online_agents",
