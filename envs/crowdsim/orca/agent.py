@@ -7,6 +7,8 @@ environment, and each agent's result is independent of the batch it is computed 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from crowdsim.orca.geometry import kernel
@@ -86,6 +88,14 @@ def agent_velocity(
     rx, ry, fail = linear_program2(lines, n, speed, pref[b, i, 0], pref[b, i, 1], False)
     if fail < n:
         rx, ry = linear_program3(lines, n, n_obst, fail, speed, rx, ry, proj)
+    # Deliberate addition: a line through the disk's edge makes LP1 take the square root of a rounded
+    # discriminant, which can put the result ~sqrt(eps) outside the disk (1.5e-8 m/s at max speed 0, found by
+    # the fuzz test); bring such results back to the speed limit. Ordinary rounding (ulps) is left alone.
+    sq = rx * rx + ry * ry
+    limit = speed * (1.0 + 1e-12) + 1e-12
+    if sq > limit * limit:
+        norm = math.sqrt(sq)
+        rx, ry = rx / norm * speed, ry / norm * speed
     return rx, ry, n, n_obst, fail
 
 
