@@ -7,10 +7,13 @@ it with :func:`limit_norm` (a vector longer than 1 is scaled back to norm 1, kee
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["ACTION_SHAPE", "check_actions", "limit_norm"]
+__all__ = ["ACTION_SHAPE", "check_actions", "limit_norm", "limit_norm_xy"]
 
 ACTION_SHAPE = (2,)
 
@@ -52,3 +55,11 @@ def limit_norm(actions: NDArray[np.float64]) -> NDArray[np.float64]:
     norms = np.hypot(actions[..., 0], actions[..., 1])
     scale = np.where(norms > 1.0, 1.0 / np.maximum(norms, 1e-12), 1.0)
     return actions * scale[..., None]
+
+
+@njit(cache=True)
+def limit_norm_xy(x: float, y: float) -> tuple[float, float]:
+    """:func:`limit_norm` of one action (x, y), for compiled callers."""
+    norm = math.hypot(x, y)
+    scale = 1.0 / max(norm, 1e-12) if norm > 1.0 else 1.0
+    return x * scale, y * scale

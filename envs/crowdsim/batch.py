@@ -26,7 +26,7 @@ import numpy as np
 from numba import njit
 
 from crowdsim import orca
-from crowdsim.actions import check_actions
+from crowdsim.actions import check_actions, limit_norm_xy
 from crowdsim.observation import build_observation, goal_frame
 from crowdsim.orca.agent import new_velocities
 from crowdsim.outcomes import COLLISION, OUTCOMES, RUNNING, SUCCESS, TIMEOUT, judge_step
@@ -345,11 +345,8 @@ def _plan_step(
         out,
     )
     for b in range(n_envs):
-        # the action (norm limited to 1, as crowdsim.actions.limit_norm) rotated to the world frame
-        x, y = actions[b, 0], actions[b, 1]
-        norm = math.hypot(x, y)
-        scale = 1.0 / max(norm, 1e-12) if norm > 1.0 else 1.0
-        x, y = x * scale, y * scale
+        # the action, norm limited to 1, rotated to the world frame
+        x, y = limit_norm_xy(actions[b, 0], actions[b, 1])
         out[b, 0, 0] = (x * cos[b] - y * sin[b]) * v_prefs[b, 0]
         out[b, 0, 1] = (x * sin[b] + y * cos[b]) * v_prefs[b, 0]
 
