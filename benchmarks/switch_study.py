@@ -32,7 +32,7 @@ import numpy as np
 from crowdsim.policies import ORCAPolicy
 from sb3_crowdswitch.evaluation import metrics, run_method
 from sb3_crowdswitch.flows import make_administrator
-from sb3_crowdswitch.observations import SpaceFitted
+from sb3_crowdswitch.model_view import SpaceFitted
 from sb3_crowdswitch.recipes import load_recipe, preset
 from sb3_crowdswitch.reproduce import Cache, trained_model
 from sb3_crowdswitch.shield import SwitchingPolicy

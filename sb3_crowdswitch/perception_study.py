@@ -37,7 +37,7 @@ from crowdsim.render import plot_trajectory  # noqa: E402
 from crowdsim.rollout import Episode, case_seeds  # noqa: E402
 from sb3_crowdswitch.evaluation import metrics  # noqa: E402
 from sb3_crowdswitch.flows import load_administrator, make_administrator  # noqa: E402
-from sb3_crowdswitch.observations import SpaceFitted  # noqa: E402
+from sb3_crowdswitch.model_view import SpaceFitted  # noqa: E402
 from sb3_crowdswitch.recipes import load_recipe  # noqa: E402
 from sb3_crowdswitch.recipes import preset as load_preset  # noqa: E402
 from sb3_crowdswitch.reproduce import Cache, Stages, _fit_flows, _fmt, _jsonable, trained_model  # noqa: E402

@@ -78,14 +78,16 @@ from sb3_crowdswitch.model_files import SUFFIX, ZIP_WARNING, load_model, load_sb
 from sb3_crowdswitch.online_models import ALGORITHMS as ONLINE_ALGORITHMS
 from sb3_crowdswitch.online_models import load_online_model, save_online_model
 from sb3_crowdswitch.recipes import zoo_dir
+from sb3_crowdswitch.shield.protocols import Fallback
 from sb3_crowdswitch.training import recipe_dataset
 
 ALGO_NAME = "awac"
 #: dotted path rl_zoo3's ``env_wrapper`` mechanism imports the shield from
 SHIELD_WRAPPER = "sb3_crowdswitch.zoo.flow_shield"
 COMMANDS = ("train", "enjoy", "record_video")
-#: the fallbacks ``flow_shield(fallback=...)`` may name (a recipe is a file: it names no class to import)
-FALLBACKS = {
+#: the fallbacks ``flow_shield(fallback=...)`` may name (a recipe is a file: it names no class to import); each
+#: makes a :class:`~sb3_crowdswitch.shield.Fallback`
+FALLBACKS: dict[str, Callable[[], Fallback]] = {
     "orca": ORCAPolicy,
     "linear": LinearPolicy,
     "crowdsim.ORCAPolicy": ORCAPolicy,
@@ -265,7 +267,7 @@ class ShieldLog(gym.Wrapper):
         super().close()
 
 
-def _fallback(name: str) -> Any:
+def _fallback(name: str) -> Fallback:
     if name not in FALLBACKS:
         raise ValueError(f"unknown fallback {name!r}; known: {sorted(FALLBACKS)}")
     return FALLBACKS[name]()

@@ -2,7 +2,7 @@ import gymnasium as gym
 import numpy as np
 
 import crowdsim  # noqa: F401
-from sb3_crowdswitch.observations import SpaceFitted, fit_to_space
+from sb3_crowdswitch.model_view import SpaceFitted, fit_to_space
 
 SPACE = gym.make("crowdsim/CircleCrossing-v0").observation_space  # 5 pedestrian slots
 

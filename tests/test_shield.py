@@ -173,14 +173,15 @@ def test_thresholds_come_from_the_administrator_unless_given(flow_admin):
 
 
 # --------------------------------------------------------------------------------------------- shield
-def test_shield_is_an_action_wrapper_with_info_each_step(flow_admin):
+def test_shield_is_a_wrapper_with_info_each_step(flow_admin):
     shield = SwitchingShield(gym.make(ENV_ID), flow_admin)
-    assert isinstance(shield, gym.ActionWrapper)
+    assert isinstance(shield, gym.Wrapper) and isinstance(shield, gym.utils.RecordConstructorArgs)
+    assert shield.spec.additional_wrappers[-1].name == "SwitchingShield"  # gymnasium records the wrapper
     infos = run_episode(shield, lambda obs: np.array([1.0, 0.0], dtype=np.float32))
     for info in infos:
         assert_shield_info(info)
     assert infos[-1]["shield"]["fallback_steps"] == sum(i["shield"]["active"] for i in infos[1:])
-    with pytest.raises(RuntimeError, match="reset"):
+    with pytest.raises(gym.error.ResetNeeded, match="reset"):
         SwitchingShield(gym.make(ENV_ID), flow_admin).step(np.zeros(2, dtype=np.float32))
 
 

@@ -164,6 +164,42 @@ def _segments_in_goal_frame(segments, robot_pos, cos, sin, max_segments):
     return out, mask
 
 
+def as_batch(observation: dict, dtype: np.dtype | type | None = None) -> tuple[dict[str, np.ndarray], bool]:
+    """A crowd observation with a leading batch axis, and whether it was a single observation.
+
+    The one check of the layout every consumer relies on: a dict with ``robot`` (B, 6) or (6,), ``humans``
+    (B, n, 7) and ``mask`` (B, n) of the same batch (other keys, e.g. the obstacles, pass through).
+    The arrays are views of the input where no cast is asked for.
+
+    :param observation: one crowd observation or a batch of them.
+    :param dtype: cast every array to this dtype (e.g. ``np.float64`` for the planners); None keeps each
+        array's own dtype.
+    :return: ``(batched observation, was_single)``.
+    """
+    if not isinstance(observation, dict):
+        raise TypeError(
+            f"expected a crowd observation dict (robot, humans, mask: before any observation flattening), "
+            f"got {type(observation).__name__}"
+        )
+    missing = {"robot", "humans", "mask"} - set(observation)
+    if missing:
+        raise ValueError(f"crowd observation lacks key(s) {sorted(missing)}")
+    batched = {key: np.asarray(value, dtype=dtype) for key, value in observation.items()}
+    single = batched["robot"].ndim == 1
+    if single:
+        batched = {key: value[None] for key, value in batched.items()}
+    robot, humans, mask = batched["robot"], batched["humans"], batched["mask"]
+    if robot.ndim != 2 or robot.shape[1] != ROBOT_DIM:
+        raise ValueError(
+            f"observation['robot'] must have shape (B, {ROBOT_DIM}) or ({ROBOT_DIM},), got {robot.shape}"
+        )
+    if humans.ndim != 3 or humans.shape[2] != HUMAN_DIM or humans.shape[0] != robot.shape[0]:
+        raise ValueError(f"observation['humans'] must have shape (B, n, {HUMAN_DIM}), got {humans.shape}")
+    if mask.shape != humans.shape[:2]:
+        raise ValueError(f"observation['mask'] must have shape {humans.shape[:2]}, got {mask.shape}")
+    return batched, single
+
+
 def finite_rows(obs: dict[str, np.ndarray]) -> np.ndarray:
     """(B,) rows whose real entries are all finite; padded human / obstacle rows (mask 0) are ignored."""
     batch = len(next(iter(obs.values())))

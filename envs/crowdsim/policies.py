@@ -12,41 +12,17 @@ import numpy as np
 from numba import njit
 
 from crowdsim import orca
-from crowdsim.observation import HUMAN_DIM, ROBOT_DIM, HumanColumn, RobotColumn, finite_rows
+from crowdsim.observation import HumanColumn, RobotColumn, as_batch, finite_rows
 
 #: CrowdNav's ORCA padding of every radius (``crowd_sim/envs/policy/orca.py``), for robot and humans alike
 ORCA_RADIUS_PADDING = 0.01
-
-
-def as_batch(observation: dict) -> tuple[dict[str, np.ndarray], bool]:
-    """Validate a crowd observation and give it a batch axis; returns (batched obs, was_single)."""
-    if not isinstance(observation, dict):
-        raise TypeError(f"expected a dict crowd observation, got {type(observation).__name__}")
-    missing = {"robot", "humans", "mask"} - set(observation)
-    if missing:
-        raise ValueError(f"crowd observation lacks key(s) {sorted(missing)}")
-    robot = np.asarray(observation["robot"], dtype=np.float64)
-    single = robot.ndim == 1
-    batched = {key: np.asarray(value, dtype=np.float64) for key, value in observation.items()}
-    if single:
-        batched = {key: value[None] for key, value in batched.items()}
-    robot, humans, mask = batched["robot"], batched["humans"], batched["mask"]
-    if robot.ndim != 2 or robot.shape[1] != ROBOT_DIM:
-        raise ValueError(
-            f"observation['robot'] must have shape (B, {ROBOT_DIM}) or ({ROBOT_DIM},), got {robot.shape}"
-        )
-    if humans.ndim != 3 or humans.shape[2] != HUMAN_DIM or humans.shape[0] != robot.shape[0]:
-        raise ValueError(f"observation['humans'] must have shape (B, n, {HUMAN_DIM}), got {humans.shape}")
-    if mask.shape != humans.shape[:2]:
-        raise ValueError(f"observation['mask'] must have shape {humans.shape[:2]}, got {mask.shape}")
-    return batched, single
 
 
 class LinearPolicy:
     """Straight to the goal at the preferred speed (CrowdNav's ``linear`` policy), whatever the crowd."""
 
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
-        obs, single = as_batch(observation)
+        obs, single = as_batch(observation, np.float64)
         dg = obs["robot"][:, RobotColumn.GOAL_DISTANCE]
         # the goal frame's x axis points at the goal: full speed along it, stop if already there
         actions = np.zeros((len(dg), 2), dtype=np.float32)
@@ -96,7 +72,7 @@ class ORCAPolicy:
         self.last_unplanned = np.zeros(0, dtype=bool)
 
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
-        obs, single = as_batch(observation)
+        obs, single = as_batch(observation, np.float64)
         ok = finite_rows(obs) & _physical_rows(obs["robot"], obs["humans"], obs["mask"])
         safe = obs if ok.all() else {k: np.where(_row_mask(ok, v), v, 0.0) for k, v in obs.items()}
         velocities = self._plan(safe)

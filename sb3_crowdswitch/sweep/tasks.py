@@ -34,7 +34,7 @@ STAGE_CODE = {
         "sb3_crowdswitch.training",
         "sb3_crowdswitch.extractors",
         "sb3_crowdswitch.model_files",
-        "sb3_crowdswitch.observations",
+        "sb3_crowdswitch.model_view",
     ),
     "flow": ("sb3_crowdswitch.flows",),
     "eval": (
@@ -42,7 +42,7 @@ STAGE_CODE = {
         "crowdsim.orca",
         "sb3_crowdswitch.evaluation",
         "sb3_crowdswitch.shield",
-        "sb3_crowdswitch.observations",
+        "sb3_crowdswitch.model_view",
         "sb3_crowdswitch.sweep.storage",
     ),
 }
@@ -351,7 +351,7 @@ def load_flow(cache: Cache, file_name: str):
 
 def _policy(params: dict, cache: Cache):
     from crowdsim import LinearPolicy, ORCAPolicy
-    from sb3_crowdswitch.observations import SpaceFitted
+    from sb3_crowdswitch.model_view import SpaceFitted
     from sb3_crowdswitch.shield import SwitchingPolicy
 
     kind = params["method"]
@@ -383,7 +383,7 @@ def _eval(params: dict, key: str, cache: Cache, progress: bool) -> None:
 def _random(params: dict, key: str, cache: Cache, progress: bool) -> None:
     from crowdsim.rollout import case_seeds
     from sb3_crowdswitch.evaluation import metrics, random_switching
-    from sb3_crowdswitch.observations import SpaceFitted
+    from sb3_crowdswitch.model_view import SpaceFitted
 
     model = load_model(cache, params["model"])
     _, proposed = cache.stored("eval", params["proposed"], _missing("eval", params["proposed"]))

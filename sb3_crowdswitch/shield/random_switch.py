@@ -1,0 +1,42 @@
+"""The paper's random-switching baseline, as an administrator."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+
+class RandomSwitch:
+    """
+    The paper's random-switching baseline as a drop-in administrator: each step the fallback is chosen with
+    probability ``rate`` (score 1 with probability ``rate``, else 0; threshold 0.5; memoryless).
+
+    :param rate: probability of using the fallback at each step (the paper matches its method's 60.4 %).
+    :param seed: seed of the draws (the paper averages over 100 seeds).
+    """
+
+    threshold = 0.5
+    exit_threshold = 0.5
+    min_dwell = 1
+
+    def __init__(self, rate: float, seed: int | None = None) -> None:
+        if not 0.0 <= rate <= 1.0:
+            raise ValueError(f"rate must be in [0, 1], got {rate}")
+        self.rate = float(rate)
+        self.reseed(seed)
+
+    def reseed(self, seed: int | None = None) -> None:
+        """Restart the random stream."""
+        self._rng = np.random.default_rng(seed)
+
+    def score(self, observation: Any):
+        """1.0 (switch) with probability ``rate`` per observation, else 0.0; a scalar for one observation."""
+        # only the number of rows matters: a draw needs no more of the observation than its humans' shape
+        humans = np.asarray(observation["humans"])
+        single = humans.ndim == 2
+        draws = (self._rng.random(1 if single else len(humans)) < self.rate).astype(np.float64)
+        return np.float64(draws[0]) if single else draws
+
+    def __repr__(self) -> str:
+        return f"RandomSwitch(rate={self.rate})"
