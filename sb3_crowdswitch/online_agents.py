@@ -40,7 +40,7 @@ from sb3_crowdswitch.evaluation import metrics, run_method
 from sb3_crowdswitch.flows import load_administrator, make_administrator
 from sb3_crowdswitch.flows.administrator import FILE_VERSION as FLOW_FILE_VERSION
 from sb3_crowdswitch.flows.ensemble import FILE_VERSION as ENSEMBLE_FILE_VERSION
-from sb3_crowdswitch.observations import SpaceFitted
+from sb3_crowdswitch.model_view import SpaceFitted
 from sb3_crowdswitch.online_models import FORMAT_VERSION, load_online_model
 from sb3_crowdswitch.recipes import load_recipe, zoo_dir
 from sb3_crowdswitch.recipes import preset as reproduction_preset
