@@ -10,7 +10,7 @@ Usage: ``python benchmarks/bench_awac.py [--batch-size 256] [--steps 200] [--thr
 
 To compare two versions of the code, run this script from both checkouts in alternation on the same machine
 and compare the medians (on a shared machine the load moves single runs by up to 2x). ``model.train`` draws
-its minibatches as offline ``learn()`` does (``sb3_crowdswitch.awac.sampling.BufferTensors``, rebuilt from the
+its minibatches as offline ``learn()`` does (``sb3_crowdswitch.replay.BufferTensors``, rebuilt from the
 buffer filled below).
 """
 

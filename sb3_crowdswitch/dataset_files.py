@@ -1,4 +1,5 @@
-"""Reading local Minari datasets as untrusted input: no code from a dataset file ever runs.
+"""Local Minari datasets: the one module that reads and writes them. Read as untrusted input: no code from a
+dataset file ever runs.
 
 A Minari dataset's ``metadata.json`` may name an environment to build: its ``env_spec`` holds a gymnasium
 ``entry_point`` (any ``module:callable``, ``"os:system"`` included) and wrappers to import. Minari runs it in
@@ -15,6 +16,8 @@ from __future__ import annotations
 
 import json
 import os
+import warnings
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +25,8 @@ import gymnasium as gym
 import minari
 import numpy as np
 from gymnasium import spaces
+from minari.data_collector import EpisodeBuffer
+from minari.dataset.minari_dataset import parse_dataset_id
 from minari.storage.datasets_root_dir import get_dataset_path
 
 import crowdsim
@@ -305,3 +310,108 @@ def check_arrays(
                     f"Dataset {name} contain {int(bad.sum())} transitions with NaN or inf values "
                     f"(first in episode {int(episode_ids[first])})"
                 )
+
+
+def load_transitions(
+    dataset: minari.MinariDataset,
+    reference: str,
+    observation_space: spaces.Space,
+    action_space: spaces.Box,
+    env_id: str | None,
+    allow_env_mismatch: bool,
+) -> dict[str, Any]:
+    """
+    The transitions of an opened dataset as checked arrays (:func:`transition_arrays`), for a model whose env
+    has ``env_id`` and these spaces.
+
+    :raises ValueError: the dataset's spaces differ (naming what differs), it was collected in an env with
+        another id (unless ``allow_env_mismatch``, see :func:`check_env_id`), or its arrays have wrong shapes
+        or hold NaN/inf (:func:`check_arrays`)
+    """
+    check_env_id(dataset, reference, env_id, allow_env_mismatch)
+    diffs = space_differences(observation_space, dataset.observation_space, "observation_space")
+    diffs += space_differences(action_space, dataset.action_space, "action_space")
+    if diffs:
+        raise ValueError(f"Dataset {reference!r} does not match the env: " + "; ".join(diffs))
+    data, episode_ids = transition_arrays(dataset, observation_space)
+    check_arrays(data, observation_space, action_space, episode_ids)
+    return data
+
+
+def episode_observations(
+    dataset: minari.MinariDataset, keys: Sequence[str]
+) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """
+    Every observation the dataset stores (Minari keeps T + 1 per episode, the last included) for the Dict
+    observation ``keys``, concatenated over episodes, and each one's episode index (0, 1, ... in reading order).
+
+    :raises TypeError: the observations are not a Dict holding ``keys``
+    :raises ValueError: the dataset has no episodes
+    """
+    parts: dict[str, list[np.ndarray]] = {key: [] for key in keys}
+    groups = []
+    for k, episode in enumerate(dataset.iterate_episodes()):
+        obs = episode.observations
+        if not isinstance(obs, dict) or any(key not in obs for key in keys):
+            raise TypeError(f"the dataset's observations are not a Dict with keys {list(keys)}")
+        for key in keys:
+            parts[key].append(np.asarray(obs[key]))
+        groups.append(np.full(len(parts[keys[0]][-1]), k))
+    if not groups:
+        raise ValueError("the dataset has no episodes")
+    return {key: np.concatenate(values) for key, values in parts.items()}, np.concatenate(groups)
+
+
+def prepare_new_dataset(dataset_id: str, overwrite: bool) -> None:
+    """
+    Check the id of a dataset about to be written, before anything is collected or touches the disk (a
+    malformed id would leave a folder Minari cannot list); with ``overwrite``, delete the local dataset of
+    that id.
+
+    :raises ValueError: not ``(namespace/)name-v<version>``
+    :raises FileExistsError: a local dataset has that id and ``overwrite`` is False
+    """
+    try:
+        parse_dataset_id(dataset_id)
+    except (ValueError, TypeError):  # minari raises TypeError when the version is missing
+        raise ValueError(
+            f"bad dataset_id {dataset_id!r}: use (namespace/)name-v<version>, e.g. 'crowdswitch/square/mix-v0'"
+        ) from None
+    if dataset_id in minari.list_local_datasets():
+        if not overwrite:
+            raise FileExistsError(f"local dataset {dataset_id!r} exists; pass overwrite=True to replace it")
+        minari.delete_dataset(dataset_id)
+
+
+def write_dataset(
+    dataset_id: str,
+    episodes: Sequence[Mapping[str, Any]],
+    env: gym.Env,
+    *,
+    algorithm_name: str,
+    description: str,
+    metadata: Mapping[str, Any],
+) -> minari.MinariDataset:
+    """
+    Write a local Minari dataset (after :func:`prepare_new_dataset`) and open it again with
+    :func:`open_dataset`.
+
+    :param episodes: each the fields of a Minari ``EpisodeBuffer`` but its id (``seed``, ``observations``
+        with T + 1 rows, ``actions``, ``rewards``, ``terminations``, ``truncations``, ``infos``); the i-th gets id i
+    :param env: the env the episodes come from (its spec and spaces go into the metadata)
+    :param metadata: extra metadata entries (strings or numbers)
+    """
+    with warnings.catch_warnings():
+        # no public code URL or contact address to link; the metadata records the package version
+        warnings.filterwarnings("ignore", message=".*(code_permalink|author_email).*")
+        dataset = minari.create_dataset_from_buffers(
+            dataset_id=dataset_id,
+            buffer=[EpisodeBuffer(id=i, **episode) for i, episode in enumerate(episodes)],
+            env=env,
+            eval_env=env,
+            algorithm_name=algorithm_name,
+            author="sb3-crowdswitch",
+            description=description,
+        )
+    dataset.storage.update_metadata(dict(metadata))
+    return open_dataset(dataset_id)[0]

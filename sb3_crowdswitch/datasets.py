@@ -1,7 +1,7 @@
 """Offline datasets: roll a behaviour policy out in the batched crowd simulator and store a local Minari dataset.
 
 Nothing touches a hub: datasets are written under ``$MINARI_DATASETS_PATH`` (Minari's default
-``~/.minari/datasets`` otherwise) and read back with :func:`sb3_crowdswitch.dataset_files.open_dataset`.
+``~/.minari/datasets`` otherwise) by :mod:`sb3_crowdswitch.dataset_files`, which also reads them back.
 
 Behaviours (``behavior=``) are rule-based policies, optionally with Gaussian action noise and mixed per
 episode (each episode draws one policy).  The paper does not say which policy produced its 200
@@ -10,21 +10,21 @@ square-crossing episodes; ``"default"`` is our choice, and ``docs/datasets.md`` 
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import gymnasium as gym
-import minari
 import numpy as np
-from minari.data_collector import EpisodeBuffer
-from minari.dataset.minari_dataset import parse_dataset_id
 
 import crowdsim
 from crowdsim import LinearPolicy, ORCAPolicy
 from crowdsim.observation import ROBOT_DIM
 from crowdsim.rollout import TRAIN_SEED_OFFSET, Episode, rollout
-from sb3_crowdswitch.dataset_files import open_dataset
+from sb3_crowdswitch.dataset_files import prepare_new_dataset, write_dataset
+
+if TYPE_CHECKING:
+    import minari
 
 RULE_POLICIES = {"orca": ORCAPolicy, "linear": LinearPolicy}
 
@@ -133,7 +133,8 @@ def _env_options(env_id: str) -> dict:
     return dict(spec.kwargs)
 
 
-def _episode_buffer(index: int, episode: Episode) -> EpisodeBuffer:
+def _episode_fields(episode: Episode) -> dict:
+    """The fields of a Minari episode (:func:`~sb3_crowdswitch.dataset_files.write_dataset`) of a rollout."""
     length = len(episode.actions)
     terminations = np.zeros(length, dtype=bool)
     truncations = np.zeros(length, dtype=bool)
@@ -141,8 +142,7 @@ def _episode_buffer(index: int, episode: Episode) -> EpisodeBuffer:
         truncations[-1] = True
     else:
         terminations[-1] = True
-    return EpisodeBuffer(
-        id=index,
+    return dict(
         seed=episode.case_seed,
         observations={k: v.astype(np.float32) for k, v in episode.observations.items()},
         actions=effective_actions(episode.actions),
@@ -182,39 +182,22 @@ def collect(
     name = behavior if isinstance(behavior, str) else "custom"
     policy = make_behavior(behavior, seed)
     dataset_id = dataset_id or default_dataset_id(env_id, name, n_episodes, seed)
-    try:  # before anything touches the disk: a malformed id would leave a folder minari cannot list
-        parse_dataset_id(dataset_id)
-    except (ValueError, TypeError):  # minari raises TypeError when the version is missing
-        raise ValueError(
-            f"bad dataset_id {dataset_id!r}: use (namespace/)name-v<version>, e.g. 'crowdswitch/square/mix-v0'"
-        ) from None
-    if dataset_id in minari.list_local_datasets():
-        if not overwrite:
-            raise FileExistsError(f"local dataset {dataset_id!r} exists; pass overwrite=True to replace it")
-        minari.delete_dataset(dataset_id)
+    prepare_new_dataset(dataset_id, overwrite)
     seeds = [seed + i for i in range(n_episodes)]
     episodes = rollout(policy, seeds, env_kwargs=options, record=True, progress=progress)
     env = gym.make(env_id, **(env_kwargs or {}))
-    with warnings.catch_warnings():
-        # no public code URL or contact address to link; the metadata records the package version
-        warnings.filterwarnings("ignore", message=".*(code_permalink|author_email).*")
-        dataset = minari.create_dataset_from_buffers(
-            dataset_id=dataset_id,
-            buffer=[_episode_buffer(i, e) for i, e in enumerate(episodes)],
-            env=env,
-            eval_env=env,
-            algorithm_name=f"crowdswitch-behavior:{name}",
-            author="sb3-crowdswitch",
-            description=f"{n_episodes} episodes of {env_id} driven by behaviour {name!r} {policy.describe()}",
-        )
-    dataset.storage.update_metadata(
-        {
+    return write_dataset(
+        dataset_id,
+        [_episode_fields(e) for e in episodes],
+        env,
+        algorithm_name=f"crowdswitch-behavior:{name}",
+        description=f"{n_episodes} episodes of {env_id} driven by behaviour {name!r} {policy.describe()}",
+        metadata={
             "crowdswitch_behavior": name,
             "crowdswitch_behavior_spec": repr(policy.describe()),
             "crowdswitch_seed": seed,
             "crowdswitch_case_seeds": f"{seeds[0]}..{seeds[-1]}",
             "crowdswitch_env_kwargs": repr(env_kwargs or {}),
             "crowdswitch_version": crowdsim.__version__,
-        }
+        },
     )
-    return open_dataset(dataset_id)[0]

@@ -24,9 +24,9 @@ from toy_envs import (
 )
 
 from sb3_crowdswitch import AWAC
-from sb3_crowdswitch.awac.awac import awac_actor_loss, awac_weights, td_target
-from sb3_crowdswitch.awac.sampling import BufferTensors
+from sb3_crowdswitch.awac.losses import awac_actor_loss, awac_weights, td_target
 from sb3_crowdswitch.extractors import RelationalGraphExtractor
+from sb3_crowdswitch.replay import BufferTensors
 
 th.set_num_threads(1)
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import warnings
 from collections.abc import Callable
 from typing import Any, ClassVar, TypeVar
@@ -18,161 +17,26 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, ReplayB
 from stable_baselines3.common.utils import get_parameters_by_name, polyak_update
 from torch.nn import functional as F
 
-from sb3_crowdswitch.awac.policies import Actor, AWACPolicy, Critic, MlpPolicy, MultiInputPolicy
-from sb3_crowdswitch.awac.sampling import BufferTensors
-from sb3_crowdswitch.dataset_files import (
-    check_arrays,
-    check_env_id,
-    env_id_of,
-    make_dataset_env,
-    open_dataset,
-    space_differences,
-    transition_arrays,
+from sb3_crowdswitch.awac.losses import awac_actor_loss, awac_weights, check_hyperparameters, td_target
+from sb3_crowdswitch.awac.policies import (
+    Actor,
+    AWACPolicy,
+    Critic,
+    MlpPolicy,
+    MultiInputPolicy,
+    check_observation,
 )
-from sb3_crowdswitch.extractors import is_crowd_observation_space
+from sb3_crowdswitch.dataset_files import env_id_of, load_transitions, make_dataset_env, open_dataset
+from sb3_crowdswitch.replay import BufferTensors, buffer_capacity, fill_buffer
 
 SelfAWAC = TypeVar("SelfAWAC", bound="AWAC")
 
-ADVANTAGE_MODES = ("clipped", "unclipped")
-WEIGHTING_MODES = ("exp", "softmax")
 # Room for online transitions when fine-tuning and no buffer_size was given (SB3's default buffer size).
 DEFAULT_ONLINE_BUFFER_SIZE = 1_000_000
 # per-sample statistics of a gradient step that train() logs as batch means (train/<name>)
 LOGGED_STATS = ("actor_loss", "critic_loss", "q_values", "q_pi", "advantage", "log_prob", "std")
 # Offline learn(): dump the logger every this many gradient steps unless log_interval is given.
 DEFAULT_OFFLINE_LOG_INTERVAL = 1000
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# Loss pieces. Every per-sample tensor is (B, 1): SB3's replay samples give rewards/dones as (B, 1), critics
-# return (B, 1), and the actor's log-prob is (B,) -- mixing (B,) with (B, 1) silently broadcasts to (B, B).
-# ---------------------------------------------------------------------------------------------------------------
-
-
-def _check_column(name: str, tensor: th.Tensor, batch_size: int | None = None) -> None:
-    if (
-        tensor.dim() != 2
-        or tensor.shape[1] != 1
-        or (batch_size is not None and tensor.shape[0] != batch_size)
-    ):
-        expected = f"({batch_size}, 1)" if batch_size is not None else "(B, 1)"
-        raise ValueError(f"{name} must have shape {expected}, got {tuple(tensor.shape)}")
-
-
-def td_target(rewards: th.Tensor, dones: th.Tensor, next_q: th.Tensor, gamma: float | th.Tensor) -> th.Tensor:
-    """Critic target ``y = r + gamma (1 - done) min_i Q'_i(s', a')`` (Algorithm 1 l.6 plus the done mask)."""
-    batch = rewards.shape[0]
-    for name, tensor in (("rewards", rewards), ("dones", dones), ("next_q", next_q)):
-        _check_column(name, tensor, batch)
-    return rewards + gamma * (1.0 - dones) * next_q
-
-
-def awac_weights(
-    advantages: th.Tensor,
-    awac_lambda: float,
-    advantage: str = "clipped",
-    weighting: str = "exp",
-    max_weight: float | None = 100.0,
-) -> th.Tensor:
-    """
-    Regression weights from advantages ``Q(s, a) - Q(s, a_hat)`` of shape ``(B, 1)``.
-
-    ``advantage="clipped"``: ``W = max(0, A)`` (the paper's Algorithm 1 l.9); ``"unclipped"``: ``W = A``.
-    ``weighting="exp"``: ``min(exp(W / lambda), max_weight)``; ``"softmax"``: ``B * softmax_batch(W / lambda)``
-    (mean weight 1, as Nair et al.'s rlkit and d3rlpy; ``max_weight`` does not apply).
-    """
-    _check_column("advantages", advantages)
-    if advantage == "clipped":
-        advantages = advantages.clamp(min=0.0)
-    scores = advantages / awac_lambda
-    if weighting == "softmax":
-        return th.softmax(scores, dim=0) * scores.shape[0]
-    if max_weight is not None:
-        # clamp before exp: the same result as clamping exp(.), without overflowing to inf first
-        scores = scores.clamp(max=math.log(max_weight))
-    return th.exp(scores)
-
-
-def awac_actor_loss(log_prob: th.Tensor, weights: th.Tensor) -> th.Tensor:
-    """``-mean_B[log pi(a|s) * weight]`` (Algorithm 1 l.10) with ``log_prob`` ``(B,)`` or ``(B, 1)``."""
-    _check_column("weights", weights)
-    log_prob = log_prob.reshape(-1, 1)
-    if log_prob.shape != weights.shape:
-        raise ValueError(f"log_prob {tuple(log_prob.shape)} and weights {tuple(weights.shape)} differ")
-    return -(log_prob * weights.detach()).mean()
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# dataset transitions -> replay buffer
-# ---------------------------------------------------------------------------------------------------------------
-
-
-def _write_into_buffer(buffer: ReplayBuffer, data: dict[str, Any]) -> None:
-    """Vectorised fill of an empty SB3 (Dict)ReplayBuffer with ``n`` transitions, laid out over ``n_envs``."""
-    n, n_envs = len(data["rewards"]), buffer.n_envs
-    rows = math.ceil(n / n_envs)
-    if rows > buffer.buffer_size:
-        raise ValueError(f"{n} transitions do not fit a buffer of {buffer.buffer_size} x {n_envs}")
-    # (row, env) cells beyond n repeat the first transitions (at most n_envs - 1 duplicates)
-    index = np.arange(rows * n_envs) % n
-
-    def cells(values: np.ndarray) -> np.ndarray:
-        return values[index].reshape(rows, n_envs, *values.shape[1:])
-
-    if isinstance(buffer, DictReplayBuffer):
-        for key in buffer.observations:
-            buffer.observations[key][:rows] = cells(data["observations"][key])
-            buffer.next_observations[key][:rows] = cells(data["next_observations"][key])
-    else:
-        buffer.observations[:rows] = cells(data["observations"][None])
-        buffer.next_observations[:rows] = cells(data["next_observations"][None])
-    buffer.actions[:rows] = cells(data["actions"])
-    buffer.rewards[:rows] = cells(data["rewards"].astype(np.float32))
-    # truncation is not terminal: the target bootstraps through time limits
-    buffer.dones[:rows] = cells(data["terminations"].astype(np.float32))
-    buffer.timeouts[:rows] = 0.0
-    buffer.pos = rows % buffer.buffer_size
-    buffer.full = rows == buffer.buffer_size
-
-
-def check_observation(observation: Any, observation_space: spaces.Space) -> None:
-    """
-    Raise a ValueError naming the key when an observation (single or batched) does not fit the space or holds
-    NaN/inf. Padded rows of the crowd observation (``mask == 0``) may hold anything: they have no influence.
-    """
-    subspaces = observation_space.spaces if isinstance(observation_space, spaces.Dict) else None
-    if subspaces is None:
-        if isinstance(observation_space, spaces.Box):
-            _check_finite("observation", np.asarray(observation))
-        return
-    if not isinstance(observation, dict):
-        raise ValueError(
-            f"Expected a dict observation with keys {list(subspaces)}, got {type(observation).__name__}"
-        )
-    missing = sorted(set(subspaces) - set(observation))
-    if missing:
-        raise ValueError(f"Observation is missing {missing} (expected keys {list(subspaces)})")
-    values = {key: np.asarray(observation[key]) for key in subspaces}
-    for key, sub in subspaces.items():
-        shape = values[key].shape
-        if isinstance(sub, spaces.Box) and shape != sub.shape and shape[1:] != sub.shape:
-            raise ValueError(
-                f"observation[{key!r}] has shape {shape}, expected {sub.shape} or (n_env, *{sub.shape})"
-            )
-    padded = None
-    if is_crowd_observation_space(observation_space):
-        padded = values["mask"] <= 0.5
-    for key, sub in subspaces.items():
-        if isinstance(sub, spaces.Box):
-            value = values[key]
-            if key == "humans" and padded is not None:
-                value = np.where(padded[..., None], 0.0, value)
-            _check_finite(f"observation[{key!r}]", value)
-
-
-def _check_finite(name: str, value: np.ndarray) -> None:
-    if np.issubdtype(value.dtype, np.floating) and not np.isfinite(value).all():
-        raise ValueError(f"{name} holds NaN or inf values")
 
 
 class AWAC(OffPolicyAlgorithm):
@@ -293,7 +157,7 @@ class AWAC(OffPolicyAlgorithm):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ) -> None:
-        _check_hyperparameters(awac_lambda, advantage, weighting, max_weight)
+        check_hyperparameters(awac_lambda, advantage, weighting, max_weight)
         opened = open_dataset(dataset) if dataset is not None else None
         if env is None and opened is not None:
             env = make_dataset_env(opened[0])
@@ -377,17 +241,13 @@ class AWAC(OffPolicyAlgorithm):
         if self.optimize_memory_usage:
             raise ValueError("optimize_memory_usage=True is not supported when loading a dataset")
         allow = self.allow_env_mismatch if allow_env_mismatch is None else allow_env_mismatch
-        check_env_id(dataset, reference, self.env_id, allow)
-        diffs = space_differences(self.observation_space, dataset.observation_space, "observation_space")
-        diffs += space_differences(self.action_space, dataset.action_space, "action_space")
-        if diffs:
-            raise ValueError(f"Dataset {reference!r} does not match the env: " + "; ".join(diffs))
-        data, episode_ids = transition_arrays(dataset, self.observation_space)
-        check_arrays(data, self.observation_space, self.action_space, episode_ids)
+        data = load_transitions(
+            dataset, reference, self.observation_space, self.action_space, self.env_id, allow
+        )
         data["actions"] = self._scale_dataset_actions(data["actions"])
         n = len(data["rewards"])
         self.replay_buffer = self._make_buffer(self._buffer_capacity(n))
-        _write_into_buffer(self.replay_buffer, data)
+        fill_buffer(self.replay_buffer, data)
         self._dataset, self.dataset_ref = dataset, reference
         if self.verbose >= 1:
             print(f"Loaded {n} transitions from {dataset.total_episodes} episodes of {reference!r}")
@@ -403,13 +263,8 @@ class AWAC(OffPolicyAlgorithm):
         return self.policy.scale_action(np.clip(actions, low, high)).astype(np.float32)
 
     def _buffer_capacity(self, n_transitions: int) -> int:
-        if self._requested_buffer_size is not None:
-            capacity = max(self._requested_buffer_size, n_transitions)
-        else:
-            capacity = n_transitions + (0 if self.offline else DEFAULT_ONLINE_BUFFER_SIZE)
-        # whole rows of n_envs cells, so that the SB3 buffer keeps exactly this many rows
-        rows = math.ceil(capacity / self.n_envs)
-        return rows * self.n_envs
+        extra = 0 if self.offline else DEFAULT_ONLINE_BUFFER_SIZE
+        return buffer_capacity(n_transitions, self._requested_buffer_size, extra, self.n_envs)
 
     def _make_buffer(self, capacity: int) -> ReplayBuffer:
         assert self.replay_buffer_class is not None  # set by _setup_model
@@ -631,16 +486,3 @@ class AWAC(OffPolicyAlgorithm):
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "actor.optimizer", "critic.optimizer"], []
-
-
-def _check_hyperparameters(
-    awac_lambda: float, advantage: str, weighting: str, max_weight: float | None
-) -> None:
-    if not awac_lambda > 0:
-        raise ValueError(f"awac_lambda must be > 0, got {awac_lambda}")
-    if advantage not in ADVANTAGE_MODES:
-        raise ValueError(f"advantage must be one of {ADVANTAGE_MODES}, got {advantage!r}")
-    if weighting not in WEIGHTING_MODES:
-        raise ValueError(f"weighting must be one of {WEIGHTING_MODES}, got {weighting!r}")
-    if max_weight is not None and not max_weight > 0:
-        raise ValueError(f"max_weight must be > 0 or None, got {max_weight}")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BaseModel, BasePolicy
@@ -25,6 +26,46 @@ from sb3_crowdswitch.extractors import RelationalGraphExtractor, is_crowd_observ
 # bounded (rlkit / d3rlpy AWAC: log-std in [-6, 0]).
 LOG_STD_MIN = -6.0
 LOG_STD_MAX = 0.0
+
+
+def check_observation(observation: Any, observation_space: spaces.Space) -> None:
+    """
+    Raise a ValueError naming the key when an observation (single or batched) does not fit the space or holds
+    NaN/inf. Padded rows of the crowd observation (``mask == 0``) may hold anything: they have no influence.
+    """
+    subspaces = observation_space.spaces if isinstance(observation_space, spaces.Dict) else None
+    if subspaces is None:
+        if isinstance(observation_space, spaces.Box):
+            _check_finite("observation", np.asarray(observation))
+        return
+    if not isinstance(observation, dict):
+        raise ValueError(
+            f"Expected a dict observation with keys {list(subspaces)}, got {type(observation).__name__}"
+        )
+    missing = sorted(set(subspaces) - set(observation))
+    if missing:
+        raise ValueError(f"Observation is missing {missing} (expected keys {list(subspaces)})")
+    values = {key: np.asarray(observation[key]) for key in subspaces}
+    for key, sub in subspaces.items():
+        shape = values[key].shape
+        if isinstance(sub, spaces.Box) and shape != sub.shape and shape[1:] != sub.shape:
+            raise ValueError(
+                f"observation[{key!r}] has shape {shape}, expected {sub.shape} or (n_env, *{sub.shape})"
+            )
+    padded = None
+    if is_crowd_observation_space(observation_space):
+        padded = values["mask"] <= 0.5
+    for key, sub in subspaces.items():
+        if isinstance(sub, spaces.Box):
+            value = values[key]
+            if key == "humans" and padded is not None:
+                value = np.where(padded[..., None], 0.0, value)
+            _check_finite(f"observation[{key!r}]", value)
+
+
+def _check_finite(name: str, value: np.ndarray) -> None:
+    if np.issubdtype(value.dtype, np.floating) and not np.isfinite(value).all():
+        raise ValueError(f"{name} holds NaN or inf values")
 
 
 class Actor(BasePolicy):

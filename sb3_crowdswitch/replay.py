@@ -1,11 +1,55 @@
-"""Minibatches for offline training, drawn from tensors that hold the replay buffer's transitions."""
+"""Offline transitions in SB3 replay buffers: filling a buffer from transition arrays, minibatches from tensors.
+
+The arrays come from :func:`sb3_crowdswitch.dataset_files.load_transitions`; this module knows SB3's buffer
+layout (``(rows, n_envs, ...)`` cells) and nothing of Minari.
+"""
 
 from __future__ import annotations
+
+import math
+from typing import Any
 
 import numpy as np
 import torch as th
 from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
+
+
+def buffer_capacity(n_transitions: int, requested: int | None, extra: int, n_envs: int) -> int:
+    """
+    The capacity of a buffer for ``n_transitions``: ``requested`` raised to ``n_transitions`` if given, else
+    ``n_transitions + extra``, rounded up to whole rows of ``n_envs`` cells (so SB3 keeps exactly that many rows).
+    """
+    capacity = max(requested, n_transitions) if requested is not None else n_transitions + extra
+    return math.ceil(capacity / n_envs) * n_envs
+
+
+def fill_buffer(buffer: ReplayBuffer, data: dict[str, Any]) -> None:
+    """Vectorised fill of an empty SB3 (Dict)ReplayBuffer with ``n`` transitions, laid out over ``n_envs``."""
+    n, n_envs = len(data["rewards"]), buffer.n_envs
+    rows = math.ceil(n / n_envs)
+    if rows > buffer.buffer_size:
+        raise ValueError(f"{n} transitions do not fit a buffer of {buffer.buffer_size} x {n_envs}")
+    # (row, env) cells beyond n repeat the first transitions (at most n_envs - 1 duplicates)
+    index = np.arange(rows * n_envs) % n
+
+    def cells(values: np.ndarray) -> np.ndarray:
+        return values[index].reshape(rows, n_envs, *values.shape[1:])
+
+    if isinstance(buffer, DictReplayBuffer):
+        for key in buffer.observations:
+            buffer.observations[key][:rows] = cells(data["observations"][key])
+            buffer.next_observations[key][:rows] = cells(data["next_observations"][key])
+    else:
+        buffer.observations[:rows] = cells(data["observations"][None])
+        buffer.next_observations[:rows] = cells(data["next_observations"][None])
+    buffer.actions[:rows] = cells(data["actions"])
+    buffer.rewards[:rows] = cells(data["rewards"].astype(np.float32))
+    # truncation is not terminal: the target bootstraps through time limits
+    buffer.dones[:rows] = cells(data["terminations"].astype(np.float32))
+    buffer.timeouts[:rows] = 0.0
+    buffer.pos = rows % buffer.buffer_size
+    buffer.full = rows == buffer.buffer_size
 
 
 class BufferTensors:
