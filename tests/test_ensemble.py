@@ -38,10 +38,7 @@ def test_score_is_the_members_mean_and_thresholds_are_calibrated(ensemble):
     assert isinstance(single, float) and single == pytest.approx(members[0])
     # split conformal on the held-out states: at most the false-alarm share of them is above
     calibration = np.mean(
-        [
-            f._normalised(s, f.score_mode, f.normalize)
-            for f, s in zip(ensemble.flows, ensemble.calibration_, strict=True)
-        ],
+        [f.scores_of(s) for f, s in zip(ensemble.flows, ensemble.calibration_, strict=True)],
         axis=0,
     )
     assert np.mean(calibration > ensemble.threshold) <= 0.1
@@ -73,7 +70,7 @@ def test_save_load_and_load_administrator(ensemble, tmp_path):
     assert isinstance(load_administrator(single), FlowAdministrator)
     with pytest.raises(ValueError, match="not a FlowAdministrator file"):
         FlowAdministrator.load(path)
-    with pytest.raises(FileNotFoundError, match="no administrator file"):
+    with pytest.raises(FileNotFoundError, match="no FlowAdministrator or FlowEnsemble file"):
         load_administrator(tmp_path / "missing.pt")
     blob = torch.load(path, weights_only=True)
     del blob["flows"][1]

@@ -10,7 +10,8 @@ from crowds import TINY, assert_round_trip, crowd_states, row
 
 from sb3_crowdswitch import FlowAdministrator
 from sb3_crowdswitch.flows import GraphFlow, block_masks, crowd_graph
-from sb3_crowdswitch.flows.administrator import SETTINGS, sums_and_peaks
+from sb3_crowdswitch.flows.administrator import SETTINGS
+from sb3_crowdswitch.flows.scores import sums_and_peaks
 
 torch.set_num_threads(1)
 
@@ -178,7 +179,7 @@ def test_no_pedestrian_rows_and_empty_batches(adm):
 
 def test_traced_single_crowd_flow_is_bit_identical_to_the_eager_flow(adm):
     def eager(admin, x, valid):
-        return sums_and_peaks(*admin.flow.node_terms(x, valid), valid)
+        return sums_and_peaks(*admin.flow.latent_terms(x, valid), valid)
 
     obs = crowd_states(30, max_humans=6, seed=17)
     obs["mask"][3] = 0.0  # an empty crowd in padded slots too
@@ -209,18 +210,18 @@ def test_non_finite_pedestrian_scores_nan(adm):
 def test_score_modes_and_normalisations(adm):
     obs = crowd_states(30, seed=8)
     counts = obs["mask"].sum(axis=1)
-    total = adm.score(obs, score_mode="latent", normalize="sum")
+    total = adm.configure(score_mode="latent", normalize="sum").score(obs)
     np.testing.assert_allclose(
-        adm.score(obs, score_mode="latent", normalize="node"), total / counts, rtol=1e-6
+        adm.configure(score_mode="latent", normalize="node").score(obs), total / counts, rtol=1e-6
     )
     m, s = adm.node_stats_["latent"]
     np.testing.assert_allclose(
-        adm.score(obs, score_mode="latent", normalize="zstat"),
+        adm.configure(score_mode="latent", normalize="zstat").score(obs),
         (total - counts * m) / (np.sqrt(counts) * s),
         rtol=1e-5,
         atol=1e-6,
     )
-    nll = adm.score(obs, score_mode="nll", normalize="sum")
+    nll = adm.configure(score_mode="nll", normalize="sum").score(obs)
     assert not np.allclose(nll, total)
     # the latent score of a standard-normal flow output is at least the prior's normaliser
     assert (total >= 0.5 * counts * 4 * math.log(2 * math.pi) - 1e-6).all()
@@ -229,25 +230,25 @@ def test_score_modes_and_normalisations(adm):
 def test_max_normalisation_is_the_least_familiar_pedestrian(adm):
     obs = crowd_states(30, seed=8, min_humans=2)
     for mode in ("latent", "nll"):
-        peak = adm.score(obs, score_mode=mode, normalize="max")
-        mean = adm.score(obs, score_mode=mode, normalize="node")
+        peak = adm.configure(score_mode=mode, normalize="max").score(obs)
+        mean = adm.configure(score_mode=mode, normalize="node").score(obs)
         assert (peak >= mean - 1e-9).all() and (peak > mean + 1e-6).any()
         # the maximum and the sum agree for a crowd of one
         one = {k: v.copy() for k, v in obs.items()}
         one["mask"][:, 1:] = 0.0
         np.testing.assert_allclose(
-            adm.score(one, score_mode=mode, normalize="max"),
-            adm.score(one, score_mode=mode, normalize="sum"),
+            adm.configure(score_mode=mode, normalize="max").score(one),
+            adm.configure(score_mode=mode, normalize="sum").score(one),
             rtol=1e-9,
         )
     # one pedestrian far outside the training crowds flags the state, however familiar the others are
     odd = {k: v.copy() for k, v in obs.items()}
     odd["humans"][:, 0, :2] = [0.02, 0.0]
     odd["humans"][:, 0, 2:4] = [-4.0, 3.0]
-    assert (adm.score(odd, normalize="max") > adm.score(obs, normalize="max")).all()
+    assert (adm.configure(normalize="max").score(odd) > adm.configure(normalize="max").score(obs)).all()
     broken = {k: v.copy() for k, v in obs.items()}
     broken["humans"][3, 1, 2] = np.nan
-    peak = adm.score(broken, normalize="max")
+    peak = adm.configure(normalize="max").score(broken)
     assert np.isnan(peak[3]) and np.isfinite(np.delete(peak, 3)).all()  # fails safe, alone
 
 
@@ -287,8 +288,8 @@ def test_obstacles_in_range_are_unfamiliar(adm):
     walled = {**obs, "obstacles": edges, "obstacle_mask": emask}
     scores = adm.score(walled)
     assert (scores[[0, 1, 3]] == math.inf).all() and scores[2] == base[2]  # no radius: any real edge counts
-    local = adm.configure()
-    local.sensing_radius = 4.0
+    local = copy.copy(adm)
+    local.config = adm.config.replace(sensing_radius=4.0)  # the same flow, judged within 4 m
     ranged = local.score(walled)
     assert ranged[0] == ranged[3] == math.inf
     np.testing.assert_array_equal(ranged[[1, 2]], local.score(obs)[[1, 2]])  # far or padded edges: no effect
@@ -320,11 +321,11 @@ def test_zstat_is_comparable_across_crowd_sizes():
 
 def test_threshold_modes(adm):
     train = adm.configure(threshold_mode="mean", normalize="sum", score_mode="latent")
-    scores = train._normalised(train.calibration_["train"], "latent", "sum")
+    scores = train.scores_of(train.calibration_["train"])
     assert train.threshold == pytest.approx(scores.mean())
     assert train.exit_threshold == train.threshold
     quant = adm.configure(threshold_mode="quantile", false_alarm=0.1, exit_false_alarm=0.3)
-    val = quant._normalised(quant.calibration_["val"], quant.score_mode, quant.normalize)
+    val = quant.scores_of(quant.calibration_["val"])
     assert np.mean(val > quant.threshold) <= 0.1
     assert np.mean(val > quant.exit_threshold) <= 0.3 and quant.exit_threshold < quant.threshold
     # configure() returns a copy that shares the flow and leaves the original alone
@@ -456,7 +457,7 @@ def test_administrator_backends_agree(adm, normalize):
     obs["mask"][4] = 0.0  # an empty crowd in the batch
     dense = adm.configure(normalize=normalize)
     pyg = copy.copy(dense)
-    pyg.backend = "pyg"
+    pyg.config = dense.config.replace(backend="pyg")
     np.testing.assert_allclose(pyg.score(obs), dense.score(obs), rtol=1e-5, atol=1e-5)
 
 

@@ -36,6 +36,17 @@ def node_features(humans: np.ndarray, kind: str) -> np.ndarray:
         return np.stack([np.log(dist), np.arctan2(py, px), vx * cos + vy * sin, vy * cos - vx * sin], axis=-1)
 
 
+def graph_nodes(humans: np.ndarray, mask: np.ndarray, sensing_radius: float | None) -> np.ndarray:
+    """(B, n) bool nodes of the crowd graphs: real pedestrians (``mask`` 1), within ``sensing_radius`` of the
+    robot when one is set."""
+    valid = mask > 0.5
+    if sensing_radius is not None:
+        with np.errstate(invalid="ignore"):  # a NaN position stays a node, so its state scores NaN
+            far = np.hypot(humans[..., 0], humans[..., 1]) > sensing_radius
+        valid &= ~far
+    return valid
+
+
 def crowd_arrays(observation) -> tuple[np.ndarray, np.ndarray, bool]:
     """``(humans (B, n, 7), mask (B, n), single)`` from one observation, a batch, or a list of observations."""
     if isinstance(observation, (list, tuple)):

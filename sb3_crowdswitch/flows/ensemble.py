@@ -1,4 +1,5 @@
-"""FlowEnsemble: several flow administrators fitted with different seeds, scoring together."""
+"""FlowEnsemble: several flow administrators fitted with different seeds, scoring together; and the one reader
+of administrator files, which tells the two kinds apart by their ``format`` entry."""
 
 from __future__ import annotations
 
@@ -9,9 +10,20 @@ from typing import Any
 import numpy as np
 import torch
 
-from sb3_crowdswitch.flows.administrator import FlowAdministrator, held_out_split, quantile_thresholds
+from sb3_crowdswitch.flows import administrator as single
+from sb3_crowdswitch.flows.administrator import FlowAdministrator, administrator_config
+from sb3_crowdswitch.flows.calibration import decision_thresholds, held_out_split
+from sb3_crowdswitch.flows.config import AdministratorConfig, DecisionConfig
 from sb3_crowdswitch.flows.data import dataset_states
-from sb3_crowdswitch.flows.files import calibration_sums, finite_number, read_blob, require, write_blob
+from sb3_crowdswitch.flows.files import (
+    DamagedFileError,
+    calibration_sums,
+    damaged,
+    finite_number,
+    read_blob,
+    require,
+    write_blob,
+)
 
 FILE_FORMAT = "sb3_crowdswitch.FlowEnsemble"
 FILE_VERSION = 2  # 2: a content checksum
@@ -35,8 +47,10 @@ class FlowEnsemble:
     :param calibration_fraction: share of the episodes (of the states, without episode ids) held out from
         every member to set the thresholds.
     :param seed: seed of the calibration split; member ``k`` is fitted with seed ``seed + k``.
-    :param administrator_kwargs: :class:`FlowAdministrator` arguments shared by the members (``setting``,
-        network and training options, decision options).
+    :param device: torch device of the members.
+    :param options: the members' shared ``setting`` (a name or an
+        :class:`~sb3_crowdswitch.flows.config.AdministratorConfig`) and options on top of it, as for
+        :class:`FlowAdministrator`.
     """
 
     def __init__(
@@ -45,48 +59,70 @@ class FlowEnsemble:
         *,
         calibration_fraction: float = 0.25,
         seed: int = 0,
-        **administrator_kwargs: Any,
+        device: str = "cpu",
+        **options: Any,
     ) -> None:
         if int(members) < 2:
             raise ValueError(f"an ensemble needs members >= 2, got {members}")
+        setting = options.pop("setting", "calibrated")
+        if isinstance(setting, AdministratorConfig):
+            shared = setting.replace(**options)
+        else:
+            shared = administrator_config(setting, **options)
+        flows = [
+            FlowAdministrator(shared.replace(seed=int(seed) + k), device=device) for k in range(int(members))
+        ]
+        self._assemble(flows, calibration_fraction, seed)
+
+    def _assemble(self, flows: list[FlowAdministrator], calibration_fraction: float, seed: int) -> None:
         if not 0.0 < calibration_fraction < 1.0:
             raise ValueError(f"calibration_fraction must be in (0, 1), got {calibration_fraction}")
-        self.members = int(members)
+        if len({flow.decision for flow in flows}) != 1:
+            raise ValueError("the members' decision options differ")
+        self.flows = flows
+        self.members = len(flows)
         self.calibration_fraction = float(calibration_fraction)
         self.seed = int(seed)
-        self.administrator_kwargs = dict(administrator_kwargs)
-        self.flows = [
-            FlowAdministrator(**administrator_kwargs, seed=self.seed + k) for k in range(self.members)
-        ]
         self.calibration_: list[dict[str, np.ndarray]] = []  # per member: sums of the held-out states
         self.threshold = float("nan")
         self.exit_threshold = float("nan")
 
     # the decision options are the members' (they share them)
     @property
+    def decision(self) -> DecisionConfig:
+        return self.flows[0].decision
+
+    @property
+    def setting(self) -> str:
+        return self.flows[0].setting
+
+    @property
     def min_dwell(self) -> int:
-        return self.flows[0].min_dwell
+        return self.decision.min_dwell
 
     @property
     def false_alarm(self) -> float:
-        return self.flows[0].false_alarm
+        return self.decision.false_alarm
 
     @property
     def exit_false_alarm(self) -> float | None:
-        return self.flows[0].exit_false_alarm
+        return self.decision.exit_false_alarm
 
     @property
     def fitted(self) -> bool:
         return bool(self.calibration_)
 
+    def _shared_options(self) -> dict[str, Any]:
+        """The members' flat options, less the seed that tells them apart."""
+        return {k: v for k, v in self.flows[0].get_hparams().items() if k != "seed"}
+
     def get_hparams(self) -> dict[str, Any]:
-        """Constructor arguments that rebuild this ensemble (saved with it)."""
-        shared = {k: v for k, v in self.flows[0].get_hparams().items() if k != "seed"}
+        """Options that rebuild this ensemble (``FlowEnsemble(**hparams)``; saved with it)."""
         return {
             "members": self.members,
             "calibration_fraction": self.calibration_fraction,
             "seed": self.seed,
-            **shared,
+            **self._shared_options(),
         }
 
     def fit(self, data, progress_bar: bool = False) -> FlowEnsemble:
@@ -116,30 +152,21 @@ class FlowEnsemble:
         :return: self
         """
         humans, mask, _ = dataset_states(data)  # read once, for every member
-        self.calibration_ = [flow._state_sums({"humans": humans, "mask": mask}) for flow in self.flows]
+        self.calibration_ = [flow.state_sums({"humans": humans, "mask": mask}) for flow in self.flows]
         self._set_thresholds()
         return self
 
     def _set_thresholds(self) -> None:
         scores = np.mean(
-            [
-                f._normalised(sums, f.score_mode, f.normalize)
-                for f, sums in zip(self.flows, self.calibration_, strict=True)
-            ],
-            axis=0,
+            [flow.scores_of(sums) for flow, sums in zip(self.flows, self.calibration_, strict=True)], axis=0
         )
-        if self.flows[0].threshold_mode == "mean":
-            self.threshold = self.exit_threshold = float(np.mean(scores[np.isfinite(scores)]))
-            return
-        self.threshold, self.exit_threshold = quantile_thresholds(
-            scores, self.false_alarm, self.exit_false_alarm
-        )
+        self.threshold, self.exit_threshold = decision_thresholds(self.decision, scores)
 
-    def configure(self, **settings: Any) -> FlowEnsemble:
-        """A copy with other decision settings for every member (see :meth:`FlowAdministrator.configure`),
+    def configure(self, **values: Any) -> FlowEnsemble:
+        """A copy with other decision options for every member (see :meth:`FlowAdministrator.configure`),
         its thresholds recomputed from the stored calibration scores; the flows are shared."""
         new = copy.copy(self)
-        new.flows = [flow.configure(**settings) for flow in self.flows]
+        new.flows = [flow.configure(**values) for flow in self.flows]
         if new.fitted:
             new._set_thresholds()
         return new
@@ -152,11 +179,17 @@ class FlowEnsemble:
         scores = np.mean([np.asarray(flow.score(observation)) for flow in self.flows], axis=0)
         return np.float64(scores) if np.ndim(scores) == 0 else scores
 
+    # ------------------------------------------------------------------------------------ persistence
     def save(self, path: str | Path) -> None:
-        """Write every member, the calibration scores and the thresholds to one file (reload with :meth:`load`)."""
+        """Write every member, the calibration scores and the thresholds to one file (reload with :meth:`load`
+        or :func:`load_administrator`)."""
+        write_blob(self.to_blob(), path)
+
+    def to_blob(self) -> dict[str, Any]:
+        """Everything :meth:`save` writes (``weights_only`` safe)."""
         if not self.fitted:
             raise RuntimeError("fit the ensemble before saving it")
-        blob = {
+        return {
             "format": FILE_FORMAT,
             "version": FILE_VERSION,
             "hparams": {
@@ -164,7 +197,7 @@ class FlowEnsemble:
                 "calibration_fraction": self.calibration_fraction,
                 "seed": self.seed,
             },
-            "administrator_kwargs": self.administrator_kwargs,
+            "administrator_kwargs": self._shared_options(),
             "flows": [flow.to_blob() for flow in self.flows],
             "calibration": [
                 {k: torch.from_numpy(np.asarray(v, dtype=np.float64)) for k, v in sums.items()}
@@ -173,7 +206,6 @@ class FlowEnsemble:
             "threshold": self.threshold,
             "exit_threshold": self.exit_threshold,
         }
-        write_blob(blob, path)
 
     @classmethod
     def load(cls, path: str | Path, device: str = "cpu") -> FlowEnsemble:
@@ -182,60 +214,82 @@ class FlowEnsemble:
         :raises FileNotFoundError: no file at ``path``.
         :raises ValueError: the file is corrupted or is not a FlowEnsemble file.
         """
-        blob = read_blob(path, FILE_FORMAT, FILE_VERSION, device)
+        return cls.from_blob(read_blob(path, {FILE_FORMAT: FILE_VERSION}, device), str(path), device)
+
+    @classmethod
+    def from_blob(cls, blob: dict[str, Any], source: str = "blob", device: str = "cpu") -> FlowEnsemble:
+        """Rebuild an ensemble from :meth:`to_blob`'s dict after checking its schema (each member's with
+        :meth:`FlowAdministrator.from_blob`); ``source`` names it in errors.
+
+        :raises ValueError: ``"'<source>' is a damaged FlowEnsemble file: <what is wrong>"``, or a member's
+            :meth:`FlowAdministrator.from_blob` error.
+        """
         try:
-            require(isinstance(blob["hparams"], dict), "hparams must be a dict")
+            hparams = blob["hparams"]
+            require(isinstance(hparams, dict), "hparams must be a dict")
+            # the members' own entries hold their options; this one is kept for the file's readers
             require(isinstance(blob["administrator_kwargs"], dict), "administrator_kwargs must be a dict")
-            ensemble = cls(**blob["hparams"], **blob["administrator_kwargs"])
+            members = hparams["members"]
+            require(
+                isinstance(members, int) and members >= 2, f"members must be an int >= 2, got {members!r}"
+            )
             flows, calibration = blob["flows"], blob["calibration"]
             require(
                 isinstance(flows, list) and isinstance(calibration, list),
                 "flows and calibration must be lists",
             )
-            if len(flows) != ensemble.members or len(calibration) != ensemble.members:
-                raise ValueError(f"{len(flows)} member flows for {ensemble.members} members")
-            ensemble.flows = [
-                FlowAdministrator.from_blob(member, f"{path} (member {k})", device)
-                for k, member in enumerate(flows)
-            ]
+            if len(flows) != members or len(calibration) != members:
+                raise ValueError(f"{len(flows)} member flows for {members} members")
+            ensemble = cls.__new__(cls)
+            ensemble._assemble(
+                [
+                    FlowAdministrator.from_blob(member, f"{source} (member {k})", device)
+                    for k, member in enumerate(flows)
+                ],
+                finite_number(hparams["calibration_fraction"], "calibration_fraction"),
+                hparams["seed"],
+            )
             ensemble.calibration_ = [
                 calibration_sums(sums, f"calibration[{k}]") for k, sums in enumerate(calibration)
             ]
             ensemble.threshold = finite_number(blob["threshold"], "threshold")
             ensemble.exit_threshold = finite_number(blob["exit_threshold"], "exit_threshold")
             require(ensemble.exit_threshold <= ensemble.threshold, "exit_threshold must be <= threshold")
+        except DamagedFileError:  # a member's error already names the file
+            raise
         except (KeyError, TypeError, RuntimeError, ValueError) as err:
-            if "damaged FlowAdministrator" in str(err):  # a member's error already names the file
-                raise
-            what = f"missing entry {err}" if isinstance(err, KeyError) else str(err)
-            raise ValueError(f"{str(path)!r} is a damaged FlowEnsemble file: {what}") from err
+            raise damaged(source, "FlowEnsemble", err) from err
         return ensemble
 
     def __repr__(self) -> str:
         state = f"threshold={self.threshold:.4g}" if self.fitted else "unfitted"
-        return f"FlowEnsemble(members={self.members}, setting={self.flows[0].setting!r}, {state})"
+        return f"FlowEnsemble(members={self.members}, setting={self.setting!r}, {state})"
+
+
+#: file format -> (the version this code reads, the reader of its blob)
+READERS = {
+    single.FILE_FORMAT: (single.FILE_VERSION, FlowAdministrator.from_blob),
+    FILE_FORMAT: (FILE_VERSION, FlowEnsemble.from_blob),
+}
 
 
 def load_administrator(path: str | Path, device: str = "cpu") -> FlowAdministrator | FlowEnsemble:
-    """A :class:`FlowAdministrator` or :class:`FlowEnsemble` file, whichever ``path`` holds.
+    """A :class:`FlowAdministrator` or :class:`FlowEnsemble` file, whichever ``path`` holds (told apart by
+    the file's ``format`` entry).
 
     :raises FileNotFoundError: no file at ``path``.
-    :raises ValueError: the file is neither, or damaged.
+    :raises ValueError: the file is neither, of another version, or damaged.
     """
-    if not Path(path).is_file():
-        raise FileNotFoundError(f"no administrator file at {str(path)!r}")
-    try:
-        return FlowEnsemble.load(path, device)
-    except ValueError as err:
-        if "is not a" not in str(err):  # a damaged ensemble file: say so
-            raise
-    return FlowAdministrator.load(path, device)  # its errors name what the file is not
+    versions = {name: version for name, (version, _) in READERS.items()}
+    blob = read_blob(path, versions, device, "FlowAdministrator or FlowEnsemble")
+    return READERS[blob["format"]][1](blob, str(path), device)
 
 
-def make_administrator(members: int = 1, **kwargs: Any) -> FlowAdministrator | FlowEnsemble:
-    """An unfitted administrator from recipe arguments: one flow, or an ensemble when ``members > 1``."""
+def make_administrator(members: int = 1, **options: Any) -> FlowAdministrator | FlowEnsemble:
+    """An unfitted administrator from recipe options (flat names, e.g. a ``zoo/hyperparams/flow.yml`` entry):
+    one flow, or an ensemble when ``members > 1`` (``calibration_fraction`` is the ensemble's; a single flow
+    ignores it)."""
     if members == 1:
-        kwargs.pop("calibration_fraction", None)
-        return FlowAdministrator(**kwargs)
-    seed = kwargs.pop("seed", 0)
-    return FlowEnsemble(members, seed=seed, **kwargs)
+        options.pop("calibration_fraction", None)
+        return FlowAdministrator(**options)
+    return FlowEnsemble(members, **options)

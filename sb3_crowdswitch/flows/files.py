@@ -11,15 +11,22 @@ from __future__ import annotations
 
 import hashlib
 import math
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
+from sb3_crowdswitch.flows.config import NetworkConfig
+from sb3_crowdswitch.flows.scores import SCORE_MODES, NodeStats, calibration_keys
+
 CHECKSUM_KEY = "checksum"
-#: the per-graph sums the calibration of a fitted administrator keeps (see FlowAdministrator._graph_sums)
-CALIBRATION_SUMS = ("latent", "nll", "latent_max", "nll_max", "count")
+
+
+class DamagedFileError(ValueError):
+    """An administrator file that is intact as a file but whose content is wrong; the message names the file
+    (so a caller reading several files, e.g. an ensemble's members, passes it on unchanged)."""
 
 
 def content_digest(value: Any) -> str:
@@ -54,34 +61,51 @@ def write_blob(blob: dict[str, Any], path: str | Path) -> None:
     torch.save({**blob, CHECKSUM_KEY: content_digest(blob)}, Path(path))
 
 
-def read_blob(path: str | Path, file_format: str, version: int, device: str = "cpu") -> dict[str, Any]:
-    """The dict in a file of ``file_format`` / ``version`` written by :func:`write_blob`, read with
-    ``weights_only=True`` and checked against its checksum (the checksum entry is removed).
+def read_blob(
+    path: str | Path, versions: Mapping[str, int], device: str = "cpu", kind: str | None = None
+) -> dict[str, Any]:
+    """The dict in a file written by :func:`write_blob` whose ``format`` entry is a key of ``versions`` and
+    whose ``version`` entry is that format's, read with ``weights_only=True`` and checked against its checksum
+    (the checksum entry is removed). The ``format`` entry is what tells file kinds apart.
 
+    :param versions: file format -> the version this code reads.
+    :param kind: what to call the file in errors (default: the formats' last dotted parts, joined by "or").
     :raises FileNotFoundError: no file at ``path``.
     :raises ValueError: the file is unreadable, of another format or version, or its content does not match
-        its checksum.
+        its checksum (:class:`DamagedFileError`).
     """
     path = Path(path)
-    kind = file_format.rsplit(".", 1)[-1]
+    kind = kind or " or ".join(name.rsplit(".", 1)[-1] for name in versions)
     if not path.is_file():
         raise FileNotFoundError(f"no {kind} file at {str(path)!r}")
     try:
         blob = torch.load(path, map_location=device, weights_only=True)
     except Exception as err:  # torch raises several types for truncated or foreign files
         raise ValueError(f"{str(path)!r} is not a readable {kind} file: {err}") from err
-    if not isinstance(blob, dict) or blob.get("format") != file_format:
+    file_format = blob.get("format") if isinstance(blob, dict) else None
+    if not isinstance(file_format, str) or file_format not in versions:
         raise ValueError(f"{str(path)!r} is not a {kind} file")
-    if blob.get("version") != version:
-        raise ValueError(f"{str(path)!r} has file version {blob.get('version')!r}, this code reads {version}")
+    kind = file_format.rsplit(".", 1)[-1]
+    if blob.get("version") != versions[file_format]:
+        raise ValueError(
+            f"{str(path)!r} has file version {blob.get('version')!r}, this code reads {versions[file_format]}"
+        )
     stored = blob.pop(CHECKSUM_KEY, None)
     try:
         actual = content_digest(blob)
     except TypeError as err:
-        raise ValueError(f"{str(path)!r} is a damaged {kind} file: {err}") from err
+        raise DamagedFileError(f"{str(path)!r} is a damaged {kind} file: {err}") from err
     if stored != actual:
-        raise ValueError(f"{str(path)!r} is a damaged {kind} file: its content does not match its checksum")
+        raise DamagedFileError(
+            f"{str(path)!r} is a damaged {kind} file: its content does not match its checksum"
+        )
     return blob
+
+
+def damaged(source: str, kind: str, err: Exception) -> DamagedFileError:
+    """The error for a schema error ``err`` (a ``KeyError`` is a missing entry) found in ``source``."""
+    what = f"missing entry {err}" if isinstance(err, KeyError) else str(err)
+    return DamagedFileError(f"{source!r} is a damaged {kind} file: {what}")
 
 
 # --------------------------------------------------------------------------------------------- schema
@@ -109,12 +133,11 @@ def float_vector(value: Any, name: str, length: int) -> np.ndarray:
 def calibration_sums(value: Any, name: str) -> dict[str, np.ndarray]:
     """One split's per-graph sums: 1-D float64 tensors of one length, counts whole and >= 0, the sums finite
     wherever a graph has nodes (maxima are -inf without nodes)."""
+    keys = calibration_keys()
     require(isinstance(value, dict), f"{name} must be a dict of tensors")
-    require(
-        set(value) == set(CALIBRATION_SUMS), f"{name} must hold {list(CALIBRATION_SUMS)}, got {sorted(value)}"
-    )
+    require(set(value) == set(keys), f"{name} must hold {list(keys)}, got {sorted(value)}")
     arrays = {}
-    for key in CALIBRATION_SUMS:
+    for key in keys:
         tensor = value[key]
         require(
             isinstance(tensor, torch.Tensor) and tensor.dtype == torch.float64 and tensor.ndim == 1,
@@ -130,7 +153,7 @@ def calibration_sums(value: Any, name: str) -> dict[str, np.ndarray]:
     )
     nodes = count > 0
     require(bool(nodes.any()), f"{name} holds no state with pedestrians")
-    for key in CALIBRATION_SUMS[:4]:
+    for key in keys[:-1]:
         require(bool(np.isfinite(arrays[key][nodes]).all()), f"{name}[{key!r}] is not finite")
     return arrays
 
@@ -154,3 +177,40 @@ def check_state_dict(loaded: Any, expected: dict[str, torch.Tensor], name: str) 
             require(bool(torch.isfinite(tensor).all()), f"{name}[{key!r}] holds non-finite values")
         else:
             require(torch.equal(tensor.cpu(), ref.cpu()), f"{name}[{key!r}] differs from the architecture's")
+
+
+def node_stats_entry(stats: Any) -> dict[str, NodeStats]:
+    """A file's per-mode (mean, spread) of the training terms per pedestrian."""
+    require(
+        isinstance(stats, dict) and set(stats) == set(SCORE_MODES),
+        f"node_stats must hold {tuple(SCORE_MODES)}",
+    )
+    out = {}
+    for mode in SCORE_MODES:
+        float_vector(stats[mode], f"node_stats[{mode!r}]", 2)
+        mean, spread = float(stats[mode][0]), float(stats[mode][1])
+        require(spread > 0, f"node_stats[{mode!r}] spread must be positive, got {spread}")
+        out[mode] = (mean, spread)
+    return out
+
+
+def check_architecture(network: NetworkConfig, state_dict: Any) -> None:
+    """The stored weights are those of the stored network options."""
+    require(
+        isinstance(state_dict, dict) and all(isinstance(k, str) for k in state_dict),
+        "state_dict must be a dict",
+    )
+    couplings = {key.split(".")[1] for key in state_dict if key.startswith("couplings.")}
+    depth = network.depth
+    require(len(couplings) == 2 * depth, f"state_dict holds {len(couplings)} couplings for depth {depth!r}")
+    widths = {
+        tuple(v.shape) for k, v in state_dict.items() if k.endswith("mlp.1.weight") and hasattr(v, "shape")
+    }
+    hidden = network.hidden
+    require(
+        widths == {(hidden, hidden)},
+        f"state_dict's conditioner widths {sorted(widths)} are not hidden={hidden!r}",
+    )
+    convs = {key.split(".")[4] for key in state_dict if key.startswith("couplings.0.") and ".convs." in key}
+    layers = network.conv_layers
+    require(len(convs) == layers, f"state_dict holds {len(convs)} GATv2 layers for conv_layers={layers!r}")

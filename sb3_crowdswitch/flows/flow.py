@@ -102,11 +102,17 @@ class GraphFlow(nn.Module):
         """``-log N(z; 0, I)`` per node, (M,) -- the per-node term of eq. 10."""
         return 0.5 * (z.pow(2).sum(dim=-1) + z.shape[-1] * LOG_2PI)
 
-    def node_terms(self, x: torch.Tensor, graph: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Per-node ``-log p_Z(f(x))`` and ``-log p_X(x)`` (the latter sums to the graph's exact NLL);
-        padded nodes of the dense layout get 0 for both."""
+    def latent_terms(self, x: torch.Tensor, graph: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-node ``-log p_Z(f(x))`` and the flow's log-determinant; padded nodes of the dense layout get 0
+        for both."""
         z, log_det = self(x, graph)
         latent = self.prior_nll(z)
         if graph.dtype == torch.bool:
             latent = latent * graph
+        return latent, log_det
+
+    def node_terms(self, x: torch.Tensor, graph: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-node ``-log p_Z(f(x))`` and ``-log p_X(x)`` (the latter sums to the graph's exact NLL);
+        padded nodes of the dense layout get 0 for both."""
+        latent, log_det = self.latent_terms(x, graph)
         return latent, latent - log_det
