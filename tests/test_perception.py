@@ -283,32 +283,6 @@ def test_lidar_detections_follow_the_moving_crowd():
     assert np.hypot(*(detections.detections[people] - truth).T).max() < 0.1
 
 
-def test_kernel_generator_handle_draws_what_numpy_draws():
-    from numba import njit
-
-    from crowdsim.perception._rng import generator_from, generator_handle
-    from crowdsim.perception.detector import parametric_frame
-
-    @njit
-    def frame_from_handle(handle, humans, params, sites):
-        return parametric_frame(generator_from(handle), humans, 0.0, 0.0, 0.0, params, sites)
-
-    detector = PRESETS["harsh"].detector
-    humans = _walkers(1)[0][0]
-    ours, theirs = np.random.default_rng(7), np.random.default_rng(7)
-    sites = detector.start(ours, np.zeros(2), 0.0)
-    detector.start(theirs, np.zeros(2), 0.0)
-    handle = generator_handle(ours)
-    for _ in range(20):
-        z, labels = frame_from_handle(handle, humans, detector._params, sites)
-        expected = detector.detect(theirs, np.zeros(2), 0.0, humans, sites)  # numba unboxes the generator
-        np.testing.assert_array_equal(z, expected.positions)
-        np.testing.assert_array_equal(labels, expected.sources)
-    assert ours.random() == theirs.random()  # the Python generator advanced as numpy's own calls would
-    with pytest.raises(TypeError, match="numpy Generator"):
-        generator_handle(np.random.RandomState(0))
-
-
 def test_gate_shortcut_takes_the_assignment_the_hungarian_solver_takes():
     from scipy.optimize import linear_sum_assignment
 
@@ -356,17 +330,32 @@ def test_fused_parametric_path_equals_the_parts():
             break
 
 
-def test_parametric_frame_is_what_numpys_own_calls_draw():
-    # the kernel draws with numba's Generator methods: the frame must be numpy's, draw for draw
+def test_parametric_frame_is_the_model_on_numpys_draws():
+    # one frame's numbers come from numpy's public methods (a miss draw and a noise row per pedestrian);
+    # the kernel must apply the model to them, pedestrian by pedestrian
     detector = ParametricDetector(position_std=0.1, miss_prob=0.3)
     humans = np.random.default_rng(5).uniform(-5.0, 5.0, (40, 2))
     ours, theirs = np.random.default_rng(11), np.random.default_rng(11)
     for _ in range(10):
         found = detector.detect(ours, np.zeros(2), 0.0, humans, np.zeros((0, 2)))
         seen = np.flatnonzero(theirs.random(len(humans)) >= 0.3)
-        expected = humans[seen] + theirs.normal(0.0, 1.0, (len(seen), 2)) * 0.1
+        expected = humans[seen] + theirs.standard_normal((len(humans), 2))[seen] * 0.1
         np.testing.assert_array_equal(found.sources, seen)
         np.testing.assert_array_equal(found.positions, expected)
+    assert ours.random() == theirs.random()  # and the generator is left where numpy's own calls leave it
+
+
+def test_clutter_and_sites_follow_their_draws():
+    detector = ParametricDetector(clutter_rate=2.0, static_clutter=3, static_clutter_prob=0.5, max_range=6.0)
+    rng = np.random.default_rng(2)
+    sites = detector.start(rng, np.zeros(2), 0.0)
+    counts = []
+    for _ in range(400):
+        frame = detector.detect(rng, np.zeros(2), 0.3, np.zeros((0, 2)), sites)
+        assert (frame.sources == -1).all() and (np.hypot(*frame.positions.T) <= 6.0 + 1e-12).all()
+        counts.append(len(frame.positions))
+    # Poisson(2) clutter plus 3 sites firing with p 0.5: a mean of 3.5 per frame
+    assert abs(np.mean(counts) - 3.5) < 0.25
 
 
 def test_numpy_trig_is_libm_where_the_kernels_rely_on_it():
@@ -390,36 +379,48 @@ def test_numpy_trig_is_libm_where_the_kernels_rely_on_it():
 
 
 @pytest.mark.parametrize("scenario", ["CircleCrossing", "PillarCrossing"])
-def test_lidar_scan_is_what_pymunk_reports_for_every_ray(scenario):
-    # rays are cast against the discs in a kernel, and through pymunk only near obstacles: the scan must be
-    # pymunk's segment_query_first ray by ray
+@pytest.mark.parametrize(("fov_deg", "n_rays"), [(270.0, 360), (360.0, 361)])
+def test_lidar_scan_is_what_pymunk_reports_for_every_ray(scenario, fov_deg, n_rays):
+    # rays are cast against the discs and the obstacles in a kernel, each shape only at the rays in its
+    # angular shadow: the scan must be pymunk's segment_query_first ray by ray
+    from dataclasses import replace
+
     from crowdsim.perception.detector import _RAY_START_MARGIN, _SENSOR_FILTER
 
-    env = PerceivedCrowd(gym.make(f"crowdsim/{scenario}-v0"), level="lidar")
+    env = PerceivedCrowd(gym.make(f"crowdsim/{scenario}-v0"), level="lidar", fov_deg=fov_deg, n_rays=n_rays)
     env.reset(seed=1001)
     detector = env.config.detector
+    clean = replace(detector, range_std=0.0)
     obstacle_returns = 0
     for step in range(12):
         env.step(np.array([0.6, 0.3 * np.sin(step)]))
         world, heading = env.unwrapped.world, 0.4 * step
-        ranges, hits, angles = detector.scan(world, np.random.default_rng(step), heading)
-        noise = np.random.default_rng(step)
+        ranges, hits, _ = clean.scan(world, np.random.default_rng(step), heading)
+        cos, sin = detector.ray_directions(heading)
         space, (x0, y0) = world.space, world.positions[0].tolist()
         start, far = world.radii[0] + _RAY_START_MARGIN, detector.max_range
-        expected = np.full(len(angles), np.inf)
-        labels = np.full(len(angles), -1)
-        for k, (c, s) in enumerate(zip(np.cos(angles).tolist(), np.sin(angles).tolist(), strict=True)):
+        expected = np.full(n_rays, np.inf)
+        labels = np.full(n_rays, -1)
+        for k, (c, s) in enumerate(zip(cos.tolist(), sin.tolist(), strict=True)):
             info = space.segment_query_first(
                 (x0 + start * c, y0 + start * s), (x0 + far * c, y0 + far * s), 0.0, _SENSOR_FILTER
             )
             if info is not None:
                 expected[k] = start + info.alpha * (far - start)
                 labels[k] = getattr(info.shape, "agent_index", -1)
-        hit = np.isfinite(expected)
-        expected[hit] += noise.normal(0.0, detector.range_std, int(hit.sum()))
         np.testing.assert_array_equal(hits, labels)
         np.testing.assert_array_equal(ranges, expected)
+        hit = np.isfinite(expected)
         obstacle_returns += int((hit & (labels == -1)).sum())
+        # range noise: Box-Muller on one uniform per ray (by pairs), drawn by numpy's random()
+        noisy, _, _ = detector.scan(world, np.random.default_rng(step), heading)
+        u = np.random.default_rng(step).random(n_rays + n_rays % 2)
+        radius, angle = np.sqrt(-2.0 * np.log1p(-u[0::2])), 2.0 * np.pi * u[1::2]
+        normal = np.stack([radius * np.cos(angle), radius * np.sin(angle)], axis=1).ravel()[:n_rays]
+        np.testing.assert_allclose(
+            noisy[hit] - ranges[hit], detector.range_std * normal[hit], rtol=0, atol=1e-12
+        )
+        assert np.isinf(noisy[~hit]).all()
     assert (obstacle_returns > 0) == (scenario == "PillarCrossing")  # the pillar was in the rays' way
 
 
@@ -429,8 +430,74 @@ def test_a_copied_wrapper_draws_from_its_own_generator():
     env = PerceivedCrowd(gym.make("crowdsim/CircleCrossing-v0"), level="harsh")
     env.reset(seed=1002)
     twin = copy.deepcopy(env)
-    assert twin._rng is not env._rng and not np.array_equal(twin._rng_handle, env._rng_handle)
+    assert twin._rng is not env._rng
     for _ in range(6):
         ours, *_ = env.step(np.array([0.5, 0.1]))
         theirs, *_ = twin.step(np.array([0.5, 0.1]))
         np.testing.assert_array_equal(ours["humans"], theirs["humans"])
+
+
+def _pymunk_alphas(space, origins, ends, sensor_filter):
+    out = []
+    for a, b in zip(origins.tolist(), ends.tolist(), strict=True):
+        info = space.segment_query_first(tuple(a), tuple(b), 0.0, sensor_filter)
+        out.append((np.inf, -2) if info is None else (info.alpha, getattr(info.shape, "agent_index", -1)))
+    return np.array([a for a, _ in out]), np.array([h for _, h in out])
+
+
+@pytest.mark.parametrize("scenario", ["PillarCrossing", "Corridor"])
+def test_obstacle_kernel_is_pymunks_query_for_random_rays(scenario):
+    # rays from everywhere (inside the pillar, along and across the walls, through the crowd) against the
+    # world's static shapes and discs: the kernel's fraction and shape are pymunk's, bit for bit
+    from crowdsim.perception.detector import _SENSOR_FILTER, _cast, obstacle_geometry
+
+    env = gym.make(f"crowdsim/{scenario}-v0")
+    env.reset(seed=1003)
+    world = env.unwrapped.world
+    space, geometry = world.space, obstacle_geometry(world.obstacle_shapes)
+    rng = np.random.default_rng(1)
+    centers, radii = world.positions, np.asarray(world.radii)
+    for trial in range(6):
+        # the first origin is the pillar's centre: rays that start inside a shape hit it at once
+        x0, y0 = (0.4, 0.3) if trial == 0 else rng.uniform(-5.0, 5.0, 2)
+        angles = rng.uniform(-np.pi, np.pi, 150)
+        cos, sin = np.cos(angles), np.sin(angles)
+        start, far = float(rng.uniform(0.0, 0.5)), float(rng.uniform(1.0, 12.0))
+        ranges, hits = _cast(centers, radii, *geometry, x0, y0, start, far, cos, sin, -1, (0.0, 0.0))
+        origins = np.stack([x0 + start * cos, y0 + start * sin], axis=1)
+        alphas, labels = _pymunk_alphas(
+            space, origins, np.stack([x0 + far * cos, y0 + far * sin], 1), _SENSOR_FILTER
+        )
+        np.testing.assert_array_equal(np.where(labels == -2, -1, labels), hits)
+        np.testing.assert_array_equal(
+            np.where(np.isinf(alphas), np.inf, start + alphas * (far - start)), ranges
+        )
+    assert (hits == -1).any()
+
+
+def test_obstacle_kernel_matches_pymunk_on_rounded_shapes():
+    # segments with thickness and polygons with rounded corners take chipmunk's cap and bevel queries
+    import pymunk
+
+    from crowdsim.perception.detector import _cast, obstacle_geometry
+
+    space = pymunk.Space()
+    shapes = [
+        pymunk.Segment(space.static_body, (-2.0, 1.0), (2.0, 1.5), 0.15),
+        pymunk.Poly(space.static_body, [(1.0, -1.0), (2.5, -0.5), (2.0, -2.0), (1.2, -2.2)], radius=0.1),
+        pymunk.Segment(space.static_body, (-3.0, -2.0), (-3.0, 2.0), 0.0),
+    ]
+    space.add(*shapes)
+    geometry = obstacle_geometry(shapes)
+    rng = np.random.default_rng(4)
+    no_discs = (np.zeros((0, 2)), np.zeros(0))
+    for _ in range(8):
+        x0, y0 = rng.uniform(-3.5, 3.5, 2)
+        angles = rng.uniform(-np.pi, np.pi, 200)
+        cos, sin = np.cos(angles), np.sin(angles)
+        ranges, hits = _cast(*no_discs, *geometry, x0, y0, 0.0, 8.0, cos, sin, -1, (0.0, 0.0))
+        ends = np.stack([x0 + 8.0 * cos, y0 + 8.0 * sin], axis=1)
+        origins = np.tile([x0, y0], (len(angles), 1))
+        alphas, _ = _pymunk_alphas(space, origins, ends, pymunk.ShapeFilter())
+        np.testing.assert_array_equal(np.where(np.isinf(alphas), np.inf, alphas * 8.0), ranges)
+        assert ((hits == -1) | np.isinf(ranges)).all()

@@ -13,12 +13,13 @@ from scipy.optimize import linear_sum_assignment
 
 from crowdsim.batch import CrowdBatch
 from crowdsim.observation import HUMAN_DIM, fill_crowd_rows
-from crowdsim.perception._rng import generator_from, generator_handle
 from crowdsim.perception.detector import (
     Detections,
     LidarDetector,
     ParametricDetector,
     lidar_frame,
+    obstacle_geometry,
+    parametric_draws,
     parametric_frame,
 )
 from crowdsim.perception.presets import PerceptionConfig, perception_config
@@ -124,19 +125,9 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
         self.tracker = MultiObjectTracker(self.config.tracker)
         self.last: PerceptionInfo | None = None
         self._rng = np.random.default_rng(self.seed)
-        self._rng_handle = generator_handle(self._rng)
         self._sites = np.zeros((0, 2))
         self._episodes = 0
-
-    def __getstate__(self) -> dict:
-        # the handle holds addresses into this object's generator: a copy or an unpickled wrapper gets its own
-        state = self.__dict__.copy()
-        del state["_rng_handle"]
-        return state
-
-    def __setstate__(self, state: dict) -> None:
-        self.__dict__.update(state)
-        self._rng_handle = generator_handle(self._rng)
+        self._geometry: tuple | None = None  # (world, its obstacle geometry): static shapes, read once
 
     # -- gymnasium ----------------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -146,7 +137,6 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
         key = [self.seed, 0, int(case_seed)] if case_seed is not None else [self.seed, 1, self._episodes]
         self._episodes += 1
         self._rng = np.random.default_rng(key)
-        self._rng_handle = generator_handle(self._rng)  # valid while self._rng lives: they change together
         self.tracker.reset()
         state = self.env.unwrapped.state()
         if self.config.detector is not None:
@@ -171,13 +161,20 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
         return self.crowd_observation(observation, state, tracks)
 
     def _fuses(self) -> bool:
-        """Whether this step runs as :meth:`_fused_observation`: a parametric detector, or a LiDAR in a
-        world of discs only (walls and pillars are cast at by pymunk, in :meth:`perceive`)."""
+        """Whether this step runs as :meth:`_fused_observation`: a parametric detector, or a LiDAR with a
+        world to cast its rays in."""
         detector = self.config.detector
         if isinstance(detector, ParametricDetector):
             return True
-        world = getattr(self.env.unwrapped, "world", None)
-        return isinstance(detector, LidarDetector) and world is not None and not world.has_obstacles
+        return isinstance(detector, LidarDetector) and getattr(self.env.unwrapped, "world", None) is not None
+
+    def _episode_scene(self, world) -> tuple:
+        """The episode's obstacle geometry (:func:`obstacle_geometry`) and agent radii, read once per world:
+        each reset builds a new world, whose obstacles never move and whose agents keep their radii."""
+        if self._geometry is None or self._geometry[0] is not world:
+            radii = np.asarray(world.radii, dtype=np.float64)
+            self._geometry = (world, obstacle_geometry(world.obstacle_shapes), radii)
+        return self._geometry[1:]
 
     def _fused_observation(self, observation: dict) -> dict[str, np.ndarray]:
         """:meth:`perceive`, :func:`_info` and :meth:`crowd_observation` in one kernel call, or in two around
@@ -201,15 +198,14 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
         )
         crowd = (robot, velocity, radius, goal, angle, self.config.track_radius, len(humans), rows, mask)
         if isinstance(detector, ParametricDetector):
-            frame = (humans, x0, y0, heading, detector._params, self._sites)
-            status, z, labels, *done = _detect_and_track(
-                self._rng_handle, *frame, *table, tracker._next_id, *crowd
-            )
+            draws = parametric_draws(self._rng, len(humans), len(self._sites), detector._params)
+            frame = (humans, x0, y0, heading, detector._params, self._sites, *draws)
+            status, z, labels, *done = _detect_and_track(*frame, *table, tracker._next_id, *crowd)
         else:
-            scene = (*detector.disc_scene(base.world, heading), detector.params)
-            status, z, labels, *done = _scan_and_track(
-                self._rng_handle, *scene, *table, tracker._next_id, *crowd
-            )
+            world = base.world
+            scene = (*detector.scene(world, heading, *self._episode_scene(world)), detector.params)
+            frame = (*scene, *detector.draws(self._rng))
+            status, z, labels, *done = _scan_and_track(*frame, *table, tracker._next_id, *crowd)
         if status < 0:  # no room for the detections, or detections compete: the Hungarian solver decides
             if status == _RESERVE:
                 tracker._reserve(len(z))
@@ -285,13 +281,14 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
 
 @njit(cache=True)
 def _detect_and_track(
-    rng_handle,
     humans,
     x0,
     y0,
     heading,
     params,
     sites,
+    uniform,
+    normal,
     state,
     books,
     n,
@@ -303,21 +300,23 @@ def _detect_and_track(
 ):
     """A parametric frame (:func:`parametric_frame`) and, unless the Hungarian solver must decide, the
     tracker's whole step with the crowd rows: see :func:`_track_unless_competing`."""
-    z, labels = parametric_frame(generator_from(rng_handle), humans, x0, y0, heading, params, sites)
+    z, labels = parametric_frame(humans, x0, y0, heading, params, sites, uniform, normal)
     return _track_unless_competing(z, labels, state, books, n, constants, costs, pairs, next_id, *crowd)
 
 
 @njit(cache=True)
 def _scan_and_track(
-    rng_handle,
     centers,
     radii,
+    geometry,
     x0,
     y0,
     start,
-    cos,
-    sin,
+    heading,
+    rays,
     params,
+    noise,
+    uniform,
     state,
     books,
     n,
@@ -327,8 +326,8 @@ def _scan_and_track(
     next_id,
     *crowd,
 ):
-    """A LiDAR scan of discs (:func:`lidar_frame`), then as :func:`_detect_and_track`."""
-    z, labels = lidar_frame(generator_from(rng_handle), centers, radii, x0, y0, start, cos, sin, params)
+    """A LiDAR scan (:func:`lidar_frame`), then as :func:`_detect_and_track`."""
+    z, labels = lidar_frame(centers, radii, geometry, x0, y0, start, heading, rays, params, noise, uniform)
     return _track_unless_competing(z, labels, state, books, n, constants, costs, pairs, next_id, *crowd)
 
 
