@@ -1,4 +1,4 @@
-"""AWAC gradient steps per second: relational-graph actor and critics vs an MLP policy, in the same run.
+"""AWAC gradient steps per second: relational-graph actor and critics vs an MLP policy, and against a baseline.
 
 Both models train offline on the same random crowd transitions (5 humans, a random number of them valid):
 
@@ -6,19 +6,27 @@ Both models train offline on the same random crowd transitions (5 humans, a rand
   twin critic and target critic);
 - MLP: ``MlpPolicy`` on the same observation flattened to 46 numbers (gymnasium's ``FlattenObservation``).
 
-Usage: ``python benchmarks/bench_awac.py [--batch-size 256] [--steps 200] [--threads 1] [--device cpu]``
+Usage: ``python benchmarks/bench_awac.py [--baseline /path/to/old/checkout] [--batch-size 256] [--steps 200]
+[--repeats 5] [--threads 1] [--device cpu]``
 
-To compare two versions of the code, run this script from both checkouts in alternation on the same machine
-and compare the medians (on a shared machine the load moves single runs by up to 2x). ``model.train`` draws
-its minibatches as offline ``learn()`` does (``sb3_crowdswitch.replay.BufferTensors``, rebuilt from the
-buffer filled below).
+Each code version runs in a worker process of its own (``PYTHONPATH=<checkout>/envs:<checkout>``: this checkout,
+and the ``--baseline`` checkout if given), and the parent alternates their timed repeats (new, old, old, new, ...)
+so that both see the same machine load; the ratios new / old are of medians over the repeats. Rates are gradient
+steps per second of *process CPU time* (``time.process_time``): with one thread that is the time the step costs,
+which another job's load on a shared machine distorts far less than wall time (``--clock wall`` for wall time).
+``model.train`` draws its minibatches as offline ``learn()`` does (rebuilt from the buffer filled below).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import statistics
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -78,61 +86,121 @@ def fill_buffer(model: AWAC, data: dict, next_data: dict, flatten: FlattenObserv
     model.set_logger(Logger(folder=None, output_formats=[]))  # train() records; learn() would set one up
 
 
-def steps_per_second(model: AWAC, batch_size: int, steps: int, repeats: int) -> float:
-    model.train(gradient_steps=10, batch_size=batch_size)  # warm-up (allocator, lazy init)
-    rates = []
-    for _ in range(repeats):
-        if model.device.type == "cuda":
-            th.cuda.synchronize()
-        start = time.perf_counter()
-        model.train(gradient_steps=steps, batch_size=batch_size)
-        if model.device.type == "cuda":
-            th.cuda.synchronize()
-        rates.append(steps / (time.perf_counter() - start))
-    return statistics.median(rates)
+def steps_per_second(model: AWAC, batch_size: int, steps: int, clock) -> float:
+    if model.device.type == "cuda":
+        th.cuda.synchronize()
+    start = clock()
+    model.train(gradient_steps=steps, batch_size=batch_size)
+    if model.device.type == "cuda":
+        th.cuda.synchronize()
+    return steps / (clock() - start)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--batch-size", type=int, default=256)
-    parser.add_argument("--steps", type=int, default=200, help="gradient steps per timed repeat")
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--humans", type=int, default=5)
-    parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--device", default="cpu")
-    args = parser.parse_args()
-    th.set_num_threads(args.threads)
-
+def build_models(args: argparse.Namespace) -> dict[str, AWAC]:
     rng = np.random.default_rng(0)
     data = random_crowd(rng, N_TRANSITIONS, args.humans)
     next_data = random_crowd(rng, N_TRANSITIONS, args.humans)
     common = dict(buffer_size=N_TRANSITIONS, batch_size=args.batch_size, device=args.device, seed=0)
-
     graph = AWAC("MultiInputPolicy", RandomCrowdEnv(args.humans), **common)
     fill_buffer(graph, data, next_data, None)
     flat_env = FlattenObservation(RandomCrowdEnv(args.humans))
     mlp = AWAC("MlpPolicy", flat_env, **common)
     fill_buffer(mlp, data, next_data, flat_env)
+    for model in (graph, mlp):
+        model.train(gradient_steps=10, batch_size=args.batch_size)  # warm-up (allocator, lazy init)
+    return {"graph": graph, "mlp": mlp}
 
-    graph_rate = steps_per_second(graph, args.batch_size, args.steps, args.repeats)
-    mlp_rate = steps_per_second(mlp, args.batch_size, args.steps, args.repeats)
-    n_params = (
-        sum(p.numel() for p in graph.policy.parameters()),
-        sum(p.numel() for p in mlp.policy.parameters()),
+
+def worker(args: argparse.Namespace) -> None:
+    """Build both models, then answer each line naming one ("graph" / "mlp") with a timed repeat's rate."""
+    th.set_num_threads(args.threads)
+    models = build_models(args)
+    clock = time.process_time if args.clock == "cpu" else time.perf_counter
+    params = {name: sum(p.numel() for p in m.policy.parameters()) for name, m in models.items()}
+    print(json.dumps({"ready": params}), flush=True)
+    for line in sys.stdin:
+        name = line.strip()
+        rate = steps_per_second(models[name], args.batch_size, args.steps, clock)
+        print(json.dumps({"rate": rate}), flush=True)
+
+
+class Worker:
+    """A worker process running this script with ``checkout``'s packages first on the path."""
+
+    def __init__(self, checkout: Path, argv: list[str]) -> None:
+        env = dict(os.environ, PYTHONPATH=f"{checkout / 'envs'}{os.pathsep}{checkout}")
+        command = [sys.executable, str(Path(__file__).resolve()), "--worker", *argv]
+        self.process = subprocess.Popen(
+            command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env
+        )
+        self.params = self._read()["ready"]
+
+    def _read(self) -> dict:
+        line = self.process.stdout.readline()
+        if not line:
+            raise RuntimeError(f"benchmark worker exited with {self.process.wait()}")
+        return json.loads(line)
+
+    def rate(self, name: str) -> float:
+        self.process.stdin.write(name + "\n")
+        self.process.stdin.flush()
+        return self._read()["rate"]
+
+    def close(self) -> None:
+        self.process.stdin.close()
+        self.process.wait()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--baseline", type=Path, help="another checkout to time in the same run (e.g. old main)"
     )
+    parser.add_argument("--batch-size", type=int, default=256)
+    parser.add_argument("--steps", type=int, default=200, help="gradient steps per timed repeat")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--humans", type=int, default=5)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--clock", choices=("cpu", "wall"), default="cpu")
+    parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.worker:
+        worker(args)
+        return
+    argv = [
+        f"--{key.replace('_', '-')}={getattr(args, key)}"
+        for key in ("batch_size", "steps", "humans", "threads")
+    ]
+    argv += [f"--device={args.device}", f"--clock={args.clock}"]
+    versions = {"new": Worker(Path(__file__).resolve().parents[1], argv)}
+    if args.baseline is not None:
+        versions["old"] = Worker(args.baseline.resolve(), argv)
+    rates: dict[tuple[str, str], list[float]] = {(v, m): [] for v in versions for m in ("graph", "mlp")}
+    for repeat in range(args.repeats):
+        order = list(versions) if repeat % 2 == 0 else list(versions)[::-1]
+        for name in ("graph", "mlp"):
+            for version in order:
+                rates[version, name].append(versions[version].rate(name))
+    for worker_ in versions.values():
+        worker_.close()
+    median = {key: statistics.median(values) for key, values in rates.items()}
     print(
-        f"AWAC offline gradient steps/s, batch {args.batch_size}, {args.humans} humans, device {args.device}, "
-        f"{args.threads} thread(s), median of {args.repeats} x {args.steps} steps"
+        f"AWAC offline gradient steps/s ({args.clock} time), batch {args.batch_size}, {args.humans} humans, "
+        f"device {args.device}, {args.threads} thread(s), median of {args.repeats} x {args.steps} steps"
     )
-    print(
-        f"  graph (MultiInputPolicy, RelationalGraphExtractor x5): {graph_rate:8.1f} steps/s  ({n_params[0]} params)"
-    )
-    print(
-        f"  MLP   (MlpPolicy on the flattened observation)       : {mlp_rate:8.1f} steps/s  ({n_params[1]} params)"
-    )
-    print(
-        f"  ratio graph / MLP: {graph_rate / mlp_rate:.3f}  (the graph model is {mlp_rate / graph_rate:.2f}x slower)"
-    )
+    labels = {
+        "graph": "graph (MultiInputPolicy, RelationalGraphExtractor x5)",
+        "mlp": "MLP   (MlpPolicy on the flattened observation)       ",
+    }
+    for name, label in labels.items():
+        line = f"  {label}: new {median['new', name]:7.1f}"
+        if "old" in versions:
+            old = median["old", name]
+            line += f"  old {old:7.1f}  new/old {median['new', name] / old:.2f}x"
+        print(line + f"  ({versions['new'].params[name]} params)")
+    graph, mlp = median["new", "graph"], median["new", "mlp"]
+    print(f"  ratio graph / MLP (new): {graph / mlp:.3f}  (the graph model is {mlp / graph:.2f}x slower)")
 
 
 if __name__ == "__main__":
