@@ -29,6 +29,10 @@ def load_policy(name: str, trust_zip: bool = False):
 
 
 def _reproduce(args: argparse.Namespace) -> int:
+    if args.check:
+        from sb3_crowdswitch.plan import print_plan
+
+        return print_plan(args.out, args.preset, args.seed, args.storage, args.with_online_agents)
     from sb3_crowdswitch.reproduce import run
 
     run(
@@ -184,6 +188,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--with-online-agents",
         action="store_true",
         help="then train PPO/SAC/TQC from zoo/hyperparams and evaluate them (and AWAC) raw and shielded",
+    )
+    reproduce.add_argument(
+        "--check",
+        action="store_true",
+        help="read every recipe the run (and the stages asked for) uses, print its tasks, run nothing",
     )
     _execution_options(reproduce)
     reproduce.set_defaults(handler=_reproduce)

@@ -1,5 +1,7 @@
 """Online agents: model files without unpickling (PPO, SAC, TQC), the progress reward, and the study's
-bookkeeping (monitor traces, the shield check, the table)."""
+bookkeeping (recipes, presets, its plan, monitor traces, the shield check, the table)."""
+
+import shutil
 
 import gymnasium as gym
 import numpy as np
@@ -10,10 +12,14 @@ from safetensors.torch import save_file
 from stable_baselines3 import PPO, SAC
 
 import crowdsim  # noqa: F401  (registers the envs)
+from sb3_crowdswitch import recipes
 from sb3_crowdswitch.extractors import RelationalGraphExtractor
-from sb3_crowdswitch.online_agents import monitor_trace, render_tables, shield_check
+from sb3_crowdswitch.online_agents import evaluation_items, study_plan, study_preset
 from sb3_crowdswitch.online_models import is_online_model_file, load_online_model, save_online_model
+from sb3_crowdswitch.online_report import render_tables, shield_check, training_row
+from sb3_crowdswitch.online_training import Agent, monitor_trace, online_recipe
 from sb3_crowdswitch.rewards import ProgressReward
+from sb3_crowdswitch.sweep import Storage, build_graph
 
 ENV_ID = "crowdsim/SquareCrossing-v0"
 SMALL = dict(
@@ -132,7 +138,53 @@ def test_shield_check_and_table():
     meta = {"n_cases": 500, "case_seeds": "1000..1499", "preset": "paper"}
     reports = {"sac": {"n_timesteps": 20000, "wall_s": 600.0, "episodes": 700, "final_training_success": 0.9}}
     text = render_tables(results, shield_check(results), reports, meta)
-    assert (
-        "| sac | shield (paper) | +0.050 | 0.950 |" in text
-        and "| sac | 20000 | 600.000 | 700 | 0.900 |" in text
-    )
+    assert "| sac | shield (paper) | +0.050 | 0.950 |" in text
+    assert "| sac | 20000 env steps | 600.000 | - | 700 | 0.900 |" in text
+    awac = {"gradient_steps": 2500, "train_time_s": 900.0}  # AWAC's training report (offline)
+    assert training_row("awac", awac) == "| awac | 2500 gradient steps (offline) | 900.000 | - | - | - |"
+
+
+def test_study_preset_and_plan_read_every_recipe_and_run_nothing(tmp_path):
+    preset, study = study_preset("quick")
+    assert preset.seeds == preset.seeds[:1] and preset.flow_settings == tuple(study["shield_settings"])
+    assert preset.random_switch_match == ()
+    lines = study_plan("quick", Storage.at(tmp_path))
+    assert sum("to run  train" in line for line in lines) == len(study["algos"])
+    assert any("flow paper seed" in line for line in lines) and any("awac seed" in line for line in lines)
+    assert not (tmp_path / "cache").exists()  # a plan computes and writes nothing
+    with pytest.raises(ValueError, match="no preset 'nope'"):
+        study_preset("nope")
+
+
+def test_online_recipe_refuses_a_bad_entry(tmp_path, monkeypatch):
+    shutil.copytree(recipes.zoo_dir(), tmp_path / "zoo")
+    monkeypatch.setenv(recipes.ZOO_ENV, str(tmp_path / "zoo"))
+    assert online_recipe("sac", ENV_ID)["policy"] == "MultiInputPolicy"
+    with pytest.raises(ValueError, match="unknown online algorithm 'dqn'"):
+        online_recipe("dqn", ENV_ID)
+    with pytest.raises(ValueError, match="no entry for 'crowdsim/Nope-v0'"):
+        online_recipe("sac", "crowdsim/Nope-v0")
+    path = tmp_path / "zoo" / "hyperparams" / "sac.yml"
+    path.write_text(path.read_text().replace("policy: MultiInputPolicy", "policy: MlpPolicy"))
+    with pytest.raises(ValueError, match="MultiInputPolicy"):
+        online_recipe("sac", ENV_ID)
+
+
+def test_evaluation_items_use_the_reproductions_tasks_for_awac(tmp_path):
+    preset, _ = study_preset("quick")
+    graph = build_graph(preset)
+    agents = {
+        name: Agent(None, f"key-{name}", {}, tmp_path / f"{name}.safetensors") for name in ("sac", "awac")
+    }
+    items = evaluation_items(graph, agents, Storage.at(tmp_path), awac_tasks=True)
+    methods = 1 + len(graph.settings)
+    assert len(items) == len(preset.scenarios) * len(agents) * methods
+    awac = [item for item in items if item.agent == "awac"]
+    assert all(item.task is not None and item.task.stage == "eval" for item in awac)
+    assert {item.task.params["method"] for item in awac} == {"learning", "proposed"}
+    sac = [item for item in items if item.agent == "sac"]
+    assert all(item.task is None and item.online for item in sac)
+    assert len({item.key for item in sac}) == len(sac)  # one cache entry per scenario and method
+    assert [item.flow_file is None for item in sac[:methods]] == [True] + [False] * (methods - 1)
+    mixed = evaluation_items(graph, agents, Storage.at(tmp_path), awac_tasks=False)
+    assert all(item.task is None and not item.online for item in mixed if item.agent == "awac")

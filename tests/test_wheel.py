@@ -2,8 +2,10 @@
 
 The slow test builds the wheel from a copy of the checkout, installs it (no dependencies, no index) into a
 fresh virtual environment that sees the project venv's site-packages only as a plain path (its ``.pth`` files,
-the editable install's among them, are not run), and runs the installed package from an empty folder. The fast
-tests check the lookup order of :func:`sb3_crowdswitch.recipes.zoo_dir` in this checkout.
+the editable install's among them, are not run), and runs the installed package from an empty folder:
+``crowdswitch reproduce --preset quick --check --with-online-agents`` (every recipe read, the plan printed,
+nothing trained) and ``python -m sb3_crowdswitch.zoo train --help``. The fast tests check the lookup order of
+:func:`sb3_crowdswitch.recipes.zoo_dir` in this checkout.
 """
 
 import os
@@ -114,16 +116,32 @@ def test_installed_wheel_reads_every_recipe(tmp_path):
     assert len(lines) == 2 + len(recipes.RECIPE_FILES) + 1
     assert "circle_crossing" in lines[-1]
 
-    # `crowdswitch reproduce --preset quick` reads its recipes through Preset.load before any stage runs: load the
-    # quick preset that way (the stages themselves are test_reproduce's), and check the command is there
-    load = "from sb3_crowdswitch.sweep.config import Preset; print(Preset.load('quick', None).n_cases)"
+    # `crowdswitch reproduce --preset quick --check --with-online-agents`: the installed command reads every recipe
+    # the run and the shielded-agents stage use, builds their tasks and prints the plan, without training
+    reproduce = [python, "-m", "sb3_crowdswitch.cli", "reproduce", "--out", "out", "--preset", "quick"]
     done = subprocess.run(
-        [python, "-c", load], cwd=run_dir, env=env, capture_output=True, text=True, timeout=300
+        [*reproduce, "--check", "--with-online-agents"],
+        cwd=run_dir,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
-    assert done.returncode == 0 and done.stdout.strip().isdigit(), done.stderr[-3000:]
-    reproduce = [python, "-m", "sb3_crowdswitch.cli", "reproduce", "--help"]
-    done = subprocess.run(reproduce, cwd=run_dir, env=env, capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0 and "--preset" in done.stdout, done.stderr[-3000:]
+    assert done.returncode == 0, done.stderr[-3000:]
+    plan = done.stdout
+    assert (
+        f"{len(recipes.RECIPE_FILES)} recipe files read from {site / 'sb3_crowdswitch' / 'zoo_recipes'}"
+        in plan
+    )
+    for task in (
+        "dataset crowdsim/SquareCrossing-v0",
+        "awac seed",
+        "flow paper seed",
+        "eval circle_crossing",
+    ):
+        assert f"to run  {task}" in plan, plan[-3000:]
+    assert all(f"to run  train {algo}" in plan for algo in ("ppo", "sac", "tqc")), plan[-3000:]
+    assert not (run_dir / "out").exists()  # nothing ran
     done = subprocess.run(
         [python, "-m", "sb3_crowdswitch.zoo", "train", "--help"],
         cwd=run_dir,
