@@ -18,8 +18,14 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
-from sb3_crowdswitch.flows.administrator import held_out_split, quantile_thresholds
-from sb3_crowdswitch.flows.data import crowd_arrays, dataset_states, node_features, obstacle_distances
+from sb3_crowdswitch.flows.calibration import held_out_split, quantile_thresholds
+from sb3_crowdswitch.flows.data import (
+    crowd_arrays,
+    dataset_states,
+    graph_nodes,
+    node_features,
+    obstacle_distances,
+)
 
 __all__ = ["KNNDetector"]
 
@@ -66,11 +72,7 @@ class KNNDetector:
 
     def _nodes(self, humans: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Raw node features (B, n, d) and which rows are judged (B, n)."""
-        valid = mask > 0.5
-        if self.sensing_radius is not None:
-            with np.errstate(invalid="ignore"):
-                valid &= ~(np.hypot(humans[..., 0], humans[..., 1]) > self.sensing_radius)
-        return node_features(humans, self.features), valid
+        return node_features(humans, self.features), graph_nodes(humans, mask, self.sensing_radius)
 
     def fit(self, data: Any) -> KNNDetector:
         """Index the pedestrians of the training states and set the threshold on held-out episodes.

@@ -24,7 +24,14 @@ from crowdsim.actions import limit_norm
 from crowdsim.observation import HumanColumn, RobotColumn
 from sb3_crowdswitch.flows.data import obstacle_distances
 
-__all__ = ["ClearanceTrigger", "ObstacleTrigger", "SwitchTrigger", "predicted_clearance"]
+__all__ = [
+    "TRIGGER_KINDS",
+    "ClearanceTrigger",
+    "ObstacleTrigger",
+    "SwitchTrigger",
+    "make_triggers",
+    "predicted_clearance",
+]
 
 
 class SwitchTrigger(Protocol):
@@ -175,3 +182,30 @@ class ObstacleTrigger:
 
     def __repr__(self) -> str:
         return f"ObstacleTrigger(radius={self.radius})"
+
+
+#: trigger kinds a recipe may name (``zoo/hyperparams/flow.yml``), each with its keyword arguments
+TRIGGER_KINDS = {"clearance": ClearanceTrigger, "obstacle": ObstacleTrigger}
+
+
+def make_triggers(specs: list[Mapping[str, object]]) -> list[SwitchTrigger]:
+    """Triggers from a recipe's plain list, e.g. ``[{kind: clearance, horizon: 1.0, margin: 0.15},
+    {kind: obstacle, radius: 4.0}]``; only the kinds of :data:`TRIGGER_KINDS` (nothing is imported by name).
+
+    :raises ValueError: an unknown kind, a missing kind or a bad argument.
+    """
+    if isinstance(specs, Mapping) or not isinstance(specs, (list, tuple)):
+        raise TypeError(f"triggers must be a list of {{kind: ..., ...}} entries, got {type(specs).__name__}")
+    triggers = []
+    for spec in specs:
+        if not isinstance(spec, Mapping) or "kind" not in spec:
+            raise ValueError(f"a trigger entry needs a 'kind' (one of {sorted(TRIGGER_KINDS)}), got {spec!r}")
+        options = {k: v for k, v in spec.items() if k != "kind"}
+        kind = TRIGGER_KINDS.get(spec["kind"])
+        if kind is None:
+            raise ValueError(f"unknown trigger kind {spec['kind']!r}; known: {sorted(TRIGGER_KINDS)}")
+        try:
+            triggers.append(kind(**options))
+        except TypeError as err:
+            raise ValueError(f"trigger {spec['kind']!r}: {err}") from None
+    return triggers

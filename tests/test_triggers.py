@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from sb3_crowdswitch.triggers import ClearanceTrigger, ObstacleTrigger, predicted_clearance
+from sb3_crowdswitch.triggers import ClearanceTrigger, ObstacleTrigger, make_triggers, predicted_clearance
 
 
 def _obs(humans, v_pref=1.0, radius=0.3, obstacles=None):
@@ -77,3 +77,18 @@ def test_batches_and_bad_arguments():
             ClearanceTrigger(**bad)
     with pytest.raises(ValueError, match="radius"):
         ObstacleTrigger(-1.0)
+
+
+def test_make_triggers_from_a_recipe_list():
+    clearance, obstacle = make_triggers(
+        [{"kind": "clearance", "horizon": 1.0, "margin": 0.15}, {"kind": "obstacle"}]
+    )
+    assert (clearance.horizon, clearance.margin, obstacle.radius) == (1.0, 0.15, 4.0)
+    with pytest.raises(ValueError, match="unknown trigger kind"):
+        make_triggers([{"kind": "os.system"}])
+    with pytest.raises(ValueError, match="needs a 'kind'"):
+        make_triggers([{"horizon": 1.0}])
+    with pytest.raises(ValueError, match="clearance"):
+        make_triggers([{"kind": "clearance", "speed": 2.0}])
+    with pytest.raises(TypeError):
+        make_triggers({"kind": "clearance"})

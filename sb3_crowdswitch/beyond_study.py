@@ -1,0 +1,482 @@
+"""Issue 12's study: switching rules beyond the paper's, chosen on validation cases, read once on test cases.
+
+``python -m sb3_crowdswitch.beyond_study validate --out DIR --awac A0 A1 A2`` runs the learned policy alone and
+every candidate trigger setting (horizon x margin x hold of :class:`~sb3_crowdswitch.triggers.ClearanceTrigger`)
+on the validation cases 5000-5499 of circle crossing for every AWAC model, then picks the setting: the fastest
+mean navigation time among those whose mean success over the models reaches ``--target-success``, else the
+most successful.  ``... test --out DIR --awac ... --paper-flows P0 ... --dataset-id ID`` reads the chosen rule and the baselines
+(learning-only, the one-step action shield, random switching and a kNN detector at the chosen rule's rate, the
+paper's flow rule) on the test cases 1000-1499 once, and the chosen rule in the other scenarios.
+
+Every run is one JSON file under ``DIR/runs`` (metrics, switching rate, per-case successes for Table III), so an
+interrupted study resumes where it stopped; ``DIR/validation.json`` and ``DIR/test.json`` collect them with the
+mean and std over the models.  The rules read only the observation and the proposed action
+(:class:`~sb3_crowdswitch.shield.SwitchingPolicy` with triggers); nothing reads the simulator's state.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import math
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from crowdsim.rollout import Episode, rollout
+from sb3_crowdswitch.evaluation import OUTCOME_CHANGES, metrics, run_method
+from sb3_crowdswitch.triggers import ClearanceTrigger, ObstacleTrigger
+
+VALIDATION_OFFSET = 5000
+TEST_OFFSET = 1000
+#: the scenarios of the reproduction's preset, by name (zoo/experiments/reproduce.yml's options)
+OTHER_SCENARIOS = ("square_crossing", "dense_circle_crossing", "pillar_crossing", "corridor")
+#: the one-step action shield (SNCP-PPO's training-free baseline): does the next 0.25 s step make contact?
+ONE_STEP = {"horizon": 0.25, "margin": 0.0, "hold": 1}
+
+
+class NeverSwitch:
+    """An administrator that finds every state familiar: the triggers alone decide (``min_dwell``: their hold)."""
+
+    threshold = 0.0
+    exit_threshold = 0.0
+
+    def __init__(self, min_dwell: int = 1) -> None:
+        if int(min_dwell) < 1:
+            raise ValueError(f"min_dwell must be >= 1, got {min_dwell}")
+        self.min_dwell = int(min_dwell)
+
+    def score(self, observation: Any):
+        humans = np.asarray(observation["humans"])
+        return np.float64(-np.inf) if humans.ndim == 2 else np.full(len(humans), -np.inf)
+
+
+def trigger_rule(
+    model: Any, horizon: float, margin: float, hold: int = 1, obstacle_radius: float | None = 4.0
+):
+    """The trigger-only switch: ORCA drives where the proposed action's predicted clearance is short (or a
+    static obstacle is within ``obstacle_radius``; None: no such trigger)."""
+    from sb3_crowdswitch.shield import SwitchingPolicy
+
+    triggers = [ClearanceTrigger(horizon, margin)]
+    if obstacle_radius is not None:
+        triggers.append(ObstacleTrigger(obstacle_radius))
+    return SwitchingPolicy(model, NeverSwitch(hold), triggers=triggers)
+
+
+def rule_label(horizon: float, margin: float, hold: int) -> str:
+    return f"trigger h={horizon:g} m={margin:g} hold={hold}"
+
+
+def run_record(episodes: Sequence[Episode], seconds: float, **extra: Any) -> dict[str, Any]:
+    """The metrics of one run, its per-case successes (Table III) and how long it took."""
+    m = metrics(episodes)
+    record = {k: float(m[k]) for k in ("success", "collision", "timeout", "nav_time_mean", "nav_time_std")}
+    record["switching_rate"] = float(m["switching_rate"])
+    record["cases"] = [int(e.case_seed) for e in episodes]
+    record["successes"] = [bool(e.success) for e in episodes]
+    record["seconds"] = seconds
+    return {**extra, **record}
+
+
+def outcome_changes(reference: dict, record: dict) -> dict[str, int]:
+    """Table III counts of ``record`` against the learning-only ``reference`` run on the same cases."""
+    ref = dict(zip(reference["cases"], reference["successes"], strict=True))
+    counts = dict.fromkeys(OUTCOME_CHANGES, 0)
+    for case, success in zip(record["cases"], record["successes"], strict=True):
+        counts[("S" if ref[case] else "F") + "-" + ("S" if success else "F")] += 1
+    return counts
+
+
+def mean_std(records: Sequence[dict]) -> dict[str, Any]:
+    """Mean and population std over runs (seed pairs) of success, navigation time and switching rate."""
+    out = {}
+    for key in ("success", "collision", "nav_time_mean", "switching_rate"):
+        values = np.array([r[key] for r in records], dtype=np.float64)
+        values = values[np.isfinite(values)]
+        out[key] = {
+            "mean": float(values.mean()) if len(values) else math.nan,
+            "std": float(values.std()) if len(values) else math.nan,
+            "n": int(len(values)),
+        }
+    if records and "outcome_changes" in records[0]:
+        out["outcome_changes"] = {
+            k: float(np.mean([r["outcome_changes"][k] for r in records])) for k in OUTCOME_CHANGES
+        }
+    return out
+
+
+def choose(rows: Sequence[dict], target_success: float) -> dict[str, Any]:
+    """The validation choice: the fastest setting whose mean success reaches the target, else the best."""
+    settings: dict[tuple, list[dict]] = {}
+    for row in rows:
+        if row["rule"] == "trigger":
+            settings.setdefault((row["horizon"], row["margin"], row["hold"]), []).append(row)
+    if not settings:
+        raise ValueError("no trigger settings were validated")
+    summaries = {key: mean_std(runs) for key, runs in settings.items()}
+    reaching = [k for k, s in summaries.items() if s["success"]["mean"] >= target_success]
+    if reaching:
+        key = min(
+            reaching, key=lambda k: (summaries[k]["nav_time_mean"]["mean"], -summaries[k]["success"]["mean"])
+        )
+    else:
+        key = max(
+            summaries, key=lambda k: (summaries[k]["success"]["mean"], -summaries[k]["nav_time_mean"]["mean"])
+        )
+    horizon, margin, hold = key
+    return {
+        "horizon": horizon,
+        "margin": margin,
+        "hold": hold,
+        "reached_target": bool(reaching),
+        **summaries[key],
+    }
+
+
+class Runs:
+    """One JSON file per run under ``DIR/runs``: computed once, read back on a rerun."""
+
+    def __init__(self, out: Path) -> None:
+        self.root = out / "runs"
+        self.root.mkdir(parents=True, exist_ok=True)
+
+    def get(self, name: str, episodes: Callable[..., list[Episode]], *args: Any, **extra: Any) -> dict:
+        """The record of run ``name``: read back, or ``run_record(episodes(*args), **extra)`` computed now."""
+        path = self.root / (name.replace(" ", "_").replace("/", "-") + ".json")
+        if path.is_file():
+            return json.loads(path.read_text())
+        start = time.perf_counter()
+        found = episodes(*args)
+        record = run_record(found, time.perf_counter() - start, **extra)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(record))
+        tmp.replace(path)
+        print(
+            f"[beyond] {name}: success {record['success']:.3f} nav {record['nav_time_mean']:.3f} s "
+            f"switching {record['switching_rate']:.3f} ({record['seconds']:.0f} s)",
+            flush=True,
+        )
+        return record
+
+
+def _models(paths: Sequence[str]) -> list[Any]:
+    from sb3_crowdswitch.model_files import load_model
+    from sb3_crowdswitch.model_view import SpaceFitted
+
+    return [SpaceFitted(load_model(p, device="cpu")) for p in paths]
+
+
+def _scenario_options(name: str) -> dict:
+    from sb3_crowdswitch.recipes import load_recipe
+
+    return dict(load_recipe("experiments/reproduce.yml")["scenarios"][name])
+
+
+def validate(
+    out: Path,
+    awac: Sequence[str],
+    grid: Sequence[tuple[float, float, int]],
+    cases: int,
+    target_success: float,
+) -> dict:
+    """Learning-only and every trigger setting on the validation cases; writes ``validation.json``."""
+    runs, seeds = Runs(out), [VALIDATION_OFFSET + i for i in range(cases)]
+    env = _scenario_options("circle_crossing")
+    rows = []
+    for a, model in enumerate(_models(awac)):
+        learning = runs.get(
+            f"val circle learning a{a}", run_method, model, seeds, env, rule="learning", awac=a
+        )
+        rows.append(learning)
+        for horizon, margin, hold in grid:
+            name = f"val circle {rule_label(horizon, margin, hold)} a{a}"
+            extra = {"rule": "trigger", "horizon": horizon, "margin": margin, "hold": hold, "awac": a}
+            record = runs.get(name, _trigger_run, model, (horizon, margin, hold), seeds, env, **extra)
+            record["outcome_changes"] = outcome_changes(learning, record)
+            rows.append(record)
+    document = {
+        "cases": f"{seeds[0]}..{seeds[-1]}",
+        "target_success": target_success,
+        "choice": choose(rows, target_success),
+        "learning": mean_std([r for r in rows if r["rule"] == "learning"]),
+        "rows": [{k: v for k, v in r.items() if k not in ("cases", "successes")} for r in rows],
+    }
+    (out / "validation.json").write_text(json.dumps(document, indent=2))
+    return document
+
+
+def _trigger_run(
+    model: Any, setting: tuple, seeds: Sequence[int], env: dict, obstacle_radius: float | None = 4.0
+):
+    return run_method(trigger_rule(model, *setting, obstacle_radius=obstacle_radius), seeds, env)
+
+
+def _admin_run(model: Any, flow_file: str, seeds: Sequence[int], env: dict) -> list[Episode]:
+    from sb3_crowdswitch.flows import load_administrator
+    from sb3_crowdswitch.shield import SwitchingPolicy
+
+    return run_method(SwitchingPolicy(model, load_administrator(flow_file)), seeds, env)
+
+
+def _knn_run(dataset_id: str, model: Any, rate: float, val_seeds, seeds, env: dict) -> list[Episode]:
+    from sb3_crowdswitch.shield import SwitchingPolicy
+
+    return run_method(
+        SwitchingPolicy(model, _knn_matched(dataset_id, model, rate, val_seeds, env)), seeds, env
+    )
+
+
+def _knn_matched(dataset_id: str, model: Any, rate: float, seeds: Sequence[int], env: dict) -> Any:
+    """A kNN detector fitted on the training dataset, its threshold set so that it flags a share ``rate`` of
+    the states the learned policy alone visits on the validation cases ``seeds``."""
+    from sb3_crowdswitch.dataset_files import open_dataset
+    from sb3_crowdswitch.knn_detector import KNNDetector
+
+    detector = KNNDetector().fit(open_dataset(dataset_id)[0])
+    visited = rollout(model, seeds, env_kwargs=env, record=True)
+    states = {k: np.concatenate([e.observations[k] for e in visited]) for k in ("humans", "mask")}
+    return detector.match_rate(states, rate)
+
+
+def test(
+    out: Path,
+    awac: Sequence[str],
+    paper_flows: Sequence[str],
+    dataset_id: str | None,
+    cases: int,
+    scenarios: Sequence[str],
+    random_seeds: int,
+) -> dict:
+    """The chosen rule and the baselines on the test cases (read once); writes ``test.json``."""
+    from sb3_crowdswitch.shield import RandomSwitch, SwitchingPolicy
+
+    validation = json.loads((out / "validation.json").read_text())
+    choice = validation["choice"]
+    chosen = (choice["horizon"], choice["margin"], choice["hold"])
+    label = rule_label(*chosen)
+    val_rates = {
+        r["awac"]: r["switching_rate"]
+        for r in validation["rows"]
+        if r["rule"] == "trigger" and (r["horizon"], r["margin"], r["hold"]) == chosen
+    }
+    runs, seeds = Runs(out), [TEST_OFFSET + i for i in range(cases)]
+    val_seeds = [VALIDATION_OFFSET + i for i in range(cases)]
+    circle = _scenario_options("circle_crossing")
+    by_rule: dict[str, list[dict]] = {}
+
+    def add(rule: str, record: dict, reference: dict | None) -> None:
+        if reference is not None:
+            record["outcome_changes"] = outcome_changes(reference, record)
+        by_rule.setdefault(rule, []).append(record)
+
+    for a, model in enumerate(_models(awac)):
+        learning = runs.get(f"test circle learning a{a}", run_method, model, seeds, circle, awac=a)
+        add("learning", learning, learning)
+        rule = runs.get(f"test circle {label} a{a}", _trigger_run, model, chosen, seeds, circle, awac=a)
+        add(f"proposed ({label})", rule, learning)
+        one_step = (ONE_STEP["horizon"], ONE_STEP["margin"], ONE_STEP["hold"])
+        one = runs.get(
+            f"test circle one-step a{a}", _trigger_run, model, one_step, seeds, circle, None, awac=a
+        )
+        add("one-step action shield", one, learning)
+        for s in range(random_seeds):
+            policy = SwitchingPolicy(model, RandomSwitch(rule["switching_rate"], seed=s))
+            rand = runs.get(
+                f"test circle random a{a} s{s}", run_method, policy, seeds, circle, awac=a, switch_seed=s
+            )
+            add("random switching (matched rate)", rand, learning)
+        if dataset_id is not None:
+            rate = val_rates[a]
+            knn = runs.get(
+                f"test circle knn a{a}",
+                _knn_run,
+                dataset_id,
+                model,
+                rate,
+                val_seeds,
+                seeds,
+                circle,
+                awac=a,
+                matched_rate=rate,
+            )
+            add("kNN detector (matched rate)", knn, learning)
+        for f, flow in enumerate(paper_flows):
+            paper = runs.get(
+                f"test circle paper a{a} f{f}", _admin_run, model, flow, seeds, circle, awac=a, flow=f
+            )
+            add("proposed (paper)", paper, learning)
+    others: dict[str, dict[str, list[dict]]] = {}
+    for scenario in scenarios:
+        options = _scenario_options(scenario)
+        for a, model in enumerate(_models(awac)):
+            record = runs.get(
+                f"test {scenario} {label} a{a}", _trigger_run, model, chosen, seeds, options, awac=a
+            )
+            others.setdefault(scenario, {}).setdefault(f"proposed ({label})", []).append(record)
+    strip = ("cases", "successes")
+    document = {
+        "cases": f"{seeds[0]}..{seeds[-1]}",
+        "choice": choice,
+        "circle_crossing": {
+            rule: {
+                "mean_std": mean_std(rs),
+                "runs": [{k: v for k, v in r.items() if k not in strip} for r in rs],
+            }
+            for rule, rs in by_rule.items()
+        },
+        "other_scenarios": {
+            sc: {
+                rule: {
+                    "mean_std": mean_std(rs),
+                    "runs": [{k: v for k, v in r.items() if k not in strip} for r in rs],
+                }
+                for rule, rs in per.items()
+            }
+            for sc, per in others.items()
+        },
+    }
+    (out / "test.json").write_text(json.dumps(document, indent=2))
+    (out / "tables.md").write_text(render(document))
+    return document
+
+
+def _pm(stat: dict, digits: int = 3) -> str:
+    if not stat["n"]:
+        return "-"
+    return f"{stat['mean']:.{digits}f} ± {stat['std']:.{digits}f}"
+
+
+def render(document: dict) -> str:
+    """Markdown tables of ``test.json``: circle crossing (mean ± std over runs), Table III, other scenarios."""
+    lines = [
+        f"Test cases {document['cases']}; mean ± population std over the runs (AWAC seed x administrator"
+        " or switch seed).",
+        "",
+        "| rule | runs | success | nav time (s) | switching rate | S-S | S-F | F-S | F-F |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for rule, entry in document["circle_crossing"].items():
+        ms = entry["mean_std"]
+        oc = ms.get("outcome_changes", {})
+        rate = _pm(ms["switching_rate"]) if ms["switching_rate"]["n"] else "-"
+        lines.append(
+            f"| {rule} | {len(entry['runs'])} | {_pm(ms['success'])} | {_pm(ms['nav_time_mean'], 2)} | {rate} | "
+            + " | ".join(f"{oc.get(k, float('nan')):.1f}" for k in OUTCOME_CHANGES)
+            + " |"
+        )
+    lines += [
+        "",
+        "| scenario | rule | runs | success | nav time (s) | switching rate |",
+        "|---|---|---|---|---|---|",
+    ]
+    for scenario, per in document["other_scenarios"].items():
+        for rule, entry in per.items():
+            ms = entry["mean_std"]
+            lines.append(
+                f"| {scenario} | {rule} | {len(entry['runs'])} | {_pm(ms['success'])} | "
+                f"{_pm(ms['nav_time_mean'], 2)} | {_pm(ms['switching_rate'])} |"
+            )
+    lines += [
+        "",
+        "Every run (circle crossing):",
+        "",
+        "| rule | AWAC seed | other seed | success | nav time (s) | switching rate |",
+        "|---|---|---|---|---|---|",
+    ]
+    for rule, entry in document["circle_crossing"].items():
+        for r in entry["runs"]:
+            other = r.get("flow", r.get("switch_seed", "-"))
+            lines.append(
+                f"| {rule} | {r['awac']} | {other} | {r['success']:.3f} | {r['nav_time_mean']:.3f} | "
+                f"{r['switching_rate']:.3f} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def frontier_figure(validation: dict, path: Path) -> Path:
+    """Success against navigation time of every validated setting (mean over the models), learning-only too."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    settings: dict[tuple, list[dict]] = {}
+    for row in validation["rows"]:
+        if row["rule"] == "trigger":
+            settings.setdefault((row["horizon"], row["margin"], row["hold"]), []).append(row)
+    fig, ax = plt.subplots(figsize=(6, 4.2))
+    for key, runs in sorted(settings.items()):
+        ms = mean_std(runs)
+        ax.scatter(ms["nav_time_mean"]["mean"], ms["success"]["mean"], color="tab:blue")
+        ax.annotate(
+            f"h={key[0]:g} m={key[1]:g} d={key[2]}",
+            (ms["nav_time_mean"]["mean"], ms["success"]["mean"]),
+            fontsize=7,
+            xytext=(3, 3),
+            textcoords="offset points",
+        )
+    learn = validation["learning"]
+    ax.scatter(
+        learn["nav_time_mean"]["mean"], learn["success"]["mean"], color="tab:red", label="learning only"
+    )
+    ax.axhline(validation["target_success"], color="gray", ls="--", lw=0.8)
+    ax.set_xlabel("mean navigation time (s)")
+    ax.set_ylabel("success rate")
+    ax.set_title(f"trigger settings on validation cases {validation['cases']}")
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(
+        prog="python -m sb3_crowdswitch.beyond_study", description=__doc__.split("\n")[0]
+    )
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--out", required=True, type=Path)
+    common.add_argument("--awac", nargs="+", required=True, help="AWAC model files, one per AWAC seed")
+    common.add_argument("--cases", type=int, default=500)
+    sub = parser.add_subparsers(dest="phase", required=True)
+    val = sub.add_parser("validate", parents=[common])
+    val.add_argument("--horizons", type=float, nargs="+", default=[0.5, 1.0, 1.5])
+    val.add_argument("--margins", type=float, nargs="+", default=[0.05])
+    val.add_argument("--holds", type=int, nargs="+", default=[1])
+    val.add_argument("--target-success", type=float, default=0.99)
+    tst = sub.add_parser("test", parents=[common])
+    tst.add_argument("--paper-flows", nargs="*", default=[], help="paper-setting administrator files")
+    tst.add_argument("--dataset-id", default=None, help="Minari dataset of the kNN detector (None: no kNN)")
+    tst.add_argument("--scenarios", nargs="*", default=list(OTHER_SCENARIOS))
+    tst.add_argument("--random-seeds", type=int, default=1)
+    fig = sub.add_parser("figure", parents=[common])
+    fig.add_argument("path", type=Path)
+    args = parser.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    if args.phase == "validate":
+        grid = list(itertools.product(args.horizons, args.margins, args.holds))
+        doc = validate(args.out, args.awac, grid, args.cases, args.target_success)
+        print(json.dumps(doc["choice"], indent=2))
+    elif args.phase == "test":
+        doc = test(
+            args.out,
+            args.awac,
+            args.paper_flows,
+            args.dataset_id,
+            args.cases,
+            args.scenarios,
+            args.random_seeds,
+        )
+        print((args.out / "tables.md").read_text())
+    else:
+        frontier_figure(json.loads((args.out / "validation.json").read_text()), args.path)
+
+
+if __name__ == "__main__":
+    main()

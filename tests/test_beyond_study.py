@@ -1,0 +1,73 @@
+"""The beyond-the-paper study: trigger-only switching, the validation choice, Table III counts, resumable runs."""
+
+import json
+
+import numpy as np
+import pytest
+
+from crowdsim import LinearPolicy
+from crowdsim.rollout import rollout
+from sb3_crowdswitch.beyond_study import (
+    NeverSwitch,
+    Runs,
+    choose,
+    mean_std,
+    outcome_changes,
+    run_record,
+    trigger_rule,
+)
+from sb3_crowdswitch.evaluation import run_method
+
+SEEDS = [5000, 5001, 5002, 5003]
+ENV = {"scenario": "circle_crossing"}
+
+
+def test_trigger_rule_hands_risky_steps_to_orca_and_never_lowers_success():
+    straight = rollout(LinearPolicy(), SEEDS, env_kwargs=ENV)
+    guarded = run_method(trigger_rule(LinearPolicy(), 1.0, 0.05, hold=2), SEEDS, ENV)
+    flags = np.concatenate([e.extras["active"] for e in guarded])
+    assert 0.0 < flags.mean() < 1.0  # the straight line is safe most of the time, not always
+    assert sum(e.success for e in guarded) >= sum(e.success for e in straight)
+    never = NeverSwitch(3)
+    assert never.min_dwell == 3 and never.score({"humans": np.zeros((2, 5, 7))}).tolist() == [-np.inf] * 2
+    with pytest.raises(ValueError, match="min_dwell"):
+        NeverSwitch(0)
+
+
+def test_records_table_iii_and_the_validation_choice(tmp_path):
+    reference = {"cases": [1, 2, 3], "successes": [True, False, False]}
+    record = {"cases": [1, 2, 3], "successes": [False, True, False]}
+    assert outcome_changes(reference, record) == {"S-S": 0, "S-F": 1, "F-S": 1, "F-F": 1}
+    rows = [
+        {
+            "rule": "trigger",
+            "horizon": h,
+            "margin": 0.05,
+            "hold": 1,
+            "awac": a,
+            "success": s,
+            "collision": 1 - s,
+            "nav_time_mean": t,
+            "switching_rate": 0.2,
+        }
+        for (h, s, t) in ((0.5, 0.985, 8.9), (1.0, 0.992, 9.0), (1.5, 0.996, 9.1))
+        for a in (0, 1)
+    ]
+    chosen = choose(rows, 0.99)
+    assert (chosen["horizon"], chosen["reached_target"]) == (1.0, True)  # the fastest one that reaches 99 %
+    assert choose(rows, 0.999)["horizon"] == 1.5  # none reaches: the most successful
+    assert mean_std(rows[:2])["success"] == {"mean": pytest.approx(0.985), "std": 0.0, "n": 2}
+
+    runs = Runs(tmp_path)
+    calls = []
+
+    def episodes(n):
+        calls.append(n)
+        return rollout(LinearPolicy(), SEEDS[:n], env_kwargs=ENV)
+
+    first = runs.get("val circle linear", episodes, 2, awac=0)
+    again = runs.get("val circle linear", episodes, 2, awac=0)
+    assert calls == [2] and json.dumps(first) == json.dumps(again)
+    assert first["awac"] == 0 and len(first["successes"]) == 2
+    assert json.loads((tmp_path / "runs" / "val_circle_linear.json").read_text())["cases"] == SEEDS[:2]
+    assert run_record(rollout(LinearPolicy(), SEEDS[:1], env_kwargs=ENV), 1.5)["seconds"] == 1.5
