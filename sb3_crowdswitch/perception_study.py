@@ -11,7 +11,11 @@ own stages (:func:`sb3_crowdswitch.reproduce.trained_model` and its flow stage, 
 ``--reuse`` at a finished ``crowdswitch reproduce --out DIR`` reads them instead of training.
 
 Run: ``python -m sb3_crowdswitch.perception_study --out DIR [--preset quick|paper] [--reuse REPRO_DIR]``;
-writes ``DIR/perception.json``, ``DIR/perception.md`` and ``DIR/figures/perception_*.png``.
+writes ``DIR/perception.json``, ``DIR/perception.md`` and ``DIR/figures/perception_*.png``.  ``--awac FILE``
+and ``--flow SETTING=FILE`` take the model and administrators from files instead (e.g. another
+reproduction's cache entries, whatever its keys), ``--flow`` also limiting the settings evaluated;
+``--random-seeds N`` replaces the preset's number of random-switching seeds and ``--no-perceived-fit``
+skips the second administrators (the slowest stage at the paper preset).
 """
 
 from __future__ import annotations
@@ -248,14 +252,19 @@ def render_tables(results: dict, settings: dict, meta: dict) -> str:
         for method, m in per_method.items():
             lines.append(f"| {method} | " + " | ".join(_fmt(m.get(c)) for c in TABLE_COLUMNS) + " |")
         lines.append("")
-    lines += [
-        "## Administrator fitted on clean vs perceived states",
-        "",
-        "| level | setting | success (clean fit) | success (perceived fit) | switching (clean fit) "
-        "| switching (perceived fit) |",
-        "|---|---|---|---|---|---|",
-    ]
-    for level, per_method in results.items():
+    fitted = meta.get("perceived_fit", True)
+    lines += (
+        []
+        if not fitted
+        else [
+            "## Administrator fitted on clean vs perceived states",
+            "",
+            "| level | setting | success (clean fit) | success (perceived fit) | switching (clean fit) "
+            "| switching (perceived fit) |",
+            "|---|---|---|---|---|---|",
+        ]
+    )
+    for level, per_method in results.items() if fitted else ():
         for setting in settings["random_switch_match"]:
             clean, perceived = (
                 per_method[f"proposed ({setting})"],
@@ -286,7 +295,16 @@ def render_tables(results: dict, settings: dict, meta: dict) -> str:
 
 # ---------------------------------------------------------------------------------------------------- run
 def run(
-    out, preset: str = "quick", reuse=None, levels=LEVELS, fit_level: str = "paper", progress=False
+    out,
+    preset: str = "quick",
+    reuse=None,
+    levels=LEVELS,
+    fit_level: str = "paper",
+    progress=False,
+    awac_file=None,
+    flow_files: dict | None = None,
+    random_seeds: int | None = None,
+    perceived_fit: bool = True,
 ) -> dict:
     """Run the study; returns ``perception.json``'s dict.
 
@@ -295,26 +313,57 @@ def run(
     :param reuse: a finished reproduction's output folder whose cache (model, administrators) to read.
     :param levels: perception levels to evaluate.
     :param fit_level: the level whose perceived states the second administrators are fitted on.
+    :param awac_file: the AWAC model from this file instead of the reproduction's training stage.
+    :param flow_files: ``{setting: file}``: these administrators from files instead of the flow stage;
+        only these settings are evaluated (random switching at the rates of those of them the preset
+        matches).
+    :param random_seeds: random-switching seeds per rate instead of the preset's.
+    :param perceived_fit: whether to fit and evaluate the administrators on perceived states.
     """
     for level in (*levels, fit_level):  # before any training: a typo should not cost the stages' time
         perception_config(level)
+    if random_seeds is not None and (int(random_seeds) != random_seeds or random_seeds < 1):
+        raise ValueError(f"random_seeds must be a positive integer, got {random_seeds!r}")
+    for path in (awac_file, *(flow_files or {}).values()):
+        if path is not None and not Path(path).is_file():
+            raise ValueError(f"no such model file: {path}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     source = Path(reuse) if reuse is not None else out
     os.environ.setdefault("MINARI_DATASETS_PATH", str((source / "datasets").resolve()))
     settings = load_preset(preset)
+    if flow_files:
+        settings["flow_settings"] = list(flow_files)
+        settings["random_switch_match"] = [s for s in settings["random_switch_match"] if s in flow_files]
+        if not settings["random_switch_match"]:
+            raise ValueError(f"none of {sorted(flow_files)} is a random_switch_match setting of {preset!r}")
+    if random_seeds is not None:
+        settings["random_switch_seeds"] = {"default": int(random_seeds)}
     cache = Cache(source / "cache")
     stages = Stages()
-    awac_recipe = algo_recipe("awac", settings["train_env"])
-    dataset = stages.run(
-        "dataset", lambda: recipe_dataset(settings["train_env"], awac_recipe["dataset"], progress)
-    )
-    model, _, _ = stages.run("train", lambda: trained_model(settings, cache, progress))
-    flows = stages.run("flow", lambda: _fit_flows(settings, cache, progress))
-    perceived = stages.run(
-        "perceived flow",
-        lambda: _perceived_flows(settings, dataset, fit_level, Cache(out / "cache"), progress),
-    )
+    if awac_file is not None:
+        from sb3_crowdswitch.model_files import load_model
+
+        model = stages.run("train", lambda: load_model(awac_file, device="cpu"))
+    else:
+        model, _, _ = stages.run("train", lambda: trained_model(settings, cache, progress))
+    if flow_files:
+        flows = stages.run(
+            "flow",
+            lambda: {s: (load_administrator(f), f"file {Path(f).name}") for s, f in flow_files.items()},
+        )
+    else:
+        flows = stages.run("flow", lambda: _fit_flows(settings, cache, progress))
+    perceived = {}
+    if perceived_fit:
+        awac_recipe = algo_recipe("awac", settings["train_env"])
+        dataset = stages.run(
+            "dataset", lambda: recipe_dataset(settings["train_env"], awac_recipe["dataset"], progress)
+        )
+        perceived = stages.run(
+            "perceived flow",
+            lambda: _perceived_flows(settings, dataset, fit_level, Cache(out / "cache"), progress),
+        )
     seeds = case_seeds(settings["n_cases"])
     options = settings["scenario_options"].get(SCENARIO, {"scenario": SCENARIO})
     results, example = {}, None
@@ -338,6 +387,10 @@ def run(
         "levels": list(levels),
         "fit_level": fit_level,
         "reused": str(reuse) if reuse is not None else None,
+        "awac_file": str(awac_file) if awac_file is not None else None,
+        "flow_files": {s: str(f) for s, f in (flow_files or {}).items()},
+        "random_switch_seeds": settings["random_switch_seeds"],
+        "perceived_fit": bool(perceived_fit),
         "figures": [str(p.relative_to(out)) for p in written],
         "timings_s": stages.timings,
         "real_robot_switching_rate": REAL_ROBOT_SWITCHING_RATE,
@@ -360,8 +413,36 @@ def main(argv=None) -> None:
     parser.add_argument(
         "--fit-level", default="paper", help="level of the perceived states for the second fit"
     )
+    parser.add_argument("--awac", default=None, metavar="MODEL_FILE", help="the AWAC model from this file")
+    parser.add_argument(
+        "--flow",
+        action="append",
+        default=[],
+        metavar="SETTING=FILE",
+        help="an administrator from a file (repeatable); only these settings are evaluated",
+    )
+    parser.add_argument("--random-seeds", type=int, default=None, help="random-switching seeds per rate")
+    parser.add_argument(
+        "--no-perceived-fit", action="store_true", help="skip the administrators fitted on perceived states"
+    )
     args = parser.parse_args(argv)
-    run(args.out, args.preset, args.reuse, tuple(args.levels), args.fit_level)
+    flow_files = {}
+    for item in args.flow:
+        setting, sep, path = item.partition("=")
+        if not sep or not setting or not path:
+            parser.error(f"--flow takes SETTING=FILE, got {item!r}")
+        flow_files[setting] = path
+    run(
+        args.out,
+        args.preset,
+        args.reuse,
+        tuple(args.levels),
+        args.fit_level,
+        awac_file=args.awac,
+        flow_files=flow_files or None,
+        random_seeds=args.random_seeds,
+        perceived_fit=not args.no_perceived_fit,
+    )
 
 
 if __name__ == "__main__":

@@ -331,17 +331,20 @@ def test_fused_parametric_path_equals_the_parts():
 
 
 def test_parametric_frame_is_the_model_on_numpys_draws():
-    # one frame's numbers come from numpy's public methods (a miss draw and a noise row per pedestrian);
-    # the kernel must apply the model to them, pedestrian by pedestrian
+    # one frame's numbers are one block of numpy uniforms: a miss draw per pedestrian, then a pair per
+    # pedestrian for its noise (Box-Muller); the kernel must apply the model to them pedestrian by pedestrian
     detector = ParametricDetector(position_std=0.1, miss_prob=0.3)
     humans = np.random.default_rng(5).uniform(-5.0, 5.0, (40, 2))
     ours, theirs = np.random.default_rng(11), np.random.default_rng(11)
     for _ in range(10):
         found = detector.detect(ours, np.zeros(2), 0.0, humans, np.zeros((0, 2)))
-        seen = np.flatnonzero(theirs.random(len(humans)) >= 0.3)
-        expected = humans[seen] + theirs.standard_normal((len(humans), 2))[seen] * 0.1
+        u = theirs.random(3 * len(humans))
+        seen = np.flatnonzero(u[: len(humans)] >= 0.3)
+        pairs = u[len(humans) :].reshape(-1, 2)
+        radius, angle = np.sqrt(-2.0 * np.log1p(-pairs[:, 0])), 2.0 * np.pi * pairs[:, 1]
+        noise = np.stack([radius * np.cos(angle), radius * np.sin(angle)], axis=1)
         np.testing.assert_array_equal(found.sources, seen)
-        np.testing.assert_array_equal(found.positions, expected)
+        np.testing.assert_allclose(found.positions, humans[seen] + noise[seen] * 0.1, rtol=0, atol=1e-12)
     assert ours.random() == theirs.random()  # and the generator is left where numpy's own calls leave it
 
 

@@ -40,7 +40,6 @@ _RAY_START_MARGIN = 1e-3
 #: angular (rad) and distance (m) slack of the culling in :func:`_cast`, far above any rounding
 _CULL_MARGIN = 1e-6
 _NO_DRAWS = np.zeros(0)
-_NO_NORMALS = np.zeros((0, 2))
 
 
 class Detections(NamedTuple):
@@ -107,37 +106,42 @@ def _in_view(points, x0, y0, heading, max_range, half_fov, limited) -> np.ndarra
     return inside
 
 
-def parametric_draws(
-    rng: np.random.Generator, n_humans: int, n_sites: int, params: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """One frame's random numbers for :func:`parametric_frame`, drawn with numpy's public methods.
-
-    :return: uniforms (the misses of the ``n_humans`` pedestrians when ``miss_prob > 0``, the firings of the
-        ``n_sites`` sites, then the radii and the angles of a Poisson number of clutter points) and
-        standard normals (n_humans + n_sites, 2) (each pedestrian's and each site's position noise; none
-        when ``position_std`` is 0).
-    """
+def parametric_draws(rng: np.random.Generator, n_humans: int, n_sites: int, params: np.ndarray) -> np.ndarray:
+    """One frame's random numbers for :func:`parametric_frame`, drawn with numpy's public methods: the
+    clutter count (``poisson``), then one block of uniforms (``random``): the misses of the ``n_humans``
+    pedestrians (when ``miss_prob > 0``), the firings of the ``n_sites`` sites, the radii then the angles
+    of the clutter points, and a pair per pedestrian and per site for its position noise (Box-Muller, when
+    ``position_std > 0``)."""
     std, miss_prob, clutter_rate = params[0], params[1], params[2]
     n_clutter = int(rng.poisson(clutter_rate)) if clutter_rate > 0 else 0
-    n_uniform = (n_humans if miss_prob > 0 else 0) + n_sites + 2 * n_clutter
-    uniform = rng.random(n_uniform) if n_uniform else _NO_DRAWS
-    normal = rng.standard_normal((n_humans + n_sites, 2)) if std > 0 else _NO_NORMALS
-    return uniform, normal
+    n_noise = 2 * (n_humans + n_sites) if std > 0 else 0
+    n_uniform = (n_humans if miss_prob > 0 else 0) + n_sites + 2 * n_clutter + n_noise
+    return rng.random(n_uniform) if n_uniform else _NO_DRAWS
 
 
 @njit(cache=True)
-def parametric_frame(humans, x0, y0, heading, params, sites, uniform, normal):
+def _box_muller(u1, u2) -> tuple[float, float]:
+    """Two independent standard normals from two uniforms in [0, 1) (1 - u1 lies in (0, 1]: no log(0))."""
+    radius = math.sqrt(-2.0 * math.log1p(-u1))
+    angle = 2.0 * np.pi * u2
+    return radius * math.cos(angle), radius * math.sin(angle)
+
+
+@njit(cache=True)
+def parametric_frame(humans, x0, y0, heading, params, sites, uniform):
     """One frame of :class:`ParametricDetector` (its ``params``) from the draws of
     :func:`parametric_draws`: detection positions (K, 2), sources (K,).
 
-    Each pedestrian and each site has its own noise row, used when it is detected, so a miss elsewhere does
-    not shift anybody's noise.
+    Each pedestrian and each site has its own pair of noise draws, used when it is detected, so a miss
+    elsewhere does not shift anybody's noise.
     """
     std, miss_prob, site_prob, max_range, half_fov = params[0], params[1], params[3], params[4], params[5]
     limited = params[6] > 0
     n, n_sites = humans.shape[0], sites.shape[0]
     misses = n if miss_prob > 0 else 0
-    n_clutter = (uniform.shape[0] - misses - n_sites) // 2
+    n_noise = 2 * (n + n_sites) if std > 0 else 0
+    noise = uniform.shape[0] - n_noise  # where the noise pairs start
+    n_clutter = (noise - misses - n_sites) // 2
     inside = _in_view(humans, x0, y0, heading, max_range, half_fov, limited)
     site_inside = _in_view(sites, x0, y0, heading, max_range, half_fov, limited)
     positions = np.empty((n + n_clutter + n_sites, 2))
@@ -147,8 +151,9 @@ def parametric_frame(humans, x0, y0, heading, params, sites, uniform, normal):
         if inside[i] and (misses == 0 or uniform[i] >= miss_prob):
             positions[count, 0], positions[count, 1] = humans[i, 0], humans[i, 1]
             if std > 0:
-                positions[count, 0] += normal[i, 0] * std
-                positions[count, 1] += normal[i, 1] * std
+                nx, ny = _box_muller(uniform[noise + 2 * i], uniform[noise + 2 * i + 1])
+                positions[count, 0] += nx * std
+                positions[count, 1] += ny * std
             sources[count] = i
             count += 1
     # per-frame clutter: area-uniform radius, uniform angle in the field of view, turned to the heading
@@ -165,8 +170,10 @@ def parametric_frame(humans, x0, y0, heading, params, sites, uniform, normal):
         if site_inside[s] and uniform[misses + s] < site_prob:
             positions[count, 0], positions[count, 1] = sites[s, 0], sites[s, 1]
             if std > 0:
-                positions[count, 0] += normal[n + s, 0] * std
-                positions[count, 1] += normal[n + s, 1] * std
+                j = noise + 2 * (n + s)
+                nx, ny = _box_muller(uniform[j], uniform[j + 1])
+                positions[count, 0] += nx * std
+                positions[count, 1] += ny * std
             count += 1
     return positions[:count], sources[:count]
 
@@ -386,9 +393,8 @@ def _range_noise(uniform, k) -> float:
     """Ray ``k``'s standard normal: Box-Muller on the pair of uniforms (2j, 2j + 1) that rays 2j and
     2j + 1 share (cosine for the even ray, sine for the odd one)."""
     j = k - k % 2
-    radius = math.sqrt(-2.0 * math.log1p(-uniform[j]))  # 1 - u lies in (0, 1]: never log(0)
-    angle = 2.0 * np.pi * uniform[j + 1]
-    return radius * (math.cos(angle) if k % 2 == 0 else math.sin(angle))
+    first, second = _box_muller(uniform[j], uniform[j + 1])
+    return first if k % 2 == 0 else second
 
 
 class ObstacleGeometry(NamedTuple):
@@ -550,12 +556,25 @@ def lidar_draws(rng: np.random.Generator, n_rays: int, range_std: float, miss_pr
 
 
 @njit(cache=True)
-def _scan(centers, radii, geometry, x0, y0, start_dist, heading, rays, max_range):
+def _scan(
+    centers,
+    radii,
+    segments,
+    vertices,
+    normals,
+    polygons,
+    x0,
+    y0,
+    start_dist,
+    heading,
+    unit,
+    first,
+    step,
+    max_range,
+):
     """The noiseless scan of :meth:`LidarDetector.scene`'s arguments: ranges, hits, the rays' cos, sin."""
-    unit, first_angle, step = rays
     cos, sin = _directions(unit, heading)
-    segments, vertices, normals, polygons = geometry
-    layout = (heading + first_angle, step)
+    layout = (heading + first, step)
     ranges, hits = _cast(
         centers,
         radii,
@@ -584,13 +603,36 @@ def _add_noise(ranges, noise, range_std) -> None:
 
 
 @njit(cache=True)
-def lidar_frame(centers, radii, geometry, x0, y0, start_dist, heading, rays, params, noise, uniform):
+def lidar_frame(
+    centers,
+    radii,
+    segments,
+    vertices,
+    normals,
+    polygons,
+    x0,
+    y0,
+    start,
+    heading,
+    unit,
+    first,
+    step,
+    params,
+    noise,
+    uniform,
+):
     """One :class:`LidarDetector` scan (its ``params``; the scene of :meth:`LidarDetector.scene`) from the
     draws of :func:`lidar_draws`: person detections (K, 2) and sources (K,)."""
-    max_range, range_std, miss_prob, full_circle, gap, min_points, min_width, max_width, person_radius = (
-        params
+    max_range, range_std, miss_prob, full_circle, gap = (
+        params[0],
+        params[1],
+        params[2],
+        params[3] > 0,
+        params[4],
     )
-    ranges, hits, cos, sin = _scan(centers, radii, geometry, x0, y0, start_dist, heading, rays, max_range)
+    min_points, min_width, max_width, person_radius = int(params[5]), params[6], params[7], params[8]
+    scene = (centers, radii, segments, vertices, normals, polygons, x0, y0, start, heading, unit, first, step)
+    ranges, hits, cos, sin = _scan(*scene, max_range)
     if range_std > 0:
         _add_noise(ranges, noise, range_std)
     positions, sources = _people(
@@ -679,7 +721,7 @@ class ParametricDetector:
         sites = np.ascontiguousarray(sites, dtype=np.float64).reshape(-1, 2)
         x0, y0 = float(robot_position[0]), float(robot_position[1])
         draws = parametric_draws(rng, len(humans), len(sites), self._params)
-        return Detections(*parametric_frame(humans, x0, y0, float(heading), self._params, sites, *draws))
+        return Detections(*parametric_frame(humans, x0, y0, float(heading), self._params, sites, draws))
 
 
 @dataclass(frozen=True)
@@ -740,6 +782,11 @@ class LidarDetector:
         object.__setattr__(self, "_ray_offsets", offsets)
         # what the kernels turn to the heading: unit vectors, the first ray's angle and the spacing
         object.__setattr__(self, "_rays", (unit, float(relative[0]), fov / self.n_rays))
+        settings = (self.max_range, self.range_std, self.miss_prob, 1.0 if self.fov_deg >= 360.0 else 0.0)
+        shape = (self.cluster_gap, self.min_points, self.min_width, self.max_width, self.person_radius)
+        params = np.array([*settings, *shape], dtype=np.float64)
+        params.flags.writeable = False
+        object.__setattr__(self, "_params", params)
 
     def start(self, rng: np.random.Generator, robot_position: np.ndarray, heading: float) -> np.ndarray:
         """No per-episode state: clutter comes from the map."""
@@ -759,8 +806,10 @@ class LidarDetector:
         return _directions(self._rays[0], float(heading))
 
     def scene(self, world, heading: float, geometry: ObstacleGeometry | None = None, radii=None) -> tuple:
-        """What :func:`lidar_frame` casts at: agent centres (A, 2), radii (A,), the obstacles, the robot's
-        position, the rays' start distance, the heading and the rays' layout.
+        """What :func:`lidar_frame` casts at, flat: agent centres (A, 2), radii (A,), the obstacles (the four
+        arrays of :class:`ObstacleGeometry`), the robot's position, the rays' start distance, the heading
+        and the rays' layout (unit vectors relative to the heading (2, R), the first ray's angle from the
+        heading, the spacing).
 
         :param geometry: the world's :func:`obstacle_geometry`, when the caller keeps it for the episode;
             None reads it from ``world.obstacle_shapes`` now.
@@ -772,16 +821,8 @@ class LidarDetector:
             radii = np.asarray(world.radii, dtype=np.float64)
         robot = world.positions[0]
         start = float(radii[0]) + _RAY_START_MARGIN
-        return (
-            world.positions,
-            radii,
-            geometry,
-            float(robot[0]),
-            float(robot[1]),
-            start,
-            float(heading),
-            self._rays,
-        )
+        x0, y0 = float(robot[0]), float(robot[1])
+        return (world.positions, radii, *geometry, x0, y0, start, float(heading), *self._rays)
 
     def scan(
         self, world, rng: np.random.Generator, heading: float
@@ -812,16 +853,6 @@ class LidarDetector:
         return Detections(*lidar_frame(*self.scene(world, heading), self.params, *self.draws(rng)))
 
     @property
-    def params(self) -> tuple:
-        """The settings as :func:`lidar_frame` reads them."""
-        return (
-            self.max_range,
-            self.range_std,
-            self.miss_prob,
-            self.fov_deg >= 360.0,
-            self.cluster_gap,
-            self.min_points,
-            self.min_width,
-            self.max_width,
-            self.person_radius,
-        )
+    def params(self) -> np.ndarray:
+        """The settings as :func:`lidar_frame` reads them (read-only)."""
+        return self._params

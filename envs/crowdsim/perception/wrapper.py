@@ -62,6 +62,14 @@ class PerceptionInfo:
 
     __hash__ = None
 
+    @classmethod
+    def _of(cls, *values) -> PerceptionInfo:
+        """An instance from the field values in order, without the frozen dataclass's ``__init__`` (a
+        ``object.__setattr__`` per field, a noticeable share of a perceived step)."""
+        info = object.__new__(cls)
+        info.__dict__.update(zip(_INFO_FIELDS, values, strict=True))
+        return info
+
     @property
     def n_detections(self) -> int:
         return len(self.detections)
@@ -69,6 +77,9 @@ class PerceptionInfo:
     @property
     def n_tracks(self) -> int:
         return len(self.track_ids)
+
+
+_INFO_FIELDS = tuple(f.name for f in fields(PerceptionInfo))
 
 
 def _truth_tracks(state: dict) -> tuple[Detections, Tracks]:
@@ -127,7 +138,8 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
         self._rng = np.random.default_rng(self.seed)
         self._sites = np.zeros((0, 2))
         self._episodes = 0
-        self._geometry: tuple | None = None  # (world, its obstacle geometry): static shapes, read once
+        self._geometry: tuple | None = None  # (world, the LiDAR's fixed arguments for it): read once
+        self._fused = False  # whether this episode's steps run as _fused_observation (set at reset)
 
     # -- gymnasium ----------------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -138,11 +150,12 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
         self._episodes += 1
         self._rng = np.random.default_rng(key)
         self.tracker.reset()
-        state = self.env.unwrapped.state()
+        self._fused = self._fuses()
         if self.config.detector is not None:
+            state = self.env.unwrapped.state()
             self._sites = self.config.detector.start(self._rng, state["robot_position"], _heading(state))
-            for _ in range(self.config.warmup):
-                self.perceive(state)
+            for _ in range(self.config.warmup):  # the world stands still: the same frame, perceived again
+                self.observation(obs)
         return self.observation(obs), {**info, "perception": self.last}
 
     def step(self, action):
@@ -151,7 +164,7 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
 
     def observation(self, observation: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Perceive the current world and rebuild the crowd rows of ``observation`` from the tracks."""
-        if self._fuses():
+        if self._fused:
             return self._fused_observation(observation)
         state = self.env.unwrapped.state()
         detections, tracks = self.perceive(state)
@@ -169,11 +182,15 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
         return isinstance(detector, LidarDetector) and getattr(self.env.unwrapped, "world", None) is not None
 
     def _episode_scene(self, world) -> tuple:
-        """The episode's obstacle geometry (:func:`obstacle_geometry`) and agent radii, read once per world:
-        each reset builds a new world, whose obstacles never move and whose agents keep their radii."""
+        """The LiDAR scene's fixed parts for ``world`` (see :meth:`LidarDetector.scene`): the agents'
+        positions array and radii with the obstacles' geometry, and the rays' start distance, read once per
+        world: each reset builds a new world, whose obstacles never move, whose agents keep their radii and
+        whose positions array is updated in place."""
         if self._geometry is None or self._geometry[0] is not world:
+            geometry = obstacle_geometry(world.obstacle_shapes)
             radii = np.asarray(world.radii, dtype=np.float64)
-            self._geometry = (world, obstacle_geometry(world.obstacle_shapes), radii)
+            scene = self.config.detector.scene(world, 0.0, geometry, radii)
+            self._geometry = (world, scene[:6], scene[8])
         return self._geometry[1:]
 
     def _fused_observation(self, observation: dict) -> dict[str, np.ndarray]:
@@ -199,12 +216,20 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
         crowd = (robot, velocity, radius, goal, angle, self.config.track_radius, len(humans), rows, mask)
         if isinstance(detector, ParametricDetector):
             draws = parametric_draws(self._rng, len(humans), len(self._sites), detector._params)
-            frame = (humans, x0, y0, heading, detector._params, self._sites, *draws)
+            frame = (humans, x0, y0, heading, detector._params, self._sites, draws)
             status, z, labels, *done = _detect_and_track(*frame, *table, tracker._next_id, *crowd)
         else:
-            world = base.world
-            scene = (*detector.scene(world, heading, *self._episode_scene(world)), detector.params)
-            frame = (*scene, *detector.draws(self._rng))
+            fixed, start = self._episode_scene(base.world)
+            frame = (
+                *fixed,
+                x0,
+                y0,
+                start,
+                heading,
+                *detector._rays,
+                detector._params,
+                *detector.draws(self._rng),
+            )
             status, z, labels, *done = _scan_and_track(*frame, *table, tracker._next_id, *crowd)
         if status < 0:  # no room for the detections, or detections compete: the Hungarian solver decides
             if status == _RESERVE:
@@ -230,7 +255,7 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
             )
         tracker._n, tracker._next_id, motion, books, missed, false_tracks = done
         # the confirmed tracks as tracks_from_table lays them out: ids, misses, sources in books' rows
-        self.last = PerceptionInfo(
+        self.last = PerceptionInfo._of(
             z, labels, books[0], motion[:, :2], motion[:, 2:], books[2], missed, false_tracks
         )
         return {**observation, "humans": rows, "mask": mask}
@@ -288,7 +313,6 @@ def _detect_and_track(
     params,
     sites,
     uniform,
-    normal,
     state,
     books,
     n,
@@ -300,7 +324,7 @@ def _detect_and_track(
 ):
     """A parametric frame (:func:`parametric_frame`) and, unless the Hungarian solver must decide, the
     tracker's whole step with the crowd rows: see :func:`_track_unless_competing`."""
-    z, labels = parametric_frame(humans, x0, y0, heading, params, sites, uniform, normal)
+    z, labels = parametric_frame(humans, x0, y0, heading, params, sites, uniform)
     return _track_unless_competing(z, labels, state, books, n, constants, costs, pairs, next_id, *crowd)
 
 
@@ -308,12 +332,17 @@ def _detect_and_track(
 def _scan_and_track(
     centers,
     radii,
-    geometry,
+    segments,
+    vertices,
+    normals,
+    polygons,
     x0,
     y0,
     start,
     heading,
-    rays,
+    unit,
+    first,
+    step,
     params,
     noise,
     uniform,
@@ -327,7 +356,8 @@ def _scan_and_track(
     *crowd,
 ):
     """A LiDAR scan (:func:`lidar_frame`), then as :func:`_detect_and_track`."""
-    z, labels = lidar_frame(centers, radii, geometry, x0, y0, start, heading, rays, params, noise, uniform)
+    scene = (centers, radii, segments, vertices, normals, polygons, x0, y0, start, heading, unit, first, step)
+    z, labels = lidar_frame(*scene, params, noise, uniform)
     return _track_unless_competing(z, labels, state, books, n, constants, costs, pairs, next_id, *crowd)
 
 
