@@ -7,12 +7,16 @@ layout (``(rows, n_envs, ...)`` cells) and nothing of Minari.
 from __future__ import annotations
 
 import math
+import warnings
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 import torch as th
+from gymnasium import spaces
 from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
+from stable_baselines3.common.vec_env import VecNormalize
 
 
 def buffer_capacity(n_transitions: int, requested: int | None, extra: int, n_envs: int) -> int:
@@ -22,6 +26,22 @@ def buffer_capacity(n_transitions: int, requested: int | None, extra: int, n_env
     """
     capacity = max(requested, n_transitions) if requested is not None else n_transitions + extra
     return math.ceil(capacity / n_envs) * n_envs
+
+
+def scale_dataset_actions(
+    actions: np.ndarray, action_space: spaces.Box, scale: Callable[[np.ndarray], np.ndarray]
+) -> np.ndarray:
+    """
+    Dataset actions clipped to the action Box (with a warning saying how many lay outside) and mapped to
+    [-1, 1] by ``scale`` (the policy's ``scale_action``), as SB3 stores actions.
+    """
+    low, high = action_space.low, action_space.high
+    outside = int(np.sum(np.any((actions < low - 1e-6) | (actions > high + 1e-6), axis=1)))
+    if outside:
+        warnings.warn(
+            f"{outside} dataset actions lie outside the action space and were clipped", stacklevel=4
+        )
+    return scale(np.clip(actions, low, high)).astype(np.float32)
 
 
 def fill_buffer(buffer: ReplayBuffer, data: dict[str, Any]) -> None:
@@ -113,3 +133,22 @@ class BufferTensors:
             dones=take(self.dones),
             rewards=take(self.rewards),
         )
+
+
+def sampler(
+    buffer: ReplayBuffer, vec_normalize_env: VecNormalize | None, cached: BufferTensors | None
+) -> tuple[Callable[[int], ReplayBufferSamples], BufferTensors | None]:
+    """
+    The minibatch source of offline training on ``buffer`` and the :class:`BufferTensors` behind it (``cached``
+    while it still :meth:`~BufferTensors.matches` the buffer): the same batches as SB3's ``sample()`` for the
+    same seed, without its per-step array copies. SB3's ``sample()`` itself (and ``None``) where those tensors
+    cannot stand in for it: a VecNormalize env, a buffer of another class, ``optimize_memory_usage``.
+    """
+    if (
+        vec_normalize_env is not None
+        or type(buffer) not in (ReplayBuffer, DictReplayBuffer)
+        or buffer.optimize_memory_usage
+    ):
+        return (lambda batch_size: buffer.sample(batch_size, env=vec_normalize_env)), None
+    tensors = cached if cached is not None and cached.matches(buffer) else BufferTensors(buffer)
+    return tensors.sample, tensors

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Callable
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
+from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
@@ -17,7 +16,13 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, ReplayB
 from stable_baselines3.common.utils import get_parameters_by_name, polyak_update
 from torch.nn import functional as F
 
-from sb3_crowdswitch.awac.losses import awac_actor_loss, awac_weights, check_hyperparameters, td_target
+from sb3_crowdswitch.awac.losses import (
+    awac_actor_loss,
+    awac_weights,
+    batch_statistics,
+    check_hyperparameters,
+    td_target,
+)
 from sb3_crowdswitch.awac.policies import (
     Actor,
     AWACPolicy,
@@ -27,14 +32,12 @@ from sb3_crowdswitch.awac.policies import (
     check_observation,
 )
 from sb3_crowdswitch.dataset_files import env_id_of, load_transitions, make_dataset_env, open_dataset
-from sb3_crowdswitch.replay import BufferTensors, buffer_capacity, fill_buffer
+from sb3_crowdswitch.replay import BufferTensors, buffer_capacity, fill_buffer, sampler, scale_dataset_actions
 
 SelfAWAC = TypeVar("SelfAWAC", bound="AWAC")
 
 # Room for online transitions when fine-tuning and no buffer_size was given (SB3's default buffer size).
 DEFAULT_ONLINE_BUFFER_SIZE = 1_000_000
-# per-sample statistics of a gradient step that train() logs as batch means (train/<name>)
-LOGGED_STATS = ("actor_loss", "critic_loss", "q_values", "q_pi", "advantage", "log_prob", "std")
 # Offline learn(): dump the logger every this many gradient steps unless log_interval is given.
 DEFAULT_OFFLINE_LOG_INTERVAL = 1000
 
@@ -244,23 +247,13 @@ class AWAC(OffPolicyAlgorithm):
         data = load_transitions(
             dataset, reference, self.observation_space, self.action_space, self.env_id, allow
         )
-        data["actions"] = self._scale_dataset_actions(data["actions"])
+        data["actions"] = scale_dataset_actions(data["actions"], self.action_space, self.policy.scale_action)
         n = len(data["rewards"])
         self.replay_buffer = self._make_buffer(self._buffer_capacity(n))
         fill_buffer(self.replay_buffer, data)
         self._dataset, self.dataset_ref = dataset, reference
         if self.verbose >= 1:
             print(f"Loaded {n} transitions from {dataset.total_episodes} episodes of {reference!r}")
-
-    def _scale_dataset_actions(self, actions: np.ndarray) -> np.ndarray:
-        """Clip dataset actions to the action Box and scale them to [-1, 1] as SB3 stores actions."""
-        low, high = self.action_space.low, self.action_space.high
-        outside = int(np.sum(np.any((actions < low - 1e-6) | (actions > high + 1e-6), axis=1)))
-        if outside:
-            warnings.warn(
-                f"{outside} dataset actions lie outside the action space and were clipped", stacklevel=3
-            )
-        return self.policy.scale_action(np.clip(actions, low, high)).astype(np.float32)
 
     def _buffer_capacity(self, n_transitions: int) -> int:
         extra = 0 if self.offline else DEFAULT_ONLINE_BUFFER_SIZE
@@ -326,31 +319,21 @@ class AWAC(OffPolicyAlgorithm):
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
 
     def _sampler(self) -> Callable[[int], ReplayBufferSamples]:
-        """Offline, minibatches come from tensors viewing the (fixed) buffer: the same batches as SB3's
-        ``sample()`` for the same seed, without its per-step array copies. Online, SB3's ``sample()``."""
-        buffer = self.replay_buffer
-        if (
-            not self.offline
-            or self._vec_normalize_env is not None
-            or type(buffer) not in (ReplayBuffer, DictReplayBuffer)
-            or buffer.optimize_memory_usage
-        ):
-            return lambda batch_size: buffer.sample(batch_size, env=self._vec_normalize_env)
-        if self._buffer_tensors is None or not self._buffer_tensors.matches(buffer):
-            self._buffer_tensors = BufferTensors(buffer)
-        return self._buffer_tensors.sample
+        """Offline, minibatches from tensors viewing the (fixed) buffer (:func:`~sb3_crowdswitch.replay.sampler`)."""
+        if not self.offline:
+            return lambda batch_size: self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
+        sample, self._buffer_tensors = sampler(
+            self.replay_buffer, self._vec_normalize_env, self._buffer_tensors
+        )
+        return sample
 
     def _record_stats(self, stats: dict[str, th.Tensor]) -> None:
         """Batch means (and the largest weight) into the logger, averaged until the next dump."""
-        weights = stats["weights"]
-        logged = {f"train/{key}": stats[key].mean() for key in LOGGED_STATS}
-        logged["train/mean_weight"] = weights.mean()
-        logged["train/weight_max"] = weights.max()
-        if self.weighting == "exp" and self.max_weight is not None:
-            logged["train/weight_clipped_fraction"] = (weights >= self.max_weight * (1 - 1e-6)).float().mean()
+        clip = self.max_weight if self.weighting == "exp" else None
+        logged = batch_statistics(stats, clip)
         # one device->host copy per step rather than one per value
         for key, value in zip(logged, th.stack(list(logged.values())).tolist(), strict=True):
-            self.logger.record_mean(key, value)
+            self.logger.record_mean(f"train/{key}", value)
 
     def _gradient_step(self, replay_data: ReplayBufferSamples) -> dict[str, th.Tensor]:
         """One step of Algorithm 1 on a batch; returns detached per-sample tensors ``(B, 1)`` and the losses."""
@@ -373,7 +356,7 @@ class AWAC(OffPolicyAlgorithm):
         dist = self.actor.distribution(obs)
         with th.no_grad():
             pi_actions = th.clamp(dist.sample(), -1.0, 1.0)
-            q_data, q_pi = self._min_q_data_and_pi(obs, actions, pi_actions)
+            q_data, q_pi = self.critic.min_q_pair(obs, actions, pi_actions)
             advantages = q_data - q_pi
             weights = awac_weights(
                 advantages, self.awac_lambda, self.advantage, self.weighting, self.max_weight
@@ -404,16 +387,6 @@ class AWAC(OffPolicyAlgorithm):
             "log_prob": log_prob.detach(),
             "std": dist.stddev.detach().mean(dim=-1, keepdim=True),
         }
-
-    def _min_q_data_and_pi(
-        self, obs: Any, actions: th.Tensor, pi_actions: th.Tensor
-    ) -> tuple[th.Tensor, th.Tensor]:
-        """``min_i Q_i(s, a)`` and ``min_i Q_i(s, a_hat)``: each critic's features of ``s`` once, then its
-        Q-network over the doubled batch ``[a; a_hat]``."""
-        q = self.critic.min_q_from_features(
-            self.critic.features(obs, repeat=2), th.cat([actions, pi_actions])
-        )
-        return q[: len(actions)], q[len(actions) :]
 
     def learn(
         self: SelfAWAC,

@@ -13,6 +13,8 @@ import torch as th
 
 ADVANTAGE_MODES = ("clipped", "unclipped")
 WEIGHTING_MODES = ("exp", "softmax")
+#: per-sample statistics of a gradient step that AWAC logs as batch means (``train/<name>``)
+LOGGED_STATS = ("actor_loss", "critic_loss", "q_values", "q_pi", "advantage", "log_prob", "std")
 
 
 def check_hyperparameters(
@@ -80,3 +82,17 @@ def awac_actor_loss(log_prob: th.Tensor, weights: th.Tensor) -> th.Tensor:
     if log_prob.shape != weights.shape:
         raise ValueError(f"log_prob {tuple(log_prob.shape)} and weights {tuple(weights.shape)} differ")
     return -(log_prob * weights.detach()).mean()
+
+
+def batch_statistics(stats: dict[str, th.Tensor], max_weight: float | None) -> dict[str, th.Tensor]:
+    """
+    What AWAC logs of a gradient step: the batch means of :data:`LOGGED_STATS`, the mean and largest weight
+    and, with ``max_weight``, the fraction of weights at that clamp (all 0-d tensors, so one host copy serves).
+    """
+    weights = stats["weights"]
+    logged = {key: stats[key].mean() for key in LOGGED_STATS}
+    logged["mean_weight"] = weights.mean()
+    logged["weight_max"] = weights.max()
+    if max_weight is not None:
+        logged["weight_clipped_fraction"] = (weights >= max_weight * (1 - 1e-6)).float().mean()
+    return logged

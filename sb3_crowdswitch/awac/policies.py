@@ -230,6 +230,14 @@ class Critic(BaseModel):
         ]
         return th.min(th.cat(q, dim=1), dim=1, keepdim=True).values
 
+    def min_q_pair(
+        self, obs: PyTorchObs, actions: th.Tensor, other_actions: th.Tensor
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """``min_i Q_i(s, a)`` and ``min_i Q_i(s, a')``: each Q-network's features of ``s`` once, then its
+        Q-network over the doubled batch ``[a; a']``."""
+        q = self.min_q_from_features(self.features(obs, repeat=2), th.cat([actions, other_actions]))
+        return q[: len(actions)], q[len(actions) :]
+
 
 class AWACPolicy(BasePolicy):
     """
