@@ -101,3 +101,51 @@ def test_make_scenario_errors_name_the_problem():
         make_scenario("circle_crossing", width=3)
     with pytest.raises(ValueError, match="pillar"):
         PillarCrossing(pillar_radius=5)
+
+
+def _drawn(scenario, seed, n, randomize, draw_ahead):
+    """The layout's arrays, or the error message where the humans do not fit."""
+    try:
+        layout = scenario.generate(
+            np.random.RandomState(seed), n, ROBOT, HUMAN, randomize, draw_ahead=draw_ahead
+        )
+    except ValueError as err:
+        return str(err)
+    return np.concatenate([layout.human_starts.ravel(), layout.human_goals.ravel(), layout.human_radii,
+                           layout.human_v_prefs])  # fmt: skip
+
+
+class _OwnPlacement(CircleCrossing):
+    """A user scenario with its own placement: it must not run the built-in kernel."""
+
+    def _place_human(self, rng, placed, radius, v_pref, index):
+        start = np.array([rng.uniform(-3, 3), rng.uniform(-3, 3)])
+        return start, -start
+
+
+@pytest.mark.parametrize(
+    "scenario",
+    [CircleCrossing(), SquareCrossing(), PillarCrossing(), Corridor(), CircleCrossing(3.0)],
+    ids=repr,
+)
+@pytest.mark.parametrize("n, randomize", [(5, False), (5, True), (10, True), (12, False)])
+def test_compiled_placement_equals_the_python_one(scenario, n, randomize):
+    # draw_ahead runs the numba kernel on drawn-ahead values; it must replay CrowdNav's call-by-call draws
+    for seed in range(1000, 1150):
+        python, compiled = (_drawn(scenario, seed, n, randomize, ahead) for ahead in (False, True))
+        np.testing.assert_array_equal(python, compiled)
+
+
+def test_compiled_placement_reports_an_impossible_layout_like_python():
+    with pytest.raises(ValueError, match="could not place human"):
+        CircleCrossing(circle_radius=1.0).generate(
+            np.random.RandomState(0), 40, ROBOT, HUMAN, draw_ahead=True
+        )
+
+
+def test_a_subclass_with_its_own_placement_keeps_it():
+    scenario = _OwnPlacement()
+    a = scenario.generate(np.random.RandomState(3), 5, ROBOT, HUMAN)
+    b = scenario.generate(np.random.RandomState(3), 5, ROBOT, HUMAN, draw_ahead=True)
+    np.testing.assert_array_equal(a.human_starts, b.human_starts)
+    assert not scenario._compiled() and CircleCrossing()._compiled() and PillarCrossing()._compiled()

@@ -201,7 +201,7 @@ class CrowdBatch:
         cfg = self.config
         self._case_rng.seed(case_seed)  # reseeding equals a new RandomState(case_seed), 60x cheaper
         return cfg.scenario.generate(
-            self._case_rng, cfg.human_num, cfg.robot, cfg.human, cfg.randomize_attributes
+            self._case_rng, cfg.human_num, cfg.robot, cfg.human, cfg.randomize_attributes, draw_ahead=True
         )
 
     def reset_env(self, index: int, layout: Layout) -> None:

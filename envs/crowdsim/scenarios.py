@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from crowdsim import placement
+
 #: CrowdNav's ``discomfort_dist``: starts (and goals) closer than r_i + r_j + this are rejected.
 DISCOMFORT_DIST = 0.2
 #: Draws per human before a layout is declared impossible (CrowdNav loops forever instead).
@@ -71,9 +73,20 @@ class Scenario:
         robot: AgentSpec,
         human: AgentSpec,
         randomize_attributes: bool = False,
+        *,
+        draw_ahead: bool = False,
     ) -> Layout:
+        """The layout drawn from ``rng`` (CrowdNav's call order).
+
+        :param draw_ahead: allow drawing more values from ``rng`` than the layout uses, for a generator that
+            is reseeded before every layout (the simulator's own); the built-in scenarios then place their
+            humans in a compiled kernel, with the same layout bit for bit. False leaves ``rng`` exactly where
+            CrowdNav's one-call-per-draw placement leaves it.
+        """
         robot_start = np.array([0.0, -self.robot_distance])
         robot_goal = np.array([0.0, self.robot_distance])
+        if draw_ahead and self._compiled():
+            return self._generate_compiled(rng, n_humans, robot, human, randomize_attributes)
         placed = _Placed(robot_start, robot_goal, robot.radius, n_humans)
         radii, v_prefs = [], []
         for k in range(n_humans):
@@ -102,6 +115,43 @@ class Scenario:
         self, rng: np.random.RandomState, placed: _Placed, radius: float, v_pref: float, index: int
     ) -> tuple[np.ndarray, np.ndarray]:
         raise NotImplementedError
+
+    # -- compiled placement (built-in scenarios; a subclass with its own _place_human uses the Python one) --
+    def _compiled(self) -> bool:
+        # the kernel replays _place_human only where both are defined by the same class
+        owner = next(cls for cls in type(self).__mro__ if "_place_human" in vars(cls))
+        return "_place_compiled" in vars(owner)
+
+    def _place_compiled(self, draws, starts, goals, radii, v_prefs, n_humans, randomize) -> int:
+        """Run the compiled placement on ``draws``: draws used, or a ``crowdsim.placement`` code."""
+        raise NotImplementedError
+
+    def _generate_compiled(
+        self, rng: np.random.RandomState, n_humans: int, robot: AgentSpec, human: AgentSpec, randomize: bool
+    ) -> Layout:
+        starts, goals = np.empty((1 + n_humans, 2)), np.empty((1 + n_humans, 2))
+        starts[0], goals[0] = (0.0, -self.robot_distance), (0.0, self.robot_distance)
+        radii, v_prefs = (
+            np.full(1 + n_humans, float(human.radius)),
+            np.full(1 + n_humans, float(human.v_pref)),
+        )
+        radii[0], v_prefs[0] = robot.radius, robot.v_pref
+        draws = rng.random_sample(8 * n_humans + 8)  # a few rejections' worth; extended on demand
+        while (used := self._place_compiled(draws, starts, goals, radii, v_prefs, n_humans, randomize)) < 0:
+            if used != placement.NEED_MORE:
+                raise _impossible(self, placement.IMPOSSIBLE - used)
+            draws = np.concatenate([draws, rng.random_sample(len(draws))])  # the same stream, continued
+        return Layout(
+            robot_start=starts[0].copy(),
+            robot_goal=goals[0].copy(),
+            robot_radius=robot.radius,
+            robot_v_pref=robot.v_pref,
+            human_starts=starts[1:],
+            human_goals=goals[1:],
+            human_radii=radii[1:],
+            human_v_prefs=v_prefs[1:],
+            obstacles=self.obstacles(),
+        )
 
     def __repr__(self) -> str:
         fields = ", ".join(f"{k}={v!r}" for k, v in vars(self).items())
@@ -177,6 +227,13 @@ class CircleCrossing(Scenario):
                 return start, -start
         raise _impossible(self, index)
 
+    def _place_compiled(self, draws, starts, goals, radii, v_prefs, n_humans, randomize) -> int:
+        angles = draws * np.pi * 2  # every draw read as an angle; numpy's cos/sin as in _place_human
+        return placement.place_circle(
+            draws, np.cos(angles), np.sin(angles), starts, goals, radii, v_prefs, n_humans, randomize,
+            self.circle_radius, DISCOMFORT_DIST, MAX_PLACEMENT_TRIES,
+        )  # fmt: skip
+
 
 class SquareCrossing(Scenario):
     """CrowdNav square crossing: humans cross from one side of the y axis to the other.
@@ -210,6 +267,12 @@ class SquareCrossing(Scenario):
         else:
             raise _impossible(self, index)
         return start, goal
+
+    def _place_compiled(self, draws, starts, goals, radii, v_prefs, n_humans, randomize) -> int:
+        return placement.place_square(
+            draws, starts, goals, radii, v_prefs, n_humans, randomize,
+            self.square_width, DISCOMFORT_DIST, MAX_PLACEMENT_TRIES,
+        )  # fmt: skip
 
 
 def regular_polygon(center: tuple[float, float], radius: float, sides: int) -> np.ndarray:
@@ -304,6 +367,12 @@ class Corridor(Scenario):
             ):
                 return start, goal
         raise _impossible(self, index)
+
+    def _place_compiled(self, draws, starts, goals, radii, v_prefs, n_humans, randomize) -> int:
+        return placement.place_corridor(
+            draws, starts, goals, radii, v_prefs, n_humans, randomize,
+            self.width, self.length, DISCOMFORT_DIST, MAX_PLACEMENT_TRIES,
+        )  # fmt: skip
 
 
 SCENARIOS: dict[str, type[Scenario]] = {
