@@ -12,7 +12,11 @@ change its cost); the administrator is ``FlowAdministrator()`` with default arch
 on a few episodes (training does not change its cost either). Target (issue 8): every decision's p50 <= 1.5x
 the bare ``model.predict`` for 5 pedestrians, one thread.
 
-Usage: ``python benchmarks/bench_shield.py [--threads 1] [--repeats 2000] [--batch 512]``
+Times are the calling thread's CPU time (``time.thread_time_ns``), so that other jobs on shared cores do not
+decide the ratios (wall-clock times on a loaded 2-core machine moved them by more than the differences measured);
+``--wall`` times wall-clock instead.
+
+Usage: ``python benchmarks/bench_shield.py [--threads 1] [--repeats 2000] [--batch 512] [--humans 5 12] [--wall]``
 """
 
 from __future__ import annotations
@@ -49,16 +53,22 @@ def observations(human_num: int, count: int, seed: int = 0) -> list[dict[str, np
     return out
 
 
+#: the clock of :func:`timings` (nanoseconds): the thread's CPU time unless ``--wall``
+CLOCK = time.thread_time_ns
+
+
 def timings(fn, inputs, repeats: int) -> np.ndarray:
-    for obs in inputs[:50]:  # warm-up
+    """Milliseconds of ``fn(obs)`` over ``repeats`` calls cycling through ``inputs``, after a warm-up."""
+    for obs in inputs[:50]:
         fn(obs)
     out = np.empty(repeats)
+    clock = CLOCK
     for k in range(repeats):
         obs = inputs[k % len(inputs)]
-        start = time.perf_counter()
+        start = clock()
         fn(obs)
-        out[k] = time.perf_counter() - start
-    return out * 1e3
+        out[k] = clock() - start
+    return out * 1e-6
 
 
 def fitted_administrators() -> tuple[FlowAdministrator, FlowEnsemble]:
@@ -74,17 +84,24 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=2000)
     parser.add_argument("--batch", type=int, default=512)
+    parser.add_argument("--humans", type=int, nargs="+", default=[5, 12], help="pedestrian counts to time")
+    parser.add_argument(
+        "--wall", action="store_true", help="wall-clock time instead of the thread's CPU time"
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    global CLOCK
+    CLOCK = time.perf_counter_ns if args.wall else time.thread_time_ns
 
     admin, ensemble = fitted_administrators()
-    print(f"torch {torch.__version__}, {args.threads} thread(s); administrator: {admin!r}; {ensemble!r}")
+    clock = "wall-clock" if args.wall else "thread CPU"
+    print(f"torch {torch.__version__}, {args.threads} thread(s), {clock} time; {admin!r}; {ensemble!r}")
     print(f"flow: depth {admin.depth}, hidden {admin.hidden}, heads {admin.heads}, features {admin.features}")
     orca = ORCAPolicy()
     header = f"{'pedestrians':>11}  {'part':<40} {'p50 ms':>8} {'p99 ms':>8} {'p50 / predict':>14}"
     print(header)
     print("-" * len(header))
-    for human_num in (5, 12):
+    for human_num in args.humans:
         inputs = observations(human_num, 400)
         env = gym.make(ENV_ID, human_num=human_num)
         model = AWAC("MultiInputPolicy", env, seed=0, device="cpu")
@@ -108,7 +125,7 @@ def main() -> None:
             print(f"{human_num:>11}  {name:<40} {p50:8.3f} {np.percentile(ms, 99):8.3f} {ratio}")
 
     print(f"\nbatched decisions, batch {args.batch} (fallback drives every row: score + ORCA)")
-    for human_num in (5, 12):
+    for human_num in args.humans:
         batch = stack_observations(observations(human_num, args.batch, seed=7))
         env = gym.make(ENV_ID, human_num=human_num)
         policy = SwitchingPolicy(

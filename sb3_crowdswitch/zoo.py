@@ -19,10 +19,19 @@
   innermost wrapper (the shield reads the crowd ``Dict`` observation). The same wrapper can be named in a recipe:
   ``env_wrapper: [{sb3_crowdswitch.zoo.flow_shield: {flow: path/to/flow.pt}}]``.
 
-Hooks into rl_zoo3 (each set only for the duration of one command, then restored): ``rl_zoo3.train``'s
-``ExperimentManager`` name is pointed at :class:`OfflineExperimentManager`; with a shield, ``create_test_env``
-(in ``rl_zoo3``, ``rl_zoo3.utils`` and ``rl_zoo3.enjoy``) prepends the shield to the run's ``env_wrapper``.
-Called in-process, :func:`main` also sets ``sys.orig_argv`` so that ``command.txt`` records this command.
+Hooks into rl_zoo3, each set only for the duration of one command, then restored, and each the one name rl_zoo3
+reads the object through at run time (it offers no option for any of them):
+
+- ``rl_zoo3.train.ExperimentManager`` (train): ``train()`` builds its manager by this module-level name;
+  :class:`~sb3_crowdswitch.offline_experiment.OfflineExperimentManager` takes its place.
+- ``rl_zoo3.utils.get_wrapper_class`` (enjoy / record_video with a shield): ``create_test_env`` builds the run's
+  ``env_wrapper`` through it; the shield is prepended as the innermost wrapper.
+- ``rl_zoo3.utils.ALGOS[algo]`` (enjoy / record_video): both call ``ALGOS[algo].load(path)``;
+  :func:`model_file_loader` reads the model file beside the zip instead of unpickling it.
+
+Registering ``awac`` in ``ALGOS`` and the Optuna tables is rl_zoo3's extension point, not a hook. Called
+in-process, :func:`main` also sets ``sys.argv`` (rl_zoo3's entry points parse it) and ``sys.orig_argv`` (so that
+``command.txt`` records this command).
 
 Runs save rl_zoo3's zip and, beside it, ``<env>.safetensors``, a model file that loads without unpickling
 (:mod:`~sb3_crowdswitch.model_files` for AWAC, :mod:`~sb3_crowdswitch.online_models` for PPO / SAC / TQC); enjoy
@@ -61,11 +70,9 @@ from huggingface_sb3 import EnvironmentName
 import crowdsim  # noqa: F401  (registers the crowdsim/* environments)
 
 try:
-    import rl_zoo3
     import rl_zoo3.enjoy
     import rl_zoo3.train
     import rl_zoo3.utils
-    from rl_zoo3.exp_manager import ExperimentManager
     from rl_zoo3.hyperparams_opt import HYPERPARAMS_CONVERTER, HYPERPARAMS_SAMPLER
 except ImportError as error:  # pragma: no cover - depends on the optional extra
     raise ImportError(
@@ -74,12 +81,15 @@ except ImportError as error:  # pragma: no cover - depends on the optional extra
 
 from crowdsim import LinearPolicy, ORCAPolicy
 from sb3_crowdswitch.awac import AWAC
-from sb3_crowdswitch.model_files import SUFFIX, ZIP_WARNING, load_model, load_sb3_zip, save_model
+from sb3_crowdswitch.model_files import SUFFIX, ZIP_WARNING, load_model, load_sb3_zip
+from sb3_crowdswitch.offline_experiment import OfflineExperimentManager
 from sb3_crowdswitch.online_models import ALGORITHMS as ONLINE_ALGORITHMS
-from sb3_crowdswitch.online_models import load_online_model, save_online_model
+from sb3_crowdswitch.online_models import load_online_model
 from sb3_crowdswitch.recipes import zoo_dir
+from sb3_crowdswitch.shield.log import ShieldLog
 from sb3_crowdswitch.shield.protocols import Fallback
-from sb3_crowdswitch.training import recipe_dataset
+
+__all__ = ["OfflineExperimentManager", "ShieldLog", "flow_shield", "main", "model_file_loader", "register"]
 
 ALGO_NAME = "awac"
 #: dotted path rl_zoo3's ``env_wrapper`` mechanism imports the shield from
@@ -139,134 +149,7 @@ def register() -> None:
 register()
 
 
-# ------------------------------------------------------------------------------------ experiment manager
-class OfflineExperimentManager(ExperimentManager):
-    """rl_zoo3's ``ExperimentManager`` that understands offline AWAC and our recipe's ``dataset:`` block.
-
-    - ``dataset: {n_episodes, behavior, seed[, dataset_id]}`` is resolved after rl_zoo3 merged the conf file
-      and ``-params`` overrides: the Minari dataset is built (or reused when it is already local) and the model
-      gets ``dataset=<dataset id>``; the saved ``config.yml`` records that id. A string (an id or a path) is
-      passed through unchanged.
-    - Offline runs refuse ``normalize`` and run with one env (see the module docstring).
-    - ``-i/--trained-agent`` continues on the conf's dataset (``load_dataset``), not only the one saved in the zip.
-
-    Online AWAC (``offline: False``; a ``dataset`` is optional and resolved the same way, as the start of its
-    replay buffer) and any other algorithm otherwise get rl_zoo3's behaviour unchanged.
-    """
-
-    def _is_awac(self) -> bool:
-        algo = rl_zoo3.utils.ALGOS[self.algo]
-        return isinstance(algo, type) and issubclass(algo, AWAC)
-
-    def _is_offline(self, hyperparams: dict[str, Any]) -> bool:
-        return self._is_awac() and bool(hyperparams.get("offline", True))
-
-    def read_hyperparameters(self) -> tuple[dict[str, Any], dict[str, Any]]:
-        hyperparams, saved_hyperparams = super().read_hyperparameters()
-        if not self._is_awac():
-            return hyperparams, saved_hyperparams
-        spec = hyperparams.get("dataset")
-        if spec is None and not self._is_offline(hyperparams):
-            return hyperparams, saved_hyperparams  # online AWAC from scratch
-        if spec is None:
-            raise ValueError(
-                f"offline {self.algo} needs a dataset: add a `dataset:` entry for {self.env_name.gym_id} to "
-                f"{self.config} (a recipe block {{n_episodes, behavior, seed}}, a Minari dataset id or a path), "
-                'or pass -params dataset:"dict(n_episodes=200)"'
-            )
-        if isinstance(spec, dict):
-            dataset = recipe_dataset(self.env_name.gym_id, spec, progress=self.show_progress)
-            spec = dataset.spec.dataset_id
-            if self.verbose > 0:
-                print(
-                    f"Offline dataset: {spec} ({dataset.total_episodes} episodes, {dataset.total_steps} steps)"
-                )
-        hyperparams["dataset"] = saved_hyperparams["dataset"] = spec
-        return hyperparams, saved_hyperparams
-
-    def _preprocess_hyperparams(
-        self, hyperparams: dict[str, Any]
-    ) -> tuple[dict[str, Any], Callable | None, list, Callable | None]:
-        offline = self._is_offline(hyperparams)
-        processed = super()._preprocess_hyperparams(hyperparams)
-        if offline:
-            if self.normalize:
-                raise ValueError(
-                    "normalize is not supported for offline training: VecNormalize statistics are updated by "
-                    "env steps, which offline training never takes, so observations would be clipped by "
-                    "unfitted statistics. Normalise inside the features extractor instead."
-                )
-            if self.n_envs != 1:
-                warnings.warn(
-                    f"n_envs={self.n_envs} ignored: offline training never steps the env; using 1",
-                    stacklevel=1,
-                )
-                self.n_envs = 1
-        return processed
-
-    def save_trained_model(self, model: Any) -> None:
-        """rl_zoo3's zip, plus the same model as a model file beside it (loads without unpickling): AWAC's
-        :mod:`~sb3_crowdswitch.model_files` format, PPO / SAC / TQC :mod:`~sb3_crowdswitch.online_models`."""
-        super().save_trained_model(model)
-        path = os.path.join(self.save_path, f"{self.env_name}{SUFFIX}")
-        if self._is_awac():
-            save_model(model, path)
-        elif self.algo in ONLINE_ALGORITHMS:
-            save_online_model(model, path, env_id=self.env_name.gym_id)
-
-    def _load_pretrained_agent(self, hyperparams: dict[str, Any], env: Any) -> Any:
-        # AWAC.load(**kwargs) would only set a `dataset` attribute: load the conf's dataset explicitly
-        dataset = hyperparams.pop("dataset", None) if self._is_awac() else None
-        model = super()._load_pretrained_agent(hyperparams, env)
-        if dataset is not None:
-            model.load_dataset(dataset)
-        return model
-
-
 # ---------------------------------------------------------------------------------------------- shield
-class ShieldLog(gym.Wrapper):
-    """Counts what the shield below it did over the whole run (all episodes) and prints it on ``close()``.
-
-    rl_zoo3's enjoy / record_video print rewards only; this line shows whether and how often the fallback drove.
-    """
-
-    def __init__(self, env: gym.Env, verbose: int = 1) -> None:
-        super().__init__(env)
-        self.verbose = verbose
-        self.steps = self.fallback_steps = self.episodes = self.failsafe_steps = 0
-        self._closed = False
-
-    def step(self, action: Any):
-        observation, reward, terminated, truncated, info = self.env.step(action)
-        shield = info.get("shield", {})
-        self.steps += 1
-        self.fallback_steps += bool(shield.get("active", False))
-        self.failsafe_steps += bool(shield.get("failsafe", False))
-        self.episodes += bool(terminated or truncated)
-        return observation, reward, terminated, truncated, info
-
-    def summary(self) -> dict[str, Any]:
-        """Steps, steps driven by the fallback, their share, fail-safe steps and finished episodes so far."""
-        return {
-            "steps": self.steps,
-            "fallback_steps": self.fallback_steps,
-            "fallback_share": self.fallback_steps / self.steps if self.steps else float("nan"),
-            "failsafe_steps": self.failsafe_steps,
-            "episodes": self.episodes,
-        }
-
-    def close(self) -> None:
-        if self.verbose > 0 and not self._closed and self.steps:
-            s = self.summary()
-            print(
-                f"Shield: the fallback drove {s['fallback_steps']}/{s['steps']} steps "
-                f"({100 * s['fallback_share']:.1f} %), fail-safe {s['failsafe_steps']}, "
-                f"{s['episodes']} episodes, threshold {self.env.get_wrapper_attr('threshold'):.4g}"
-            )
-        self._closed = True
-        super().close()
-
-
 def _fallback(name: str) -> Fallback:
     if name not in FALLBACKS:
         raise ValueError(f"unknown fallback {name!r}; known: {sorted(FALLBACKS)}")
@@ -314,19 +197,19 @@ def _wrapper_list(spec: Any) -> list:
     return list(spec) if isinstance(spec, list) else [spec]
 
 
-def _shielding_create_test_env(
-    create_test_env: Callable[..., Any], shield: dict[str, Any]
+def _shielding_wrapper_class(
+    get_wrapper_class: Callable[..., Any], shield: dict[str, Any]
 ) -> Callable[..., Any]:
-    """``create_test_env`` with the shield prepended to the run's ``env_wrapper`` list (innermost wrapper)."""
+    """rl_zoo3's ``get_wrapper_class`` with the shield prepended to the ``env_wrapper`` list (innermost)."""
 
-    @functools.wraps(create_test_env)
-    def create(*args: Any, hyperparams: dict[str, Any] | None = None, **kwargs: Any) -> Any:
-        hyperparams = dict(hyperparams or {})
-        others = [w for w in _wrapper_list(hyperparams.get("env_wrapper")) if not _is_shield(w)]
-        hyperparams["env_wrapper"] = [{SHIELD_WRAPPER: dict(shield)}, *others]
-        return create_test_env(*args, hyperparams=hyperparams, **kwargs)
+    @functools.wraps(get_wrapper_class)
+    def wrapper_class(hyperparams: dict[str, Any], key: str = "env_wrapper") -> Any:
+        if key == "env_wrapper":
+            others = [w for w in _wrapper_list(hyperparams.get(key)) if not _is_shield(w)]
+            hyperparams = {**hyperparams, key: [{SHIELD_WRAPPER: dict(shield)}, *others]}
+        return get_wrapper_class(hyperparams, key)
 
-    return create
+    return wrapper_class
 
 
 def _is_shield(wrapper: Any) -> bool:
@@ -491,19 +374,18 @@ def _split_shield_options(args: Sequence[str]) -> tuple[dict[str, Any] | None, b
     return {"flow": str(flow), **{k: v for k, v in extra.items() if v is not None}}, options.trust_zip, rest
 
 
-@contextlib.contextmanager
-def _shield_envs(shield: dict[str, Any] | None) -> Iterator[None]:
-    """Within the block, rl_zoo3's test envs are shielded (every module that bound ``create_test_env``)."""
+def _shield_envs(shield: dict[str, Any] | None) -> contextlib.AbstractContextManager:
+    """Within the block, rl_zoo3's test envs are shielded.
+
+    enjoy and record_video make their envs with ``rl_zoo3.utils.create_test_env``, which reads the run's
+    ``env_wrapper`` through ``get_wrapper_class``, looked up in ``rl_zoo3.utils`` at call time: that one name
+    is the hook (training binds its own copy in ``rl_zoo3.exp_manager`` and is not affected).
+    """
     if shield is None:
-        yield
-        return
-    shielded = _shielding_create_test_env(rl_zoo3.utils.create_test_env, shield)
-    with (
-        _patched(rl_zoo3.utils, "create_test_env", shielded),  # record_video imports it from here at run time
-        _patched(rl_zoo3, "create_test_env", shielded),
-        _patched(rl_zoo3.enjoy, "create_test_env", shielded),  # bound at import by rl_zoo3.enjoy
-    ):
-        yield
+        return contextlib.nullcontext()
+    return _patched(
+        rl_zoo3.utils, "get_wrapper_class", _shielding_wrapper_class(rl_zoo3.utils.get_wrapper_class, shield)
+    )
 
 
 def enjoy(args: Sequence[str]) -> None:

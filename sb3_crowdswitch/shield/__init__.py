@@ -10,12 +10,14 @@ about the proposed action, and execute the :class:`Fallback`'s action (default `
 Modules: :mod:`~sb3_crowdswitch.shield.protocols` (what is accepted), :mod:`~sb3_crowdswitch.shield.hysteresis`
 (the switch), :mod:`~sb3_crowdswitch.shield.decision` (the shared steps), :mod:`~sb3_crowdswitch.shield.wrapper`
 (the gymnasium wrapper), :mod:`~sb3_crowdswitch.shield.policy` (the policy), :mod:`~sb3_crowdswitch.shield.direct`
-(SB3's ``predict`` without its per-call machinery), :mod:`~sb3_crowdswitch.shield.random_switch` (the baseline).
+(SB3's ``predict`` without its per-call machinery), :mod:`~sb3_crowdswitch.shield.random_switch` (the baseline),
+:mod:`~sb3_crowdswitch.shield.log` (a run-long count of what a shield did).
 """
 
 from sb3_crowdswitch.shield.decision import Triggers, checked_actions, fallback_actions, score_rows
 from sb3_crowdswitch.shield.direct import DirectSB3Policy, direct_policy
 from sb3_crowdswitch.shield.hysteresis import HysteresisSwitch
+from sb3_crowdswitch.shield.log import ShieldLog
 from sb3_crowdswitch.shield.policy import SwitchingPolicy
 from sb3_crowdswitch.shield.protocols import Administrator, Fallback, SwitchTrigger
 from sb3_crowdswitch.shield.random_switch import RandomSwitch
@@ -27,6 +29,7 @@ __all__ = [
     "Fallback",
     "HysteresisSwitch",
     "RandomSwitch",
+    "ShieldLog",
     "SwitchTrigger",
     "SwitchingPolicy",
     "SwitchingShield",

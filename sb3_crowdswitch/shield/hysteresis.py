@@ -105,9 +105,9 @@ class HysteresisSwitch:
         forced = np.isnan(scores)
         if force is not None:
             forced |= np.asarray(force, dtype=bool)
-        with np.errstate(invalid="ignore"):
-            enter = ~self.active & (scores > self.enter_threshold)
-            leave = self.active & (self.held >= self.min_dwell) & (scores <= self.exit_threshold)
+        # a NaN score compares False both ways (no warning): it neither enters nor leaves, ``forced`` decides
+        enter = ~self.active & (scores > self.enter_threshold)
+        leave = self.active & (self.held >= self.min_dwell) & (scores <= self.exit_threshold)
         new_active = (self.active & ~leave) | enter | forced
         return new_active, enter | forced  # a forced row starts a fresh dwell
 
