@@ -13,7 +13,8 @@ Rows (env-steps per second; ratio = against the reference loop):
 - a 500-case ORCA evaluation of circle crossing (``crowdsim.rollout.rollout``) against the reference loop
   over the same 500 cases.
 
-Run: ``python benchmarks/bench_env.py [--seconds 3] [--cases 500]``.
+Rates are per second of this process's CPU time (the machine may be shared), rows taking turns over
+``--rounds`` rounds, best kept. Run: ``python benchmarks/bench_env.py [--seconds 6] [--rounds 3] [--cases 500]``.
 """
 
 from __future__ import annotations
@@ -115,22 +116,22 @@ class ReferenceEpisode:
         return reward, done, outcome
 
 
-def reference_rate(seconds: float) -> float:
-    """Reference env-steps/s over consecutive test cases."""
-    steps, case = 0, 1000
-    episode = ReferenceEpisode(case)
-    start = time.perf_counter()
-    while time.perf_counter() - start < seconds:
-        _, done, _ = episode.step()
-        steps += 1
+def reference_stepper():
+    """A stepper over consecutive test cases of the reference loop: each call runs one env step."""
+    state = {"case": 1000}
+    state["episode"] = ReferenceEpisode(1000)
+
+    def step() -> int:
+        _, done, _ = state["episode"].step()
         if done:
-            case += 1
-            episode = ReferenceEpisode(case)
-    return steps / (time.perf_counter() - start)
+            state["case"] += 1
+            state["episode"] = ReferenceEpisode(state["case"])
+        return 1
+
+    return step
 
 
-def reference_evaluation(n_cases: int) -> tuple[float, list[str], list[float]]:
-    start = time.perf_counter()
+def reference_evaluation(n_cases: int) -> tuple[list[str], list[float]]:
     outcomes, times = [], []
     for seed in case_seeds(n_cases):
         episode = ReferenceEpisode(seed)
@@ -139,60 +140,81 @@ def reference_evaluation(n_cases: int) -> tuple[float, list[str], list[float]]:
             _, done, outcome = episode.step()
         outcomes.append(outcome)
         times.append(episode.time)
-    return time.perf_counter() - start, outcomes, times
+    return outcomes, times
 
 
-def single_env_rate(seconds: float) -> float:
+def single_env_stepper():
     env, policy = CrowdNavEnv(), ORCAPolicy()
-    obs, _ = env.reset(seed=1000)
-    steps = 0
-    start = time.perf_counter()
-    while time.perf_counter() - start < seconds:
-        action, _ = policy.predict(obs)
-        obs, _, terminated, truncated, _ = env.step(action)
-        steps += 1
+    state = {"obs": env.reset(seed=1000)[0]}
+
+    def step() -> int:
+        action, _ = policy.predict(state["obs"])
+        state["obs"], _, terminated, truncated, _ = env.step(action)
         if terminated or truncated:
-            obs, _ = env.reset()
-    return steps / (time.perf_counter() - start)
+            state["obs"], _ = env.reset()
+        return 1
+
+    return step
 
 
-def vector_env_rate(num_envs: int, seconds: float) -> float:
+def vector_env_stepper(num_envs: int):
     venv, policy = CrowdNavVectorEnv(num_envs), ORCAPolicy()
-    obs, _ = venv.reset(seed=1000)
-    calls = 0
-    start = time.perf_counter()
-    while time.perf_counter() - start < seconds:
-        actions, _ = policy.predict(obs)
-        obs, *_ = venv.step(actions)
-        calls += 1
-    return num_envs * calls / (time.perf_counter() - start)
+    state = {"obs": venv.reset(seed=1000)[0]}
+
+    def step() -> int:
+        actions, _ = policy.predict(state["obs"])
+        state["obs"], *_ = venv.step(actions)
+        return num_envs
+
+    return step
+
+
+def cpu_rate(step, seconds: float) -> float:
+    """Env-steps per second of this process's CPU time (the machine may be shared; CPU time is ours)."""
+    steps = 0
+    start = time.process_time()
+    while (spent := time.process_time() - start) < seconds:
+        steps += step()
+    return steps / spent
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seconds", type=float, default=3.0, help="timing budget per throughput row")
+    ap.add_argument("--seconds", type=float, default=6.0, help="timing budget per throughput row")
     ap.add_argument("--cases", type=int, default=500, help="cases of the evaluation rows")
+    ap.add_argument("--rounds", type=int, default=3, help="rows take turns this many times; best rate kept")
     args = ap.parse_args()
-    single_env_rate(0.2)  # warm-up: loads the compiled kernels
-    ref = reference_rate(args.seconds)
-    print(f"{'':44s} {'env-steps/s':>12s} {'ratio':>7s}")
-    print(f"{'reference loop (CrowdNav logic on pyrvo)':44s} {ref:12.0f} {1.0:7.2f}x")
-    single = single_env_rate(args.seconds)
-    print(f"{'CrowdNavEnv + ORCAPolicy':44s} {single:12.0f} {single / ref:7.2f}x")
+    rows = {
+        "reference loop (CrowdNav logic on pyrvo)": reference_stepper(),
+        "CrowdNavEnv + ORCAPolicy": single_env_stepper(),
+    }
     for num_envs in (1, 64, 512):
-        rate = vector_env_rate(num_envs, args.seconds)
-        label = f"CrowdNavVectorEnv B={num_envs} + ORCAPolicy"
+        rows[f"CrowdNavVectorEnv B={num_envs} + ORCAPolicy"] = vector_env_stepper(num_envs)
+    for step in rows.values():
+        cpu_rate(step, 0.2)  # warm-up: loads the compiled kernels
+    # rows take turns, so a change in the machine's load reaches all of them
+    best = dict.fromkeys(rows, 0.0)
+    for _ in range(args.rounds):
+        for label, step in rows.items():
+            best[label] = max(best[label], cpu_rate(step, args.seconds / args.rounds))
+    ref = next(iter(best.values()))
+    print(
+        f"{'':44s} {'env-steps/s':>12s} {'ratio':>7s}   (per second of CPU time, best of {args.rounds} rounds)"
+    )
+    for label, rate in best.items():
         print(f"{label:44s} {rate:12.0f} {rate / ref:7.2f}x")
-    ref_s, ref_outcomes, ref_times = reference_evaluation(args.cases)
-    start = time.perf_counter()
+    cpu = time.process_time()
+    ref_outcomes, ref_times = reference_evaluation(args.cases)
+    ref_s = time.process_time() - cpu
+    cpu = time.process_time()
     episodes = rollout(ORCAPolicy(), case_seeds(args.cases), env_kwargs={"scenario": "circle_crossing"})
-    ours_s = time.perf_counter() - start
+    ours_s = time.process_time() - cpu
     same = sum(
         a == e.outcome and abs(t - e.time) < 1e-6
         for a, t, e in zip(ref_outcomes, ref_times, episodes, strict=True)
     )
     print(
-        f"{args.cases}-case ORCA evaluation, circle crossing: reference {ref_s:.2f} s, rollout {ours_s:.2f} s,"
+        f"{args.cases}-case ORCA evaluation, circle crossing (CPU time): reference {ref_s:.2f} s, rollout {ours_s:.2f} s,"
         f" {ref_s / ours_s:.2f}x; same outcome and time in {same}/{args.cases} cases"
     )
 
