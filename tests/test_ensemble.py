@@ -33,9 +33,9 @@ def test_members_differ_by_seed_and_never_see_the_calibration_states(ensemble):
 def test_score_is_the_members_mean_and_thresholds_are_calibrated(ensemble):
     probe = crowd_states(9, seed=3)
     members = np.mean([flow.score(probe) for flow in ensemble.flows], axis=0)
-    np.testing.assert_allclose(ensemble.score(probe), members, rtol=1e-12)
+    np.testing.assert_array_equal(ensemble.score(probe), members)  # the observation is read once for all
     single = ensemble.score(row(probe, 0))
-    assert isinstance(single, float) and single == pytest.approx(members[0])
+    assert isinstance(single, float) and single == members[0]
     # split conformal on the held-out states: at most the false-alarm share of them is above
     calibration = np.mean(
         [f.scores_of(s) for f, s in zip(ensemble.flows, ensemble.calibration_, strict=True)],

@@ -19,14 +19,12 @@ from sb3_crowdswitch.flows.calibration import (
 )
 from sb3_crowdswitch.flows.config import (
     DECISION_FIELDS,
-    FIELD_SECTIONS,
     AdministratorConfig,
-    DecisionConfig,
-    NetworkConfig,
-    TrainingConfig,
+    Configured,
 )
 from sb3_crowdswitch.flows.data import (
     FEATURE_MAPS,
+    CrowdInput,
     crowd_arrays,
     dataset_states,
     graph_nodes,
@@ -113,23 +111,18 @@ def administrator_config(setting: str = "calibrated", **options: Any) -> Adminis
     return AdministratorConfig.from_values(setting, {**SETTINGS[setting], **options})
 
 
-class FlowAdministrator:
+class FlowAdministrator(Configured):
     """
     Switching administrator of Matsumoto et al. (Sec. IV.B-C): a graph normalizing flow over the pedestrians
     of a crowd state; the higher :meth:`score`, the less familiar the state, and a shield hands control to the
     rule-based fallback when it exceeds :attr:`threshold`.
 
-    Nodes are the valid pedestrian rows of the observation (``mask`` 1, within ``sensing_radius`` when set) of
-    a fully connected graph. Their features are a fixed bijection of each pedestrian's robot-frame position and
-    velocity, standardised by the training data's statistics -- no learned encoder, because an encoder trained
-    jointly with the flow can shrink its features for free and collapse the likelihood (flows_shields.md,
-    section 2). The default ``"logpolar"`` features make the density resolve near pedestrians finely: on
-    Cartesian features a crowd gathered around the robot sits at the mode of a wide crowd's density and looks
-    *more* familiar than the training states themselves.
-
-    The flow is ``depth`` blocks of RealNVP affine couplings (mask ``b`` on the features, then ``1 - b``;
-    eqs. 7-8) whose scale and shift are GATv2 nets over the pedestrian graph, with bounded log-scales and a
-    standard normal prior per node. The score is invariant to the order of pedestrians and ignores padding.
+    Nodes are the pedestrians of the observation (within ``sensing_radius`` when set) of a fully connected
+    graph; their features are a fixed bijection of each one's robot-frame position and velocity, standardised
+    by the training data's statistics (no learned encoder: one trained jointly with the flow can shrink its
+    features for free and collapse the likelihood, flows_shields.md, section 2). The flow is ``depth`` blocks
+    of RealNVP affine couplings (eqs. 7-8) whose scale and shift are GATv2 nets over the pedestrian graph,
+    with a standard normal prior per node; the score is invariant to the order of pedestrians.
 
     The score is a registered score mode's per-pedestrian term combined by a registered normalisation
     (:mod:`sb3_crowdswitch.flows.scores`). An empty crowd scores ``empty_score`` (default ``-inf``: familiar,
@@ -183,36 +176,6 @@ class FlowAdministrator:
         """The paper's setting: eq. 10 summed over pedestrians, mean training threshold, memoryless switch."""
         return cls("paper", **options)
 
-    # ------------------------------------------------------------------------------------ configuration
-    @property
-    def setting(self) -> str:
-        return self.config.setting
-
-    @property
-    def network(self) -> NetworkConfig:
-        return self.config.network
-
-    @property
-    def training(self) -> TrainingConfig:
-        return self.config.training
-
-    @property
-    def decision(self) -> DecisionConfig:
-        return self.config.decision
-
-    def __getattr__(self, name: str) -> Any:
-        # only reached when normal lookup fails: the configuration's fields by their flat names
-        section = FIELD_SECTIONS.get(name)
-        config = self.__dict__.get("config")
-        if section is None or config is None:
-            raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
-        return getattr(getattr(config, section), name)
-
-    def __setattr__(self, name: str, value: Any) -> None:
-        if name in FIELD_SECTIONS:
-            raise AttributeError(f"{name} is part of the configuration: use configure({name}=...) instead")
-        super().__setattr__(name, value)
-
     def get_hparams(self) -> dict[str, Any]:
         """Flat options that rebuild this administrator (``FlowAdministrator(**hparams)``; saved with it)."""
         return self.config.to_hparams()
@@ -261,14 +224,20 @@ class FlowAdministrator:
         self, humans: np.ndarray, mask: np.ndarray
     ) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
         """Standardised (B, n, d) features, (B, n) validity and (B,) finiteness of each state."""
-        feats = node_features(humans, self.network.features)
-        valid = graph_nodes(humans, mask, self.network.sensing_radius)
-        finite = np.isfinite(feats).all(axis=2) | ~valid
-        ok = finite.all(axis=1)
+        network = self.network
+        valid = graph_nodes(humans, mask, network.sensing_radius)
+        return self._standardised(node_features(humans, network.features), valid)
+
+    def _standardised(
+        self, feats: np.ndarray, valid: np.ndarray
+    ) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
+        ok = (np.isfinite(feats).all(axis=2) | ~valid).all(axis=1)
         # padded and broken rows are zeroed so nothing non-finite reaches the network (broken states score NaN)
         feats = np.where((valid & ok[:, None])[..., None], feats, 0.0).astype(np.float32)
-        x = (torch.from_numpy(feats).to(self.device) - self._mean_t) / self._std_t
-        return x, torch.from_numpy(valid).to(self.device), ok
+        x, nodes = torch.from_numpy(feats), torch.from_numpy(valid)
+        if self.device.type != "cpu":
+            x, nodes = x.to(self.device), nodes.to(self.device)
+        return (x - self._mean_t) / self._std_t, nodes, ok
 
     def _node_terms(self, x: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, n) ``-log p_Z`` and flow log-determinant per node (0 on padding), on the chosen backend."""
@@ -287,7 +256,7 @@ class FlowAdministrator:
         bit-identical to the eager flow at a fraction of its cost (see :mod:`sb3_crowdswitch.tracing`),
         rebuilt when the flow is.
         """
-        if len(x) == 1 and self.network.backend == "dense" and torch.is_inference_mode_enabled():
+        if x.shape[0] == 1 and self.network.backend == "dense" and torch.is_inference_mode_enabled():
             if self._traces is None or self._traces.module.flow is not self.flow:
                 self._traces = ShapeTraces(CrowdTerms(self.flow))
             return self._traces(x, valid)
@@ -302,14 +271,14 @@ class FlowAdministrator:
         """
         if x.shape[0] == 0 or x.shape[1] == 0:
             return empty_sums(len(x))
-        if len(x) <= chunk:  # one call (always, when scoring online)
+        if x.shape[0] <= chunk:  # one call (always, when scoring online)
             terms = self._graph_terms(x, valid)
         else:
             terms = torch.cat(
                 [self._graph_terms(x[k : k + chunk], valid[k : k + chunk]) for k in range(0, len(x), chunk)],
                 dim=1,
             )
-        counts = valid.sum(dim=1).cpu().numpy().astype(np.float64)
+        counts = valid.cpu().numpy().sum(axis=1).astype(np.float64)  # numpy's sum costs less per call
         return crowd_sums(terms.cpu().numpy().astype(np.float64), counts, self._log_std)
 
     def state_sums(self, data) -> dict[str, np.ndarray]:
@@ -340,20 +309,35 @@ class FlowAdministrator:
             for a batch; ``empty_score`` for a state without pedestrians, NaN for a non-finite one and
             ``+inf`` for a finite one so extreme that the flow overflows.
         """
+        return self.score_input(self.read(observation))
+
+    def read(self, observation) -> CrowdInput:
+        """What :meth:`score_input` needs of ``observation`` (as :meth:`score`'s): the same for every
+        administrator with these network and decision options, so an ensemble reads it once for all members."""
         humans, mask, single = crowd_arrays(observation)
-        x, valid, ok = self._node_features(humans, mask)
+        network = self.network
+        feats = node_features(humans, network.features)
+        nodes = graph_nodes(humans, mask, network.sensing_radius)
+        gap = (
+            obstacle_distances(observation, len(humans)) if self.decision.obstacle_score > -math.inf else None
+        )
+        return CrowdInput(feats, nodes, single, gap)
+
+    def score_input(self, crowd: CrowdInput):
+        """:meth:`score` of observations already :meth:`read` (by this or an identically configured
+        administrator)."""
+        x, valid, ok = self._standardised(crowd.features, crowd.nodes)
         scores = self.scores_of(self._graph_sums(x, valid))
         # a finite state so far out that the flow overflows (positions of 1e30 m) is as unfamiliar as it gets
         scores = np.where(ok, np.where(np.isnan(scores), np.inf, scores), np.nan)
-        floor = self.decision.obstacle_score
-        if floor > -math.inf:
+        gap = crowd.obstacle_gap
+        if gap is not None:
             radius = self.network.sensing_radius
             reach = math.inf if radius is None else radius
-            gap = obstacle_distances(observation, len(scores))
             near = np.isfinite(gap) & (gap <= reach)  # inf: no obstacle at all
-            scores = np.where(near, np.maximum(scores, floor), scores)
+            scores = np.where(near, np.maximum(scores, self.decision.obstacle_score), scores)
             scores = np.where(np.isnan(gap), np.nan, scores)
-        return np.float64(scores[0]) if single else scores
+        return np.float64(scores[0]) if crowd.single else scores
 
     # --------------------------------------------------------------------------------------- fitting
     def fit(self, data, progress_bar: bool = False, groups: np.ndarray | None = None) -> FlowAdministrator:

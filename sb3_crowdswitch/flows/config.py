@@ -257,3 +257,40 @@ class AdministratorConfig:
             if changed:
                 parts[section] = getattr(self, section).replace(**changed)
         return dataclasses.replace(self, **parts)
+
+
+class Configured:
+    """What an object holding an :class:`AdministratorConfig` in ``self.config`` shows of it: its parts as
+    properties and each field, read-only, by its flat name (``admin.min_dwell`` is
+    ``admin.config.decision.min_dwell``); a new value goes through a new configuration."""
+
+    config: AdministratorConfig
+
+    @property
+    def setting(self) -> str:
+        return self.config.setting
+
+    @property
+    def network(self) -> NetworkConfig:
+        return self.config.network
+
+    @property
+    def training(self) -> TrainingConfig:
+        return self.config.training
+
+    @property
+    def decision(self) -> DecisionConfig:
+        return self.config.decision
+
+    def __getattr__(self, name: str) -> Any:
+        # only reached when normal lookup fails: the configuration's fields by their flat names
+        section = FIELD_SECTIONS.get(name)
+        config = self.__dict__.get("config")
+        if section is None or config is None:
+            raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+        return getattr(getattr(config, section), name)
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        if name in FIELD_SECTIONS:
+            raise AttributeError(f"{name} is part of the configuration: use configure({name}=...) instead")
+        super().__setattr__(name, value)

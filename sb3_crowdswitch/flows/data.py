@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 #: the per-human observation row (crowdsim.observation)
@@ -17,6 +19,19 @@ FEATURE_MAPS = {
 MIN_DIST = 1e-2
 
 
+class CrowdInput(NamedTuple):
+    """Crowd observations read for scoring: node features, nodes and obstacle distances of each state."""
+
+    #: (B, n, d) float64 node features (:func:`node_features`)
+    features: np.ndarray
+    #: (B, n) bool nodes (:func:`graph_nodes`)
+    nodes: np.ndarray
+    #: one observation (a scalar score) rather than a batch
+    single: bool
+    #: (B,) :func:`obstacle_distances`, or None where obstacles do not change the score
+    obstacle_gap: np.ndarray | None
+
+
 def node_features(humans: np.ndarray, kind: str) -> np.ndarray:
     """Per-pedestrian flow features (..., 4) from human rows (..., 7).
 
@@ -25,7 +40,8 @@ def node_features(humans: np.ndarray, kind: str) -> np.ndarray:
     tangential). The velocity rotation has unit Jacobian; log-polar positions weigh space by distance ratios, so
     "all pedestrians within a few metres" is a small volume -- unlikely unless the training crowds did that.
     """
-    px, py, vx, vy = (humans[..., k].astype(np.float64) for k in range(4))
+    rows = humans[..., :4].astype(np.float64)  # one cast for all four
+    px, py, vx, vy = rows[..., 0], rows[..., 1], rows[..., 2], rows[..., 3]
     if kind == "cartesian":
         return np.stack([px, py, vx, vy], axis=-1)
     if kind != "logpolar":

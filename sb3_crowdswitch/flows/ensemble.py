@@ -77,8 +77,8 @@ class FlowEnsemble:
     def _assemble(self, flows: list[FlowAdministrator], calibration_fraction: float, seed: int) -> None:
         if not 0.0 < calibration_fraction < 1.0:
             raise ValueError(f"calibration_fraction must be in (0, 1), got {calibration_fraction}")
-        if len({flow.decision for flow in flows}) != 1:
-            raise ValueError("the members' decision options differ")
+        if len({(flow.network, flow.decision) for flow in flows}) != 1:
+            raise ValueError("the members' network or decision options differ (only their seeds may)")
         self.flows = flows
         self.members = len(flows)
         self.calibration_fraction = float(calibration_fraction)
@@ -176,7 +176,8 @@ class FlowEnsemble:
         :meth:`FlowAdministrator.score` (a NaN or infinite member score carries through)."""
         if not self.fitted:
             raise RuntimeError("the ensemble is not fitted")
-        scores = np.mean([np.asarray(flow.score(observation)) for flow in self.flows], axis=0)
+        crowd = self.flows[0].read(observation)  # the members share what they read of it
+        scores = np.mean([np.asarray(flow.score_input(crowd)) for flow in self.flows], axis=0)
         return np.float64(scores) if np.ndim(scores) == 0 else scores
 
     # ------------------------------------------------------------------------------------ persistence
