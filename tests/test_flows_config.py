@@ -132,3 +132,19 @@ def test_ensemble_members_share_one_configuration():
     assert ensemble.get_hparams()["sensing_radius"] == 4.0 and isinstance(
         ensemble.flows[0].config, AdministratorConfig
     )
+
+
+def test_every_recipe_setting_is_a_valid_configuration():
+    from pathlib import Path
+
+    import yaml
+
+    from sb3_crowdswitch.flows import make_administrator
+
+    recipe = yaml.safe_load((Path(__file__).parents[1] / "zoo" / "hyperparams" / "flow.yml").read_text())
+    for entry in recipe.values():
+        for name, setting in entry["settings"].items():
+            admin = make_administrator(**{**entry.get("network", {}), **setting})
+            assert admin.setting == setting["setting"] and admin.network.depth == entry["network"]["depth"], (
+                name
+            )

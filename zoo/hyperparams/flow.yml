@@ -1,10 +1,12 @@
 # The switching administrator's recipe, keyed by the env id of its training data.
 # `dataset` names the same Minari dataset as the AWAC recipe (the paper fits both on the same 200 episodes).
-# Each entry under `settings` is a FlowAdministrator setting: `paper` reproduces the paper's decision rule
-# (eq. 10 summed over pedestrians, mean training threshold, memoryless); `calibrated` is our better-posed one
-# (full NLL z-statistic, 5 % false alarms, hysteresis); `local` judges the pedestrians within 4 m by the least
-# familiar of them, which gives the paper's trade-off (docs/shield.md, "a sparser switch"). An entry with
-# `members: K` is a FlowEnsemble of K such flows (seeds seed .. seed + K - 1).
+# `network` holds the options every setting shares and each entry of `settings` a named setting with options on
+# top (it wins); both use the flat option names of sb3_crowdswitch.flows.config (NetworkConfig, TrainingConfig,
+# DecisionConfig), which say where each value comes from. `paper` reproduces the paper's decision rule (eq. 10
+# summed over pedestrians, mean training threshold, memoryless); `calibrated` is our better-posed one (full NLL
+# z-statistic, 5 % false alarms, hysteresis); `local` judges the pedestrians within 4 m by the least familiar of
+# them, which gives the paper's trade-off (docs/shield.md, "a sparser switch"). An entry with `members: K` is a
+# FlowEnsemble of K such flows (seeds seed .. seed + K - 1).
 crowdsim/SquareCrossing-v0:
   dataset:
     n_episodes: 200
