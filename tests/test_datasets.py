@@ -3,6 +3,7 @@ import minari
 import numpy as np
 import pytest
 
+from sb3_crowdswitch.dataset_files import episode_observations
 from sb3_crowdswitch.datasets import BEHAVIORS, Behavior, collect
 
 ENV_ID = "crowdsim/SquareCrossing-v0"
@@ -96,3 +97,15 @@ def test_awac_rejects_a_dataset_from_a_different_crowd():
 
 def test_default_behavior_is_documented():
     assert "default" in BEHAVIORS
+
+
+def test_episode_observations_keeps_every_stored_state_with_its_episode():
+    dataset = collect(ENV_ID, 3, dataset_id="test/square/states-v0")
+    states, groups = episode_observations(dataset, ("humans", "mask"))
+    episodes = list(dataset.iterate_episodes())
+    lengths = [len(e.actions) + 1 for e in episodes]  # Minari keeps T + 1 observations
+    assert states["humans"].shape[0] == states["mask"].shape[0] == len(groups) == sum(lengths)
+    assert np.array_equal(groups, np.repeat(np.arange(3), lengths))
+    assert np.array_equal(states["humans"], np.concatenate([e.observations["humans"] for e in episodes]))
+    with pytest.raises(TypeError, match="not_a_key"):
+        episode_observations(dataset, ("humans", "not_a_key"))
