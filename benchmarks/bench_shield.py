@@ -4,7 +4,10 @@ For 5 and 12 pedestrians (circle crossing), batch 1, it times each part alone an
 ``SwitchingPolicy.predict`` -- once with the fallback driving every step (the score and ORCA run; the policy's
 action would be unused, so a feed-forward SB3 model is not evaluated) and once with the learned policy driving
 (policy + score) -- for one flow and for a 3-member ``FlowEnsemble``, and prints p50 / p99 in ms and each
-decision's p50 as a ratio to the bare ``model.predict`` p50 measured in the same run. Then it times batched
+decision's p50 as a ratio to the bare ``model.predict`` p50 measured in the same run. The parts are timed
+round-robin (each round calls every part once on the same observation, see :func:`round_robin`); ``--blocks``
+times each part in a block of its own instead, where every network runs on caches it warmed itself (the
+decision's two networks then evict each other while the bare ``predict`` does not: higher ratios). Then it times batched
 decisions for 512 crowds at once (fallback on every row) and prints decisions per second.
 
 The learned policy is an untrained AWAC ``MultiInputPolicy`` (the relational-graph extractor; weights do not
@@ -16,7 +19,8 @@ Times are the calling thread's CPU time (``time.thread_time_ns``), so that other
 decide the ratios (wall-clock times on a loaded 2-core machine moved them by more than the differences measured);
 ``--wall`` times wall-clock instead.
 
-Usage: ``python benchmarks/bench_shield.py [--threads 1] [--repeats 2000] [--batch 512] [--humans 5 12] [--wall]``
+Usage: ``python benchmarks/bench_shield.py [--threads 1] [--repeats 2000] [--batch 512] [--humans 5 12] [--wall]
+[--blocks]``
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ import crowdsim  # noqa: F401  (registers the envs)
 from crowdsim.observation import stack_observations
 from crowdsim.policies import ORCAPolicy
 from sb3_crowdswitch import AWAC, FlowAdministrator, FlowEnsemble, SwitchingPolicy
+from sb3_crowdswitch.shield import direct_policy
 
 ENV_ID = "crowdsim/CircleCrossing-v0"
 
@@ -59,16 +64,28 @@ CLOCK = time.thread_time_ns
 
 def timings(fn, inputs, repeats: int) -> np.ndarray:
     """Milliseconds of ``fn(obs)`` over ``repeats`` calls cycling through ``inputs``, after a warm-up."""
+    return round_robin({"fn": fn}, inputs, repeats)["fn"]
+
+
+def round_robin(parts: dict, inputs, repeats: int) -> dict[str, np.ndarray]:
+    """Milliseconds of each part over ``repeats`` rounds; each round calls every part once on the same input.
+
+    Interleaved, so that every part sees the caches another network left behind -- as in a control loop, where
+    the env step and the other networks run between two decisions -- and the load of the shared machine
+    drifts alike for all of them.
+    """
     for obs in inputs[:50]:
-        fn(obs)
-    out = np.empty(repeats)
+        for fn in parts.values():
+            fn(obs)
+    out = {name: np.empty(repeats) for name in parts}
     clock = CLOCK
     for k in range(repeats):
         obs = inputs[k % len(inputs)]
-        start = clock()
-        fn(obs)
-        out[k] = clock() - start
-    return out * 1e-6
+        for name, fn in parts.items():
+            start = clock()
+            fn(obs)
+            out[name][k] = clock() - start
+    return {name: ms * 1e-6 for name, ms in out.items()}
 
 
 def fitted_administrators() -> tuple[FlowAdministrator, FlowEnsemble]:
@@ -95,7 +112,10 @@ def main() -> None:
 
     admin, ensemble = fitted_administrators()
     clock = "wall-clock" if args.wall else "thread CPU"
-    print(f"torch {torch.__version__}, {args.threads} thread(s), {clock} time; {admin!r}; {ensemble!r}")
+    order = "each part in its own block" if args.blocks else "parts round-robin"
+    print(
+        f"torch {torch.__version__}, {args.threads} thread(s), {clock} time, {order}; {admin!r}; {ensemble!r}"
+    )
     print(f"flow: depth {admin.depth}, hidden {admin.hidden}, heads {admin.heads}, features {admin.features}")
     orca = ORCAPolicy()
     header = f"{'pedestrians':>11}  {'part':<40} {'p50 ms':>8} {'p99 ms':>8} {'p50 / predict':>14}"
@@ -107,6 +127,7 @@ def main() -> None:
         model = AWAC("MultiInputPolicy", env, seed=0, device="cpu")
         parts = {
             "policy (AWAC model.predict)": lambda obs, m=model: m.predict(obs, deterministic=True),
+            "policy (the decision's direct path)": lambda obs, d=direct_policy(model): d.predict(obs, True, True),
             "score (flow)": admin.score,
             "score (ensemble of 3)": ensemble.score,
             "fallback (ORCA)": orca.predict,
@@ -117,8 +138,11 @@ def main() -> None:
             ).predict
             parts[f"decision {name}, learned drives"] = SwitchingPolicy(model, adm, threshold=np.inf).predict
         bare = None
-        for name, fn in parts.items():
-            ms = timings(fn, inputs, args.repeats)
+        if args.blocks:
+            times = {name: timings(fn, inputs, args.repeats) for name, fn in parts.items()}
+        else:
+            times = round_robin(parts, inputs, args.repeats)
+        for name, ms in times.items():
             p50 = np.percentile(ms, 50)
             bare = p50 if bare is None else bare
             ratio = f"{p50 / bare:13.2f}x" if name.startswith("decision") else ""
