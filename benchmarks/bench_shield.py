@@ -125,9 +125,10 @@ def main() -> None:
         inputs = observations(human_num, 400)
         env = gym.make(ENV_ID, human_num=human_num)
         model = AWAC("MultiInputPolicy", env, seed=0, device="cpu")
+        direct = direct_policy(model)
         parts = {
             "policy (AWAC model.predict)": lambda obs, m=model: m.predict(obs, deterministic=True),
-            "policy (the decision's direct path)": lambda obs, d=direct_policy(model): d.predict(obs, True, True),
+            "policy (the decision's direct path)": lambda obs, d=direct: d.predict(obs, True, True),
             "score (flow)": admin.score,
             "score (ensemble of 3)": ensemble.score,
             "fallback (ORCA)": orca.predict,
