@@ -13,7 +13,7 @@ import torch
 from sb3_crowdswitch.flows import administrator as single
 from sb3_crowdswitch.flows.administrator import FlowAdministrator, administrator_config
 from sb3_crowdswitch.flows.calibration import decision_thresholds, held_out_split
-from sb3_crowdswitch.flows.config import AdministratorConfig, DecisionConfig
+from sb3_crowdswitch.flows.config import AdministratorConfig, DecisionConfig, NetworkConfig
 from sb3_crowdswitch.flows.data import dataset_states
 from sb3_crowdswitch.flows.files import (
     DamagedFileError,
@@ -87,10 +87,14 @@ class FlowEnsemble:
         self.threshold = float("nan")
         self.exit_threshold = float("nan")
 
-    # the decision options are the members' (they share them)
+    # the network and decision options are the members' (they share them)
     @property
     def decision(self) -> DecisionConfig:
         return self.flows[0].decision
+
+    @property
+    def network(self) -> NetworkConfig:
+        return self.flows[0].network
 
     @property
     def setting(self) -> str:
