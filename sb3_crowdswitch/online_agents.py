@@ -52,14 +52,17 @@ from sb3_crowdswitch.reproduce import Stages, trained_model
 from sb3_crowdswitch.shield import SwitchingPolicy
 from sb3_crowdswitch.sweep import Graph, Preset, Storage, Task, build_graph, code_version, run_task
 from sb3_crowdswitch.sweep.storage import Cache, jsonable, load_entry, read_json
-from sb3_crowdswitch.sweep.tasks import load_flow, package_version
+from sb3_crowdswitch.sweep.tasks import package_version
 
 STUDY_RECIPE = "experiments/online_agents.yml"
 
 
-def study_preset(name: str) -> tuple[Preset, dict]:
+def study_preset(name: str, settings: Sequence[str] | None = None) -> tuple[Preset, dict]:
     """The reproduction preset ``name`` for the study (first seed, the study's shield settings as its
-    administrator settings) and the study's own entry of ``zoo/experiments/online_agents.yml``."""
+    administrator settings) and the study's own entry of ``zoo/experiments/online_agents.yml``.
+
+    :param settings: shield settings instead of the study preset's ``shield_settings``
+    """
     presets = load_recipe(STUDY_RECIPE).get("presets", {})
     if name not in presets:
         raise ValueError(f"{STUDY_RECIPE} has no preset {name!r}; known: {sorted(presets)}")
@@ -69,7 +72,7 @@ def study_preset(name: str) -> tuple[Preset, dict]:
         raise ValueError(
             f"{STUDY_RECIPE} preset {name!r}: unknown algorithm(s) {unknown}; known: {ONLINE_ALGOS}"
         )
-    settings = study.get("shield_settings")
+    settings = study.get("shield_settings") if settings is None else list(settings)
     if not settings or not all(isinstance(s, str) for s in settings):
         raise ValueError(f"{STUDY_RECIPE} preset {name!r}: shield_settings must name flow.yml settings")
     reproduction = Preset.load(name)
@@ -106,17 +109,35 @@ def study_plan(preset: str, storage: Storage, algos: Sequence[str] | None = None
     return lines
 
 
-def fitted_administrators(graph: Graph, storage: Storage, progress: bool) -> dict:
-    """The graph's administrators (the reproduction's ``flow`` tasks of its first seed), fitted unless
-    cached: setting -> (administrator, key)."""
+def file_key(path: str | os.PathLike) -> str:
+    """The cache key of a model or administrator file given by path: a digest of its bytes."""
+    return Cache.key("file", hashlib.sha256(Path(path).read_bytes()).hexdigest())
+
+
+def flow_sources(graph: Graph, storage: Storage, files: dict[str, str] | None = None) -> dict:
+    """setting -> (administrator file, key): the graph's ``flow`` task outputs (the reproduction's), or for
+    the settings in ``files`` that file (e.g. another reproduction's ``cache/flow-<setting>-<key>.pt``)."""
     (seed,) = graph.preset.seeds
-    for task in graph.tasks.values():
-        if task.stage in ("dataset", "flow"):
-            run_task(task, storage, progress=progress)
-    cache = storage.open()
+    files = files or {}
+    unknown = sorted(set(files) - set(graph.settings))
+    if unknown:
+        raise ValueError(f"administrator file(s) given for {unknown}, which the study does not evaluate")
+    for setting, path in files.items():
+        if not Path(path).is_file():
+            raise FileNotFoundError(f"administrator file {path} ({setting}) not found")
+    return {
+        setting: (str(files[setting]), file_key(files[setting]))
+        if setting in files
+        else (str(Path(storage.cache) / graph.flow_file(seed, setting)), graph.flows[seed, setting])
+        for setting in graph.settings
+    }
+
+
+def administrators(sources: dict) -> dict:
+    """The fitted administrators of :func:`flow_sources`: setting -> (administrator, key)."""
     flows = {}
-    for setting in graph.settings:
-        flows[setting] = (load_flow(cache, graph.flow_file(seed, setting)), graph.flows[seed, setting])
+    for setting, (path, key) in sources.items():
+        flows[setting] = (load_administrator(path), key)
         print(f"  flow {setting}: threshold {flows[setting][0].threshold:.3f}", flush=True)
     return flows
 
@@ -136,6 +157,7 @@ class EvalItem(NamedTuple):
     scenario: str
     agent: str
     method: str
+    setting: str | None = None  # the administrator setting it needs (None: raw)
     task: Task | None = None
     model_file: str | None = None
     online: bool = True
@@ -175,13 +197,13 @@ def evaluate_item(item: EvalItem, preset: Preset, storage: Storage, progress: bo
     return metrics(episodes), time.perf_counter() - start
 
 
-def evaluation_items(graph: Graph, agents: dict[str, Agent], storage: Storage, awac_tasks: bool) -> list:
-    """Every evaluation of the study, in the tables' order. ``awac_tasks``: AWAC's rows are the
-    reproduction's own ``learning`` / ``proposed (<setting>)`` tasks (its AWAC came from the graph)."""
+def evaluation_items(graph: Graph, agents: dict[str, Agent], sources: dict, awac_tasks: bool) -> list:
+    """Every evaluation of the study, in the tables' order (``sources``: :func:`flow_sources`).
+    ``awac_tasks``: AWAC's rows are the reproduction's own ``learning`` / ``proposed (<setting>)`` tasks
+    (its AWAC and administrators came from the graph)."""
     preset = graph.preset
     (seed,) = preset.seeds
     versions = (code_version("eval"), package_version())
-    flow_files = {s: str(Path(storage.cache) / graph.flow_file(seed, s)) for s in graph.settings}
     items = []
     for scenario, options in preset.scenarios.items():
         for name, agent in agents.items():
@@ -190,36 +212,79 @@ def evaluation_items(graph: Graph, agents: dict[str, Agent], storage: Storage, a
                 if name == "awac" and awac_tasks:
                     task_name = "learning" if setting is None else f"proposed ({setting})"
                     task = graph.tasks[graph.evals[seed, scenario, task_name]]
-                    items.append(EvalItem(scenario, name, method, task=task))
+                    items.append(EvalItem(scenario, name, method, setting, task=task))
                     continue
-                flow_key = None if setting is None else graph.flows[seed, setting]
+                flow_file, flow_key = (None, None) if setting is None else sources[setting]
                 key = Cache.key(
-                    scenario, options, preset.n_cases, preset.batch_size, agent.key, flow_key,
-                    preset.orca_options(), *versions,
-                )  # fmt: skip
-                flow_file = None if setting is None else flow_files[setting]
+                    scenario,
+                    options,
+                    preset.n_cases,
+                    preset.batch_size,
+                    agent.key,
+                    flow_key,
+                    preset.orca_options(),
+                    *versions,
+                )
                 items.append(
-                    EvalItem(scenario, name, method, None, str(agent.path), name != "awac", flow_file, key)
+                    EvalItem(
+                        scenario, name, method, setting, None, str(agent.path), name != "awac", flow_file, key
+                    )
                 )
     return items
 
 
-def evaluate(items: list[EvalItem], preset: Preset, storage: Storage, workers: int, progress: bool) -> dict:
-    """scenario -> agent -> method (``raw`` or ``shield (<setting>)``) -> metrics, the items evaluated by
-    ``workers`` processes (1: in this one). Each result is cached, so the pool changes no number."""
+def evaluate(
+    items: list[EvalItem],
+    flow_tasks: dict[str, Task],
+    preset: Preset,
+    storage: Storage,
+    workers: int,
+    progress: bool,
+) -> dict:
+    """Fit the administrators (``flow_tasks``: setting -> the reproduction's task, skipped when cached) and
+    run the evaluations; returns scenario -> agent -> method (``raw`` or ``shield (<setting>)``) -> metrics.
+
+    With ``workers`` > 1 a pool of that many processes runs the fits and the evaluations together, each
+    evaluation as soon as its administrator is there. Every result is a cache entry keyed by its inputs, so
+    the pool changes no number.
+    """
     found: dict[EvalItem, dict] = {}
+
+    def record(item: EvalItem, value: tuple[dict, float]) -> None:
+        found[item] = value[0]
+        _report(item.scenario, item.agent, item.method, value[0], value[1])
+
     if workers == 1:
+        for task in flow_tasks.values():
+            run_task(task, storage, progress=progress)
         for item in items:
-            found[item], seconds = evaluate_item(item, preset, storage, progress)
-            _report(item.scenario, item.agent, item.method, found[item], seconds)
+            record(item, evaluate_item(item, preset, storage, progress))
     else:
         context = multiprocessing.get_context("spawn")  # torch and numba are not fork-safe
         with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
-            futures = {pool.submit(evaluate_item, item, preset, storage, False): item for item in items}
-            for future in as_completed(futures):
-                item = futures[future]
-                found[item], seconds = future.result()
-                _report(item.scenario, item.agent, item.method, found[item], seconds)
+            ready = {None} | {s for s, task in flow_tasks.items() if task.done(storage)}
+            futures = {  # the fits first: local_ensemble's is the longest job of the study
+                pool.submit(run_task, task, storage): setting
+                for setting, task in flow_tasks.items()
+                if setting not in ready
+            }
+            waiting = list(items)
+
+            def submit_ready() -> None:
+                for item in [i for i in waiting if i.setting in ready]:
+                    waiting.remove(item)
+                    futures[pool.submit(evaluate_item, item, preset, storage, False)] = item
+
+            submit_ready()
+            while futures:
+                done = next(as_completed(futures))
+                what = futures.pop(done)
+                if isinstance(what, EvalItem):
+                    record(what, done.result())
+                else:
+                    print(f"  flow {what} fitted ({done.result()['seconds']:.0f} s)", flush=True)
+                    ready.add(what)
+                    submit_ready()
     results: dict[str, dict[str, dict[str, dict]]] = {}
     for item in items:
         results.setdefault(item.scenario, {}).setdefault(item.agent, {})[item.method] = found[item]
@@ -238,8 +303,7 @@ def awac_from_file(path: str | os.PathLike) -> Agent:
     sidecar = path.with_suffix(".json")
     report = read_json(sidecar) if sidecar.is_file() else {}
     report = {**report, "model_file": str(path)}
-    digest = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
-    return Agent(model, Cache.key("awac-file", digest), report, path)
+    return Agent(model, file_key(path), report, path)
 
 
 def run_online_agents(
@@ -251,6 +315,8 @@ def run_online_agents(
     progress: bool = True,
     awac_file: str | os.PathLike | None = None,
     workers: int = 1,
+    settings: Sequence[str] | None = None,
+    flow_files: dict[str, str] | None = None,
 ) -> dict:
     """
     Run the study and write its outputs under ``out_dir``; returns ``online_agents.json``'s dict.
@@ -265,6 +331,8 @@ def run_online_agents(
     :param awac_file: AWAC from this model file (e.g. another reproduction's cache entry) instead of the
         reproduction's AWAC task
     :param workers: evaluation processes (each on one torch thread; results do not depend on it)
+    :param settings: shield settings instead of ``zoo/experiments/online_agents.yml``'s
+    :param flow_files: setting -> administrator file to use instead of the reproduction's ``flow`` task
     """
     if not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers must be a positive integer, got {workers!r}")
@@ -273,7 +341,7 @@ def run_online_agents(
     default = Storage.at(out)
     storage = default if cache_dir is None else Storage(str(Path(cache_dir).resolve()), default.datasets)
     cache = storage.open()
-    chosen, study = study_preset(preset)
+    chosen, study = study_preset(preset, settings)
     algos = list(study["algos"] if algos is None else algos)
     graph = build_graph(chosen)
     stages = Stages()
@@ -290,9 +358,18 @@ def run_online_agents(
     elif include_awac:
         model, key, report = stages.run("train awac", lambda: trained_model(chosen, cache, progress))
         agents["awac"] = Agent(model, key, report, cache.path("awac", key, ".safetensors"))
-    flows = stages.run("flow", lambda: fitted_administrators(graph, storage, progress))
-    items = evaluation_items(graph, agents, storage, awac_tasks=awac_file is None)
-    results = stages.run("evaluate", lambda: evaluate(items, chosen, storage, workers, progress))
+    (seed,) = chosen.seeds
+    for task in graph.tasks.values():
+        if task.stage == "dataset":
+            run_task(task, storage, progress=progress)
+    sources = flow_sources(graph, storage, flow_files)
+    flow_tasks = {s: graph.tasks[graph.flows[seed, s]] for s in graph.settings if s not in (flow_files or {})}
+    items = evaluation_items(graph, agents, sources, awac_tasks=awac_file is None and not flow_files)
+    results = stages.run(
+        "flow and evaluate",
+        lambda: evaluate(items, flow_tasks, chosen, storage, workers, progress),
+    )
+    flows = administrators(sources)
     check = shield_check(results)
     reports = {name: agent.report for name, agent in agents.items()}
     online_reports = {name: agents[name].report for name in algos}
@@ -310,6 +387,7 @@ def run_online_agents(
         },
         "agent_keys": {name: agent.key for name, agent in agents.items()},
         "administrators": {name: float(admin.threshold) for name, (admin, _) in flows.items()},
+        "administrator_files": {name: path for name, (path, _) in sources.items()},
         "administrator_keys": {name: key for name, (_, key) in flows.items()},
         "figures": figures,
         "traces": keep_traces(online_reports, out),
@@ -350,9 +428,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--awac", metavar="MODEL_FILE", help="AWAC from this model file instead of the reproduction's task"
     )
     parser.add_argument("--workers", type=_positive, default=1, help="evaluation processes (default 1)")
+    parser.add_argument("--settings", nargs="+", help="shield settings (default: online_agents.yml's)")
+    parser.add_argument(
+        "--flow",
+        nargs="+",
+        default=[],
+        metavar="SETTING=FILE",
+        help="administrator file for a setting instead of the reproduction's flow task",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--check", action="store_true", help="read the recipes, print the plan, run nothing")
     args = parser.parse_args(argv)
+    flow_files = {}
+    for entry in args.flow:
+        setting, sep, path = entry.partition("=")
+        if not sep or not setting or not path:
+            parser.error(f"--flow takes SETTING=FILE, got {entry!r}")
+        flow_files[setting] = path
     if args.check:
         default = Storage.at(args.out)
         storage = (
@@ -369,6 +461,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         progress=not args.no_progress,
         awac_file=args.awac,
         workers=args.workers,
+        settings=args.settings,
+        flow_files=flow_files,
     )
     return 0
 

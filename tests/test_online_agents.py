@@ -14,7 +14,7 @@ from stable_baselines3 import PPO, SAC
 import crowdsim  # noqa: F401  (registers the envs)
 from sb3_crowdswitch import recipes
 from sb3_crowdswitch.extractors import RelationalGraphExtractor
-from sb3_crowdswitch.online_agents import evaluation_items, study_plan, study_preset
+from sb3_crowdswitch.online_agents import evaluation_items, flow_sources, study_plan, study_preset
 from sb3_crowdswitch.online_models import is_online_model_file, load_online_model, save_online_model
 from sb3_crowdswitch.online_report import render_tables, shield_check, training_row
 from sb3_crowdswitch.online_training import Agent, monitor_trace, online_recipe
@@ -176,7 +176,9 @@ def test_evaluation_items_use_the_reproductions_tasks_for_awac(tmp_path):
     agents = {
         name: Agent(None, f"key-{name}", {}, tmp_path / f"{name}.safetensors") for name in ("sac", "awac")
     }
-    items = evaluation_items(graph, agents, Storage.at(tmp_path), awac_tasks=True)
+    sources = flow_sources(graph, Storage.at(tmp_path))
+    assert set(sources) == set(graph.settings)
+    items = evaluation_items(graph, agents, sources, awac_tasks=True)
     methods = 1 + len(graph.settings)
     assert len(items) == len(preset.scenarios) * len(agents) * methods
     awac = [item for item in items if item.agent == "awac"]
@@ -186,5 +188,9 @@ def test_evaluation_items_use_the_reproductions_tasks_for_awac(tmp_path):
     assert all(item.task is None and item.online for item in sac)
     assert len({item.key for item in sac}) == len(sac)  # one cache entry per scenario and method
     assert [item.flow_file is None for item in sac[:methods]] == [True] + [False] * (methods - 1)
-    mixed = evaluation_items(graph, agents, Storage.at(tmp_path), awac_tasks=False)
+    mixed = evaluation_items(graph, agents, sources, awac_tasks=False)
     assert all(item.task is None and not item.online for item in mixed if item.agent == "awac")
+    with pytest.raises(ValueError, match="does not evaluate"):
+        flow_sources(graph, Storage.at(tmp_path), {"calibrated": str(tmp_path / "x.pt")})
+    with pytest.raises(FileNotFoundError, match="not found"):
+        flow_sources(graph, Storage.at(tmp_path), {"paper": str(tmp_path / "x.pt")})

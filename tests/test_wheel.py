@@ -106,9 +106,8 @@ def test_installed_wheel_reads_every_recipe(tmp_path):
     run_dir = tmp_path / "elsewhere"
     run_dir.mkdir()
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", recipes.ZOO_ENV)}
-    done = subprocess.run(
-        [python, "-c", CHECK], cwd=run_dir, env=env, capture_output=True, text=True, timeout=300
-    )
+    installed = dict(cwd=run_dir, env=env, capture_output=True, text=True, timeout=300)
+    done = subprocess.run([python, "-c", CHECK], **installed)
     assert done.returncode == 0, done.stderr[-3000:]
     lines = done.stdout.splitlines()
     assert lines[0].startswith(str(site)), f"imported {lines[0]}, not the installed copy"
@@ -119,14 +118,7 @@ def test_installed_wheel_reads_every_recipe(tmp_path):
     # `crowdswitch reproduce --preset quick --check --with-online-agents`: the installed command reads every recipe
     # the run and the shielded-agents stage use, builds their tasks and prints the plan, without training
     reproduce = [python, "-m", "sb3_crowdswitch.cli", "reproduce", "--out", "out", "--preset", "quick"]
-    done = subprocess.run(
-        [*reproduce, "--check", "--with-online-agents"],
-        cwd=run_dir,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    done = subprocess.run([*reproduce, "--check", "--with-online-agents"], **installed)
     assert done.returncode == 0, done.stderr[-3000:]
     plan = done.stdout
     assert (
@@ -142,13 +134,6 @@ def test_installed_wheel_reads_every_recipe(tmp_path):
         assert f"to run  {task}" in plan, plan[-3000:]
     assert all(f"to run  train {algo}" in plan for algo in ("ppo", "sac", "tqc")), plan[-3000:]
     assert not (run_dir / "out").exists()  # nothing ran
-    done = subprocess.run(
-        [python, "-m", "sb3_crowdswitch.zoo", "train", "--help"],
-        cwd=run_dir,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    done = subprocess.run([python, "-m", "sb3_crowdswitch.zoo", "train", "--help"], **installed)
     assert done.returncode == 0, done.stderr[-3000:]
     assert "--conf-file" in done.stdout

@@ -7,9 +7,10 @@ presets:
     algos: [ppo, sac, tqc]
     seed: 0
     n_timesteps: {}            # algo -> steps; absent: the recipe's n_timesteps
-    # entries of zoo/hyperparams/flow.yml; only the paper's rule: on the shared 2-core machine the study's
-    # evaluation had to stay short (add calibrated, local, local_ensemble to measure them too)
-    shield_settings: [paper]
+    # entries of zoo/hyperparams/flow.yml, fitted by the reproduction's own flow tasks (same keys, same
+    # cache): the paper's rule and our best (docs/shield.md); add calibrated and local to measure them too
+    # (each setting adds 20 evaluations of 500 cases to the study)
+    shield_settings: [paper, local_ensemble]
   quick:
     algos: [ppo, sac, tqc]
     seed: 0
