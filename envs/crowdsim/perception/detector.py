@@ -388,15 +388,6 @@ def _directions(unit, heading):
     return cos, sin
 
 
-@njit(cache=True)
-def _range_noise(uniform, k) -> float:
-    """Ray ``k``'s standard normal: Box-Muller on the pair of uniforms (2j, 2j + 1) that rays 2j and
-    2j + 1 share (cosine for the even ray, sine for the odd one)."""
-    j = k - k % 2
-    first, second = _box_muller(uniform[j], uniform[j + 1])
-    return first if k % 2 == 0 else second
-
-
 class ObstacleGeometry(NamedTuple):
     """A world's static shapes in world coordinates, as chipmunk caches them, for :func:`_cast`."""
 
@@ -547,8 +538,8 @@ def _people(
 
 def lidar_draws(rng: np.random.Generator, n_rays: int, range_std: float, miss_prob: float, min_points: int):
     """One scan's random numbers for :func:`lidar_frame`, drawn with numpy's public methods: a uniform per
-    ray (an even number), the rays' range noise by pairs (:func:`_range_noise`: only the rays that hit
-    pay for the transform; none when ``range_std`` is 0) and a uniform per possible cluster (the
+    ray (an even number), the rays' range noise by pairs (Box-Muller in :func:`_add_noise`: only the rays
+    that hit pay for the transform; none when ``range_std`` is 0) and a uniform per possible cluster (the
     classifier's misses, at most ``n_rays // min_points`` clusters; none when ``miss_prob`` is 0)."""
     noise = rng.random(n_rays + n_rays % 2) if range_std > 0 else _NO_DRAWS
     uniform = rng.random(n_rays // min_points) if miss_prob > 0 else _NO_DRAWS
@@ -596,10 +587,18 @@ def _scan(
 
 @njit(cache=True)
 def _add_noise(ranges, noise, range_std) -> None:
-    """Range noise on the rays that hit (see :func:`_range_noise`); a miss has no range to disturb."""
-    for k in range(ranges.shape[0]):
-        if math.isfinite(ranges[k]):
-            ranges[k] += _range_noise(noise, k) * range_std
+    """Range noise on the rays that hit: Box-Muller on the pair of uniforms (2j, 2j + 1) that rays 2j and
+    2j + 1 share, the cosine's normal for the even ray, the sine's for the odd one (a miss has no range to
+    disturb)."""
+    n_rays = ranges.shape[0]
+    for j in range(0, n_rays, 2):
+        odd = j + 1 < n_rays and math.isfinite(ranges[j + 1])
+        if math.isfinite(ranges[j]) or odd:
+            first, second = _box_muller(noise[j], noise[j + 1])
+            if math.isfinite(ranges[j]):
+                ranges[j] += first * range_std
+            if odd:
+                ranges[j + 1] += second * range_std
 
 
 @njit(cache=True)

@@ -200,11 +200,11 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
         base = self.env.unwrapped
         robot, velocity, radius, goal, humans = _snapshot(base)
         tracker, detector = self.tracker, self.config.detector
-        x0, y0 = float(robot[0]), float(robot[1])
-        heading = math.atan2(float(goal[1]) - y0, float(goal[0]) - x0)  # as _heading
         rows = np.zeros((self.max_humans, HUMAN_DIM), dtype=np.float32)
         mask = np.zeros(self.max_humans, dtype=np.float32)
-        angle = float(np.arctan2(goal[1] - y0, goal[0] - x0))  # as goal_frame (see crowd_observation)
+        angle = float(
+            np.arctan2(goal[1] - robot[1], goal[0] - robot[0])
+        )  # as goal_frame (see crowd_observation)
         table = (
             tracker._state,
             tracker._books,
@@ -216,20 +216,11 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
         crowd = (robot, velocity, radius, goal, angle, self.config.track_radius, len(humans), rows, mask)
         if isinstance(detector, ParametricDetector):
             draws = parametric_draws(self._rng, len(humans), len(self._sites), detector._params)
-            frame = (humans, x0, y0, heading, detector._params, self._sites, draws)
+            frame = (humans, detector._params, self._sites, draws)
             status, z, labels, *done = _detect_and_track(*frame, *table, tracker._next_id, *crowd)
         else:
             fixed, start = self._episode_scene(base.world)
-            frame = (
-                *fixed,
-                x0,
-                y0,
-                start,
-                heading,
-                *detector._rays,
-                detector._params,
-                *detector.draws(self._rng),
-            )
+            frame = (*fixed, start, *detector._rays, detector._params, *detector.draws(self._rng))
             status, z, labels, *done = _scan_and_track(*frame, *table, tracker._next_id, *crowd)
         if status < 0:  # no room for the detections, or detections compete: the Hungarian solver decides
             if status == _RESERVE:
@@ -307,9 +298,6 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
 @njit(cache=True)
 def _detect_and_track(
     humans,
-    x0,
-    y0,
-    heading,
     params,
     sites,
     uniform,
@@ -324,6 +312,7 @@ def _detect_and_track(
 ):
     """A parametric frame (:func:`parametric_frame`) and, unless the Hungarian solver must decide, the
     tracker's whole step with the crowd rows: see :func:`_track_unless_competing`."""
+    x0, y0, heading = _sensor_pose(crowd[0], crowd[3])
     z, labels = parametric_frame(humans, x0, y0, heading, params, sites, uniform)
     return _track_unless_competing(z, labels, state, books, n, constants, costs, pairs, next_id, *crowd)
 
@@ -336,10 +325,7 @@ def _scan_and_track(
     vertices,
     normals,
     polygons,
-    x0,
-    y0,
     start,
-    heading,
     unit,
     first,
     step,
@@ -356,9 +342,17 @@ def _scan_and_track(
     *crowd,
 ):
     """A LiDAR scan (:func:`lidar_frame`), then as :func:`_detect_and_track`."""
+    x0, y0, heading = _sensor_pose(crowd[0], crowd[3])
     scene = (centers, radii, segments, vertices, normals, polygons, x0, y0, start, heading, unit, first, step)
     z, labels = lidar_frame(*scene, params, noise, uniform)
     return _track_unless_competing(z, labels, state, books, n, constants, costs, pairs, next_id, *crowd)
+
+
+@njit(cache=True)
+def _sensor_pose(robot, goal) -> tuple[float, float, float]:
+    """The sensor's position and heading: the robot faces its goal (libm's atan2, as :func:`_heading`)."""
+    x0, y0 = robot[0], robot[1]
+    return x0, y0, math.atan2(goal[1] - y0, goal[0] - x0)
 
 
 @njit(cache=True)
