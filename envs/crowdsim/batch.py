@@ -187,6 +187,8 @@ class CrowdBatch:
         self.humans_update[:, 0] = False
         self.present = np.ones((num_envs, n_agents), dtype=bool)
         self._case_rng = np.random.RandomState()
+        self._all_active = np.ones(num_envs, dtype=bool)  # the default of step(); shared, so read-only
+        self._all_active.setflags(write=False)
         self.orca_radii = np.zeros((num_envs, n_agents))  # radii + CrowdNav's padding + safety space
         cfg = config.human_orca
         self._orca_params, max_neighbors = orca.kernel_settings(
@@ -252,23 +254,41 @@ class CrowdBatch:
         return out
 
     # -- step ---------------------------------------------------------------------------------------------
-    def step(self, actions: np.ndarray, active: np.ndarray | None = None) -> StepResult:
+    def step(
+        self, actions: np.ndarray, active: np.ndarray | None = None, *, checked: bool = False
+    ) -> StepResult:
         """Advance the ``active`` envs (default: all) by one step with goal-frame robot ``actions`` (B, 2).
 
         Inactive envs are left untouched and get an empty info dict.
+
+        :param checked: the actions already come from :func:`~crowdsim.actions.check_actions` (float64, finite,
+            inactive rows zero), so they are not checked again.
         """
         cfg = self.config
         dt = cfg.time_step
         n_envs = self.num_envs
-        active = np.ones(n_envs, dtype=bool) if active is None else np.asarray(active, dtype=bool)
-        actions = check_actions(actions, n_envs, ignore=~active)  # rows being reset may hold anything
+        if active is None:
+            active = self._all_active
+            if not checked:
+                actions = check_actions(actions, n_envs)
+        else:
+            active = np.asarray(active, dtype=bool)
+            if not checked:
+                actions = check_actions(actions, n_envs, ignore=~active)  # rows being reset may hold anything
+        if self.orca_obstacles is None:  # no pymunk in the loop: the whole step is one compiled call
+            cos, sin = goal_frame(self.positions[:, 0], self.goals[:, 0])
+            judged = _free_step(
+                actions, cos, sin, self.positions, self.velocities, self.goals, self.orca_radii, self.v_prefs,
+                self.present, self.visible, self.humans_update, active, self._orca_obstacles, self._orca_params,
+                self._orca_k_max, self.radii, self.time, dt, cfg.time_limit - 1, cfg.discomfort_dist,
+                cfg.discomfort_penalty_factor, cfg.reward == "crowdnav", cfg.success_reward, cfg.collision_penalty,
+            )  # fmt: skip
+            return StepResult(*judged, np.zeros(n_envs, dtype=np.int64))
         new_vel = self.new_velocities(actions, active)
         hit_obstacle = np.zeros(n_envs, dtype=bool)
         contacts = np.zeros(n_envs, dtype=np.int64)
-        pymunk_moves = self.orca_obstacles is not None  # contacts with obstacles need pymunk's step
-        if pymunk_moves:
-            for b in np.flatnonzero(active):
-                hit_obstacle[b] = self.worlds[b].swept_hit(0, new_vel[b, 0] * dt)
+        for b in np.flatnonzero(active):
+            hit_obstacle[b] = self.worlds[b].swept_hit(0, new_vel[b, 0] * dt)
 
         outcome = np.empty(n_envs, dtype=np.int8)
         hit_human = np.empty(n_envs, dtype=bool)
@@ -280,20 +300,19 @@ class CrowdBatch:
         judge_step(
             self.positions, self.velocities, self.radii, self.goals[:, 0], new_vel, self.time, active,
             hit_obstacle, dt, cfg.time_limit - 1, cfg.discomfort_dist, cfg.discomfort_penalty_factor,
-            cfg.reward == "crowdnav", cfg.success_reward, cfg.collision_penalty, not pymunk_moves, outcome,
+            cfg.reward == "crowdnav", cfg.success_reward, cfg.collision_penalty, False, outcome,
             hit_human, discomfort, min_dist, rewards, overlaps,
         )  # fmt: skip
-        if pymunk_moves:
-            for b in np.flatnonzero(active):
-                world = self.worlds[b]
-                world.step(new_vel[b])
-                self.velocities[b] = new_vel[b]
-                contacts[b] = world.contact_counts.sum()
-            np.add(self.time, dt, out=self.time, where=active)
-        done = outcome != RUNNING
+        for b in np.flatnonzero(active):  # pymunk moves the agents (contacts with obstacles)
+            world = self.worlds[b]
+            world.step(new_vel[b])
+            self.velocities[b] = new_vel[b]
+            contacts[b] = world.contact_counts.sum()
+        np.add(self.time, dt, out=self.time, where=active)
+        terminated, truncated = _episode_ends(outcome, active)
         return StepResult(
-            rewards, (done & (outcome != TIMEOUT)) & active, (outcome == TIMEOUT) & active, active, outcome,
-            hit_human, discomfort, min_dist, self.time.copy(), overlaps, contacts,
+            rewards, terminated, truncated, active, outcome, hit_human, discomfort, min_dist, self.time.copy(),
+            overlaps, contacts,
         )  # fmt: skip
 
     def state(self, index: int) -> dict[str, np.ndarray]:
@@ -349,6 +368,57 @@ def _plan_step(
         x, y = limit_norm_xy(actions[b, 0], actions[b, 1])
         out[b, 0, 0] = (x * cos[b] - y * sin[b]) * v_prefs[b, 0]
         out[b, 0, 1] = (x * sin[b] + y * cos[b]) * v_prefs[b, 0]
+
+
+@njit(cache=True)
+def _free_step(
+    actions, cos, sin, positions, velocities, goals, orca_radii, v_prefs, present, visible, humans_update, active,
+    obstacles, params, k_max, radii, time, dt, timeout_at, discomfort_dist, discomfort_factor, scale_by_dt,
+    success_reward, collision_penalty,
+):  # fmt: skip
+    """A step of a batch without static obstacles: velocities, judgement and the move, in one call; returns
+    the fields of a :class:`StepResult` but the obstacle contacts (rewards ... human_overlaps)."""
+    n_envs = positions.shape[0]
+    new_vel = np.empty_like(positions)
+    _plan_step(
+        actions, cos, sin, positions, velocities, goals, orca_radii, v_prefs, present, visible, humans_update,
+        active, obstacles, params, k_max, new_vel,
+    )  # fmt: skip
+    outcome = np.empty(n_envs, dtype=np.int8)
+    hit_human = np.empty(n_envs, dtype=np.bool_)
+    discomfort = np.empty(n_envs, dtype=np.bool_)
+    min_dist = np.empty(n_envs)
+    rewards = np.empty(n_envs)
+    overlaps = np.empty(n_envs, dtype=np.int64)
+    judge_step(
+        positions, velocities, radii, goals[:, 0], new_vel, time, active, np.zeros(n_envs, dtype=np.bool_), dt,
+        timeout_at, discomfort_dist, discomfort_factor, scale_by_dt, success_reward, collision_penalty, True,
+        outcome, hit_human, discomfort, min_dist, rewards, overlaps,
+    )  # fmt: skip
+    terminated, truncated = _episode_ends(outcome, active)
+    return (
+        rewards,
+        terminated,
+        truncated,
+        active,
+        outcome,
+        hit_human,
+        discomfort,
+        min_dist,
+        time.copy(),
+        overlaps,
+    )
+
+
+@njit(cache=True)
+def _episode_ends(outcome, active):
+    """(terminated, truncated) of a step: success or collision ends an episode, a timeout truncates it."""
+    terminated = np.empty(outcome.shape[0], dtype=np.bool_)
+    truncated = np.empty(outcome.shape[0], dtype=np.bool_)
+    for b in range(outcome.shape[0]):
+        terminated[b] = active[b] and outcome[b] != RUNNING and outcome[b] != TIMEOUT
+        truncated[b] = active[b] and outcome[b] == TIMEOUT
+    return terminated, truncated
 
 
 def polygon_edges(polygons: list[np.ndarray]) -> np.ndarray:

@@ -151,7 +151,7 @@ class CrowdNavEnv(gym.Env):
         if self._needs_reset:
             raise RuntimeError("call reset() before step() (and after an episode ends)")
         action = check_actions(action)
-        result = self.sim.step(action[None])
+        result = self.sim.step(action[None], checked=True)
         terminated, truncated = bool(result.terminated[0]), bool(result.truncated[0])
         self._needs_reset = terminated or truncated
         if self.render_mode == "human":

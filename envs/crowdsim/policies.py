@@ -13,6 +13,7 @@ from numba import njit
 
 from crowdsim import orca
 from crowdsim.observation import HumanColumn, RobotColumn, as_batch, finite_rows
+from crowdsim.orca.agent import agent_velocity, work_buffers
 
 #: CrowdNav's ORCA padding of every radius (``crowd_sim/envs/policy/orca.py``), for robot and humans alike
 ORCA_RADIUS_PADDING = 0.01
@@ -62,6 +63,10 @@ class ORCAPolicy:
     ) -> None:
         if safety_space < 0 or time_step <= 0 or time_horizon <= 0 or time_horizon_obst <= 0:
             raise ValueError("safety_space must be >= 0 and time_step / time horizons > 0")
+        if not (np.isfinite(human_max_speed) and human_max_speed >= 0):
+            raise ValueError(f"human_max_speed must be finite and >= 0, got {human_max_speed}")
+        # the remaining settings are checked here too (and cached): predict need not check them again
+        orca.kernel_settings(time_step, time_horizon, neighbor_dist, max_neighbors, time_horizon_obst)
         self.safety_space = float(safety_space)
         self.time_step = float(time_step)
         self.neighbor_dist = float(neighbor_dist)
@@ -73,14 +78,29 @@ class ORCAPolicy:
 
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
         obs, single = as_batch(observation, np.float64)
-        ok = finite_rows(obs) & _physical_rows(obs["robot"], obs["humans"], obs["mask"])
-        safe = obs if ok.all() else {k: np.where(_row_mask(ok, v), v, 0.0) for k, v in obs.items()}
-        velocities = self._plan(safe)
-        actions = _to_actions(velocities, safe["robot"], ok)
+        robot, humans, mask = obs["robot"], obs["humans"], obs["mask"]
+        ok = finite_rows(obs) & _physical_rows(robot, humans, mask)
+        if "obstacles" not in obs or not (obs["obstacle_mask"] > 0.5).any():
+            # one compiled call; the settings were checked at construction, the rows just now
+            params, max_neighbors = orca.kernel_settings(
+                self.time_step,
+                self.time_horizon,
+                self.neighbor_dist,
+                self.max_neighbors,
+                self.time_horizon_obst,
+            )
+            pad = ORCA_RADIUS_PADDING + self.safety_space
+            actions = _free_robot_actions(
+                robot, humans, mask, ok, pad, self.human_max_speed, params, max_neighbors, _NO_OBSTACLES
+            )
+        else:
+            safe = obs if ok.all() else {k: np.where(_row_mask(ok, v), v, 0.0) for k, v in obs.items()}
+            actions = _to_actions(self._plan(safe), safe["robot"], ok)
         self.last_unplanned = ~ok
         return (actions[0] if single else actions), None
 
     def _plan(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        """Robot velocities of rows whose observation holds obstacle edges."""
         pad = ORCA_RADIUS_PADDING + self.safety_space
         positions, velocities, radii, pref, max_speeds, mask, update = _robot_problem(
             obs["robot"], obs["humans"], obs["mask"], pad, self.human_max_speed
@@ -93,8 +113,6 @@ class ORCAPolicy:
             time_horizon_obst=self.time_horizon_obst,
         )
         args = (positions, velocities, radii, pref, max_speeds)
-        if "obstacles" not in obs or not (obs["obstacle_mask"] > 0.5).any():
-            return orca.solve(*args, mask=mask, update=update, **kwargs)[:, 0]
         return self._plan_with_obstacles(obs, args, mask, update, kwargs)
 
     def _plan_with_obstacles(self, obs, args, mask, update, kwargs) -> np.ndarray:
@@ -131,6 +149,8 @@ class ORCAPolicy:
             out[rows] = np.einsum("bji,bj->bi", rotation, result)  # back with the transpose
         return out
 
+
+_NO_OBSTACLES = orca.obstacle_arrays(None)
 
 #: decimals of the canonical map: the same map seen from different frames rounds to the same bytes
 _CANONICAL_DECIMALS = 9
@@ -183,6 +203,27 @@ def _robot_problem(robot, humans, mask, pad, human_max_speed):
             radii[b, 1 + j] = h[H.RADIUS] + pad
             present[b, 1 + j] = mask[b, j] > 0.5
     return positions, velocities, radii, pref, max_speeds, present, update
+
+
+@njit(cache=True)
+def _free_robot_actions(robot, humans, mask, ok, pad, human_max_speed, params, max_neighbors, no_obstacles):
+    """The actions of rows without obstacles: :func:`_robot_problem`, the robot's ORCA velocity and
+    :func:`_to_actions` in one call (the rows that are not ``ok`` stop, as there)."""
+    positions, velocities, radii, pref, max_speeds, present, _ = _robot_problem(
+        robot, humans, mask, pad, human_max_speed
+    )
+    k_max = max(0, min(max_neighbors, humans.shape[1]))
+    buffers = work_buffers(0, k_max)
+    actions = np.zeros((robot.shape[0], 2), dtype=np.float32)
+    for b in range(robot.shape[0]):
+        v_pref = robot[b, RobotColumn.V_PREF]
+        if ok[b] and v_pref > 0:
+            vx, vy, _, _, _ = agent_velocity(
+                b, 0, positions, velocities, pref, radii, max_speeds, present, no_obstacles, params, buffers
+            )
+            actions[b, 0] = vx / max(v_pref, 1e-12)
+            actions[b, 1] = vy / max(v_pref, 1e-12)
+    return actions
 
 
 @njit(cache=True)

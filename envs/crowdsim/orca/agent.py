@@ -16,11 +16,11 @@ from crowdsim.orca.linear_programs import linear_program2, linear_program3
 from crowdsim.orca.lines import LINE_DTYPE, agent_line, covered, obstacle_line, store
 from crowdsim.orca.neighbors import agent_neighbors, obstacle_neighbors
 
-__all__ = ["agent_velocity", "new_velocities", "orca_lines_of"]
+__all__ = ["agent_velocity", "new_velocities", "orca_lines_of", "work_buffers"]
 
 
 @kernel
-def _buffers(n_vertices: int, k_max: int):
+def work_buffers(n_vertices: int, k_max: int):
     """Work buffers of one agent's computation, for ``n_vertices`` obstacle vertices and ``k_max`` agent
     neighbours (reused from agent to agent)."""
     n_lines = n_vertices + k_max
@@ -116,7 +116,7 @@ def new_velocities(
 ) -> None:
     """Fill ``out`` (B, N, 2): updated agents' ORCA velocities, other present agents' input velocities,
     absent agents 0."""
-    buffers = _buffers(obst[0].shape[0], k_max)
+    buffers = work_buffers(obst[0].shape[0], k_max)
     for b in range(pos.shape[0]):
         for i in range(pos.shape[1]):
             if not present[b, i]:
@@ -149,7 +149,7 @@ def orca_lines_of(
 ) -> None:
     """Diagnostics: for each flat row ``b * N + i``, its lines (``lines_out[r, :n]``), ``counts[r] = (n,
     n_obstacle_lines, lp2_fail)`` and its new velocity."""
-    buffers = _buffers(obst[0].shape[0], k_max)
+    buffers = work_buffers(obst[0].shape[0], k_max)
     n_agents = pos.shape[1]
     for r in range(rows.shape[0]):
         b, i = rows[r] // n_agents, rows[r] % n_agents
