@@ -105,6 +105,9 @@ def main() -> None:
     parser.add_argument(
         "--wall", action="store_true", help="wall-clock time instead of the thread's CPU time"
     )
+    parser.add_argument(
+        "--blocks", action="store_true", help="time each part in a block of its own (warm caches) instead"
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     global CLOCK
