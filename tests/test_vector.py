@@ -72,3 +72,30 @@ def test_vector_env_errors():
         venv.reset(seed=[1, 2, 3])
     with pytest.raises(ValueError, match="autoreset_mode"):
         CrowdNavVectorEnv(2, autoreset_mode="Disabled")
+
+
+def test_autoreset_infos_are_what_gymnasiums_add_info_builds():
+    venv = CrowdNavVectorEnv(16)
+    obs, _ = venv.reset(seed=1000)
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        resetting = venv._pending_reset.copy()
+        obs, _, _, _, infos = venv.step(_noisy_orca(obs, rng))
+        if resetting.any() and not resetting.all():
+            break
+    assert resetting.any() and not resetting.all()
+    expected: dict = {}
+    for i in range(
+        16
+    ):  # the step's own infos (stepped rows), then the reset rows' dicts, as gymnasium adds them
+        if not resetting[i]:
+            info = {k: infos[k][i] for k in infos if not k.startswith("_") and infos["_" + k][i]}
+            expected = venv._add_info(
+                expected, {k: getattr(v, "item", lambda v=v: v)() for k, v in info.items()}, i
+            )
+    for i in np.flatnonzero(resetting):
+        expected = venv._add_info(expected, {"case_seed": int(venv.case_seeds[i]), "time": 0.0}, i)
+    assert infos.keys() == expected.keys()
+    for key, value in expected.items():
+        np.testing.assert_array_equal(infos[key], value, err_msg=key)
+        assert infos[key].dtype == value.dtype, key

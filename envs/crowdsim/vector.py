@@ -70,6 +70,17 @@ class CrowdNavVectorEnv(VectorEnv):
         self.sim.reset_env(index, layout)
         return {"case_seed": case_seed if case_seed >= 0 else None, "time": 0.0}
 
+    def _add_reset_infos(self, infos: dict, rows: np.ndarray, case_seeds: np.ndarray) -> dict:
+        """What ``_add_info`` adds for the reset infos ``{"case_seed": s, "time": 0.0}`` of ``rows``, in one go
+        (the same arrays and masks; rows reset here were not stepped, so they hold no other entry)."""
+        for key, values, dtype in (("case_seed", case_seeds, np.int64), ("time", 0.0, np.float64)):
+            if key not in infos:
+                infos[key] = np.zeros(self.num_envs, dtype=dtype)
+                infos["_" + key] = np.zeros(self.num_envs, dtype=bool)
+            infos[key][rows] = values
+            infos["_" + key][rows] = True
+        return infos
+
     def reset(self, *, seed: int | list[int | None] | None = None, options: dict | None = None):
         if seed is None:
             seeds: list[int | None] = [None] * self.num_envs
@@ -98,8 +109,10 @@ class CrowdNavVectorEnv(VectorEnv):
         resetting = self._pending_reset.copy()
         result = self.sim.step(actions, active=~resetting)
         infos = result.batched_infos()
-        for i in np.flatnonzero(resetting):
-            infos = self._add_info(infos, self._reset_slot(i, None), i)
+        rows = np.flatnonzero(resetting)
+        if len(rows):
+            case_seeds = [self._reset_slot(i, None)["case_seed"] for i in rows]
+            infos = self._add_reset_infos(infos, rows, np.asarray(case_seeds, dtype=np.int64))
         done = result.terminated | result.truncated
         if self.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP and done.any():
             final_obs = self.sim.observe()
