@@ -21,6 +21,7 @@ import itertools
 import json
 import math
 import time
+from collections import Counter
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -145,9 +146,16 @@ class Runs:
         self.root = out / "runs"
         self.root.mkdir(parents=True, exist_ok=True)
 
+    def _path(self, name: str) -> Path:
+        return self.root / (name.replace(" ", "_").replace("/", "-") + ".json")
+
+    def matching(self, pattern: str) -> list[dict]:
+        """The records whose run name matches ``pattern`` (``*`` for any text)."""
+        return [json.loads(p.read_text()) for p in sorted(self.root.glob(self._path(pattern).name))]
+
     def get(self, name: str, episodes: Callable[..., list[Episode]], *args: Any, **extra: Any) -> dict:
         """The record of run ``name``: read back, or ``run_record(episodes(*args), **extra)`` computed now."""
-        path = self.root / (name.replace(" ", "_").replace("/", "-") + ".json")
+        path = self._path(name)
         if path.is_file():
             return json.loads(path.read_text())
         start = time.perf_counter()
@@ -184,7 +192,11 @@ def validate(
     cases: int,
     target_success: float,
 ) -> dict:
-    """Learning-only and every trigger setting on the validation cases; writes ``validation.json``."""
+    """Learning-only and every trigger setting of ``grid`` on the validation cases; writes ``validation.json``.
+
+    The choice is made among every setting validated in ``out`` for all the models (earlier grids included),
+    so a grid may be extended by a later call.
+    """
     runs, seeds = Runs(out), [VALIDATION_OFFSET + i for i in range(cases)]
     env = _scenario_options("circle_crossing")
     rows = []
@@ -197,8 +209,19 @@ def validate(
             name = f"val circle {rule_label(horizon, margin, hold)} a{a}"
             extra = {"rule": "trigger", "horizon": horizon, "margin": margin, "hold": hold, "awac": a}
             record = runs.get(name, _trigger_run, model, (horizon, margin, hold), seeds, env, **extra)
-            record["outcome_changes"] = outcome_changes(learning, record)
             rows.append(record)
+        for record in runs.matching(f"val circle trigger * a{a}"):
+            if (record["horizon"], record["margin"], record["hold"]) not in grid and record["cases"] == seeds:
+                rows.append(record)
+        for record in rows:
+            if record["rule"] == "trigger" and record["awac"] == a:
+                record["outcome_changes"] = outcome_changes(learning, record)
+    complete = Counter((r["horizon"], r["margin"], r["hold"]) for r in rows if r["rule"] == "trigger")
+    rows = [
+        r
+        for r in rows
+        if r["rule"] == "learning" or complete[r["horizon"], r["margin"], r["hold"]] == len(awac)
+    ]
     document = {
         "cases": f"{seeds[0]}..{seeds[-1]}",
         "target_success": target_success,
@@ -259,11 +282,8 @@ def test(
     choice = validation["choice"]
     chosen = (choice["horizon"], choice["margin"], choice["hold"])
     label = rule_label(*chosen)
-    val_rates = {
-        r["awac"]: r["switching_rate"]
-        for r in validation["rows"]
-        if r["rule"] == "trigger" and (r["horizon"], r["margin"], r["hold"]) == chosen
-    }
+    # the kNN detector flags the share of states the chosen rule hands over on the validation cases
+    val_rate = choice["switching_rate"]["mean"]
     runs, seeds = Runs(out), [TEST_OFFSET + i for i in range(cases)]
     val_seeds = [VALIDATION_OFFSET + i for i in range(cases)]
     circle = _scenario_options("circle_crossing")
@@ -291,7 +311,7 @@ def test(
             )
             add("random switching (matched rate)", rand, learning)
         if dataset_id is not None:
-            rate = val_rates[a]
+            rate = val_rate
             knn = runs.get(
                 f"test circle knn a{a}",
                 _knn_run,
@@ -409,15 +429,20 @@ def frontier_figure(validation: dict, path: Path) -> Path:
     for row in validation["rows"]:
         if row["rule"] == "trigger":
             settings.setdefault((row["horizon"], row["margin"], row["hold"]), []).append(row)
-    fig, ax = plt.subplots(figsize=(6, 4.2))
+    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    colours = plt.get_cmap("viridis")
+    horizons = sorted({key[0] for key in settings})
     for key, runs in sorted(settings.items()):
         ms = mean_std(runs)
-        ax.scatter(ms["nav_time_mean"]["mean"], ms["success"]["mean"], color="tab:blue")
+        x, y = ms["nav_time_mean"]["mean"], ms["success"]["mean"]
+        first = key == min(k for k in settings if k[0] == key[0])
+        colour = colours(horizons.index(key[0]) / max(1, len(horizons) - 1))
+        ax.scatter(x, y, color=colour, label=f"horizon {key[0]:g} s" if first else None)
         ax.annotate(
-            f"h={key[0]:g} m={key[1]:g} d={key[2]}",
-            (ms["nav_time_mean"]["mean"], ms["success"]["mean"]),
+            f"{key[1]:g}" + (f" d{key[2]}" if key[2] != 1 else ""),
+            (x, y),
             fontsize=7,
-            xytext=(3, 3),
+            xytext=(3, -9),
             textcoords="offset points",
         )
     learn = validation["learning"]
@@ -428,7 +453,7 @@ def frontier_figure(validation: dict, path: Path) -> Path:
     ax.set_xlabel("mean navigation time (s)")
     ax.set_ylabel("success rate")
     ax.set_title(f"trigger settings on validation cases {validation['cases']}")
-    ax.legend(loc="lower right")
+    ax.legend(loc="center right", fontsize=8, title="labels: margin (m)", title_fontsize=8)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=130)
@@ -455,9 +480,13 @@ def main(argv: Sequence[str] | None = None) -> None:
     tst.add_argument("--dataset-id", default=None, help="Minari dataset of the kNN detector (None: no kNN)")
     tst.add_argument("--scenarios", nargs="*", default=list(OTHER_SCENARIOS))
     tst.add_argument("--random-seeds", type=int, default=1)
-    fig = sub.add_parser("figure", parents=[common])
+    fig = sub.add_parser("figure", help="the validation frontier (success against navigation time)")
+    fig.add_argument("--out", required=True, type=Path)
     fig.add_argument("path", type=Path)
     args = parser.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(1)  # as the sweep's evaluations: the numbers do not depend on the machine's cores
     args.out.mkdir(parents=True, exist_ok=True)
     if args.phase == "validate":
         grid = list(itertools.product(args.horizons, args.margins, args.holds))
