@@ -3,9 +3,10 @@
 Run: ``python benchmarks/bench_perception.py [--steps N] [--rounds R] [--scenario NAME]`` (default circle
 crossing).  Every figure is measured in the same run, in CPU time of this process (time spent waiting for
 a core while other jobs run does not count): the envs take turns for ``R`` rounds and each keeps its best
-rate, so that what load remains (caches, memory bandwidth) hits the baseline and the wrapped envs alike.  The ratio column is wrapped / bare (target: >= 0.5 for the parametric levels, i.e. at most
-twice the cost of a bare step).  The ``lidar`` level is shown for what it costs, not held to the target:
-with obstacles (``--scenario pillar_crossing``) the rays near them go through pymunk one query at a time.
+rate, so that what load remains (caches, memory bandwidth) hits the baseline and the wrapped envs alike.
+The ratio column is wrapped / bare (target: >= 0.5 for every level, the ray-cast ``lidar`` included, i.e.
+at most twice the cost of a bare step; with obstacles, ``--scenario pillar_crossing``, the rays are cast
+at the pillar too).
 """
 
 from __future__ import annotations
@@ -57,8 +58,7 @@ def main() -> None:
     for level in LEVELS:
         rate = best[level]
         ratio = rate / bare
-        held = level != "lidar"
-        verdict = ("ok" if ratio >= TARGET else "BELOW TARGET") if held else "(not held to the target)"
+        verdict = "ok" if ratio >= TARGET else "BELOW TARGET"
         print(f"{'PerceivedCrowd ' + level:28s} {rate:9.0f} steps/s {ratio:6.2f}x  {verdict}")
 
 

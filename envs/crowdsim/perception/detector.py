@@ -536,12 +536,17 @@ def _people(
     return positions[:found], sources[:found]
 
 
-def lidar_draws(rng: np.random.Generator, n_rays: int, range_std: float, miss_prob: float, min_points: int):
+def lidar_draws(
+    rng: np.random.Generator, n_rays: int, range_std: float, miss_prob: float, min_points: int, out=None
+):
     """One scan's random numbers for :func:`lidar_frame`, drawn with numpy's public methods: a uniform per
     ray (an even number), the rays' range noise by pairs (Box-Muller in :func:`_add_noise`: only the rays
     that hit pay for the transform; none when ``range_std`` is 0) and a uniform per possible cluster (the
     classifier's misses, at most ``n_rays // min_points`` clusters; none when ``miss_prob`` is 0)."""
-    noise = rng.random(n_rays + n_rays % 2) if range_std > 0 else _NO_DRAWS
+    if range_std > 0:  # into ``out`` when the caller keeps a buffer of n_rays + n_rays % 2 for it
+        noise = rng.random(n_rays + n_rays % 2) if out is None else rng.random(out=out)
+    else:
+        noise = _NO_DRAWS
     uniform = rng.random(n_rays // min_points) if miss_prob > 0 else _NO_DRAWS
     return noise, uniform
 
@@ -795,9 +800,9 @@ class LidarDetector:
         """World-frame directions of the scan's rays, in scan order."""
         return heading - self._ray_shift + self._ray_offsets
 
-    def draws(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-        """One scan's random numbers (see :func:`lidar_draws`)."""
-        return lidar_draws(rng, int(self.n_rays), self.range_std, self.miss_prob, int(self.min_points))
+    def draws(self, rng: np.random.Generator, out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """One scan's random numbers (see :func:`lidar_draws`; ``out``: a buffer for the rays' uniforms)."""
+        return lidar_draws(rng, int(self.n_rays), self.range_std, self.miss_prob, int(self.min_points), out)
 
     def ray_directions(self, heading: float) -> tuple[np.ndarray, np.ndarray]:
         """(cos, sin) of the rays' world directions, as the scan casts them (the scan's unit vectors

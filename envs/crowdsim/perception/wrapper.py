@@ -140,6 +140,10 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
         self._episodes = 0
         self._geometry: tuple | None = None  # (world, the LiDAR's fixed arguments for it): read once
         self._fused = False  # whether this episode's steps run as _fused_observation (set at reset)
+        detector = self.config.detector
+        # the LiDAR's per-ray uniforms are drawn into one buffer every step (the kernels only read them)
+        n_rays = int(detector.n_rays) if isinstance(detector, LidarDetector) else 0
+        self._ray_noise = np.empty(n_rays + n_rays % 2)
 
     # -- gymnasium ----------------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -202,9 +206,7 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
         tracker, detector = self.tracker, self.config.detector
         rows = np.zeros((self.max_humans, HUMAN_DIM), dtype=np.float32)
         mask = np.zeros(self.max_humans, dtype=np.float32)
-        angle = float(
-            np.arctan2(goal[1] - robot[1], goal[0] - robot[0])
-        )  # as goal_frame (see crowd_observation)
+        angle = math.atan2(goal[1] - robot[1], goal[0] - robot[0])  # the goal frame (see crowd_observation)
         table = (
             tracker._state,
             tracker._books,
@@ -220,7 +222,8 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
             status, z, labels, *done = _detect_and_track(*frame, *table, tracker._next_id, *crowd)
         else:
             fixed, start = self._episode_scene(base.world)
-            frame = (*fixed, start, *detector._rays, detector._params, *detector.draws(self._rng))
+            draws = detector.draws(self._rng, self._ray_noise)
+            frame = (*fixed, start, *detector._rays, detector._params, *draws)
             status, z, labels, *done = _scan_and_track(*frame, *table, tracker._next_id, *crowd)
         if status < 0:  # no room for the detections, or detections compete: the Hungarian solver decides
             if status == _RESERVE:
@@ -244,11 +247,8 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
                 tracker._next_id,
                 *crowd,
             )
-        tracker._n, tracker._next_id, motion, books, missed, false_tracks = done
-        # the confirmed tracks as tracks_from_table lays them out: ids, misses, sources in books' rows
-        self.last = PerceptionInfo._of(
-            z, labels, books[0], motion[:, :2], motion[:, 2:], books[2], missed, false_tracks
-        )
+        tracker._n, tracker._next_id, *tracks = done
+        self.last = PerceptionInfo._of(z, labels, *tracks)
         return {**observation, "humans": rows, "mask": mask}
 
     # -- perception ---------------------------------------------------------------------------------------
@@ -275,9 +275,10 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
             positions, velocities = tracks.positions, tracks.velocities
         robot = np.ascontiguousarray(state["robot_position"], dtype=np.float64)
         goal = np.ascontiguousarray(state["robot_goal"], dtype=np.float64)
-        # the goal direction as :func:`crowdsim.observation.goal_frame` computes it: numpy's arctan2 (which
-        # may differ from libm's in the last bit), whose cos and sin equal libm's
-        angle = float(np.arctan2(goal[1] - robot[1], goal[0] - robot[0]))
+        # the goal direction by libm's atan2: numpy's arctan2 in crowdsim.observation.goal_frame may differ
+        # from it in the last bit for some inputs (numpy's own cos and sin of it equal libm's); the scalar
+        # libm call costs a sixth of numpy's
+        angle = math.atan2(goal[1] - robot[1], goal[0] - robot[0])
         humans = np.zeros((self.max_humans, HUMAN_DIM), dtype=np.float32)
         mask = np.zeros(self.max_humans, dtype=np.float32)
         _crowd_rows(
@@ -363,8 +364,8 @@ def _track_unless_competing(z, labels, state, books, n, constants, costs, pairs,
     finish."""
     status = _gate_frame(z, state, books, n, constants, costs, pairs)
     if status < 0:
-        empty = np.zeros((3, 0), dtype=np.int64)
-        return status, z, labels, n, next_id, np.zeros((0, 4)), empty, 0, 0
+        empty, none = np.zeros(0, dtype=np.int64), np.zeros((0, 2))
+        return status, z, labels, n, next_id, empty, none, none, empty, 0, 0
     done = _update_and_rows(state, books, n, z, labels, pairs, status, constants, next_id, *crowd)
     return (status, z, labels) + done
 
@@ -419,7 +420,9 @@ def _update_and_rows(
         robot, robot_velocity, robot_radius, goal, angle, motion[:, :2], motion[:, 2:], radii, rows, mask
     )
     missed, false_tracks = _track_counts(books_out[2], n_humans)
-    return kept, next_id, motion, books_out, missed, false_tracks
+    # the confirmed tracks as tracks_from_table lays them out, split here rather than by numpy slicing
+    ids, sources = books_out[0].copy(), books_out[2].copy()
+    return kept, next_id, ids, motion[:, :2].copy(), motion[:, 2:].copy(), sources, missed, false_tracks
 
 
 @njit(cache=True)
