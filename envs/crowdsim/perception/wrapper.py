@@ -122,7 +122,7 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
     ) -> None:
         gym.utils.RecordConstructorArgs.__init__(self, level=level, seed=seed, **params)
         gym.ObservationWrapper.__init__(self, env)
-        base = env.unwrapped
+        base = self._base = env.unwrapped  # the innermost env, read every step
         if not (hasattr(base, "state") and hasattr(base, "config")):
             raise TypeError(f"PerceivedCrowd needs a crowdsim environment, got {type(base).__name__}")
         if int(seed) != seed or seed < 0:
@@ -201,11 +201,9 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
         """:meth:`perceive`, :func:`_info` and :meth:`crowd_observation` in one kernel call, or in two around
         the Hungarian assignment when detections compete (or the tracker needs room): the same numbers,
         without the per-step Python of the parts."""
-        base = self.env.unwrapped
+        base = self._base
         robot, velocity, radius, goal, humans = _snapshot(base)
         tracker, detector = self.tracker, self.config.detector
-        rows = np.zeros((self.max_humans, HUMAN_DIM), dtype=np.float32)
-        mask = np.zeros(self.max_humans, dtype=np.float32)
         angle = math.atan2(goal[1] - robot[1], goal[0] - robot[0])  # the goal frame (see crowd_observation)
         table = (
             tracker._state,
@@ -215,7 +213,7 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
             tracker._costs,
             tracker._pairs,
         )
-        crowd = (robot, velocity, radius, goal, angle, self.config.track_radius, len(humans), rows, mask)
+        crowd = (robot, velocity, radius, goal, angle, self.config.track_radius, len(humans), self.max_humans)
         if isinstance(detector, ParametricDetector):
             draws = parametric_draws(self._rng, len(humans), len(self._sites), detector._params)
             frame = (humans, detector._params, self._sites, draws)
@@ -247,7 +245,7 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
                 tracker._next_id,
                 *crowd,
             )
-        tracker._n, tracker._next_id, *tracks = done
+        tracker._n, tracker._next_id, *tracks, rows, mask = done
         self.last = PerceptionInfo._of(z, labels, *tracks)
         return {**observation, "humans": rows, "mask": mask}
 
@@ -365,7 +363,8 @@ def _track_unless_competing(z, labels, state, books, n, constants, costs, pairs,
     status = _gate_frame(z, state, books, n, constants, costs, pairs)
     if status < 0:
         empty, none = np.zeros(0, dtype=np.int64), np.zeros((0, 2))
-        return status, z, labels, n, next_id, empty, none, none, empty, 0, 0
+        no_rows, no_mask = np.zeros((0, HUMAN_DIM), dtype=np.float32), np.zeros(0, dtype=np.float32)
+        return status, z, labels, n, next_id, empty, none, none, empty, 0, 0, no_rows, no_mask
     done = _update_and_rows(state, books, n, z, labels, pairs, status, constants, next_id, *crowd)
     return (status, z, labels) + done
 
@@ -407,11 +406,13 @@ def _update_and_rows(
     angle,
     track_radius,
     n_humans,
-    rows,
-    mask,
+    max_humans,
 ):
     """The tracker's update (see :func:`_update_and_select`), the confirmed tracks' crowd rows (radius
-    ``track_radius``) and :class:`PerceptionInfo`'s counts."""
+    ``track_radius``; ``max_humans`` rows and their mask, the last two results) and
+    :class:`PerceptionInfo`'s counts."""
+    rows = np.zeros((max_humans, HUMAN_DIM), dtype=np.float32)
+    mask = np.zeros(max_humans, dtype=np.float32)
     kept, next_id, motion, books_out = _update_and_select(
         state, books, n, z, labels, pairs, count, constants, next_id
     )
@@ -422,7 +423,8 @@ def _update_and_rows(
     missed, false_tracks = _track_counts(books_out[2], n_humans)
     # the confirmed tracks as tracks_from_table lays them out, split here rather than by numpy slicing
     ids, sources = books_out[0].copy(), books_out[2].copy()
-    return kept, next_id, ids, motion[:, :2].copy(), motion[:, 2:].copy(), sources, missed, false_tracks
+    positions, velocities = motion[:, :2].copy(), motion[:, 2:].copy()
+    return kept, next_id, ids, positions, velocities, sources, missed, false_tracks, rows, mask
 
 
 @njit(cache=True)
