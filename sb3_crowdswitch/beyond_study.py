@@ -30,7 +30,7 @@ import numpy as np
 
 from crowdsim.rollout import Episode, rollout
 from sb3_crowdswitch.evaluation import OUTCOME_CHANGES, metrics, run_method
-from sb3_crowdswitch.triggers import ClearanceTrigger, ObstacleTrigger
+from sb3_crowdswitch.triggers import ClearanceTrigger, NeverSwitch, ObstacleTrigger
 
 VALIDATION_OFFSET = 5000
 TEST_OFFSET = 1000
@@ -38,22 +38,6 @@ TEST_OFFSET = 1000
 OTHER_SCENARIOS = ("square_crossing", "dense_circle_crossing", "pillar_crossing", "corridor")
 #: the one-step action shield (SNCP-PPO's training-free baseline): does the next 0.25 s step make contact?
 ONE_STEP = {"horizon": 0.25, "margin": 0.0, "hold": 1}
-
-
-class NeverSwitch:
-    """An administrator that finds every state familiar: the triggers alone decide (``min_dwell``: their hold)."""
-
-    threshold = 0.0
-    exit_threshold = 0.0
-
-    def __init__(self, min_dwell: int = 1) -> None:
-        if int(min_dwell) < 1:
-            raise ValueError(f"min_dwell must be >= 1, got {min_dwell}")
-        self.min_dwell = int(min_dwell)
-
-    def score(self, observation: Any):
-        humans = np.asarray(observation["humans"])
-        return np.float64(-np.inf) if humans.ndim == 2 else np.full(len(humans), -np.inf)
 
 
 def trigger_rule(

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -27,6 +27,7 @@ from sb3_crowdswitch.flows.data import obstacle_distances
 __all__ = [
     "TRIGGER_KINDS",
     "ClearanceTrigger",
+    "NeverSwitch",
     "ObstacleTrigger",
     "SwitchTrigger",
     "make_triggers",
@@ -209,3 +210,21 @@ def make_triggers(specs: list[Mapping[str, object]]) -> list[SwitchTrigger]:
         except TypeError as err:
             raise ValueError(f"trigger {spec['kind']!r}: {err}") from None
     return triggers
+
+
+class NeverSwitch:
+    """An administrator that finds every state familiar, for a shield whose triggers alone decide
+    (``SwitchingPolicy(model, NeverSwitch(), triggers=...)``); ``min_dwell`` is how long a triggered row stays
+    on the fallback."""
+
+    threshold = 0.0
+    exit_threshold = 0.0
+
+    def __init__(self, min_dwell: int = 1) -> None:
+        if int(min_dwell) < 1:
+            raise ValueError(f"min_dwell must be >= 1, got {min_dwell}")
+        self.min_dwell = int(min_dwell)
+
+    def score(self, observation: Any):
+        humans = np.asarray(observation["humans"])
+        return np.float64(-np.inf) if humans.ndim == 2 else np.full(len(humans), -np.inf)

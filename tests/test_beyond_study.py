@@ -8,7 +8,6 @@ import pytest
 from crowdsim import LinearPolicy
 from crowdsim.rollout import rollout
 from sb3_crowdswitch.beyond_study import (
-    NeverSwitch,
     Runs,
     choose,
     mean_std,
@@ -17,6 +16,7 @@ from sb3_crowdswitch.beyond_study import (
     trigger_rule,
 )
 from sb3_crowdswitch.evaluation import run_method
+from sb3_crowdswitch.triggers import NeverSwitch
 
 SEEDS = [5000, 5001, 5002, 5003]
 ENV = {"scenario": "circle_crossing"}
@@ -69,5 +69,6 @@ def test_records_table_iii_and_the_validation_choice(tmp_path):
     again = runs.get("val circle linear", episodes, 2, awac=0)
     assert calls == [2] and json.dumps(first) == json.dumps(again)
     assert first["awac"] == 0 and len(first["successes"]) == 2
+    assert [r["cases"] for r in runs.matching("val circle *")] == [SEEDS[:2]] and not runs.matching("test *")
     assert json.loads((tmp_path / "runs" / "val_circle_linear.json").read_text())["cases"] == SEEDS[:2]
     assert run_record(rollout(LinearPolicy(), SEEDS[:1], env_kwargs=ENV), 1.5)["seconds"] == 1.5
