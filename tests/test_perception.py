@@ -466,7 +466,7 @@ def test_obstacle_kernel_is_pymunks_query_for_random_rays(scenario):
         angles = rng.uniform(-np.pi, np.pi, 150)
         cos, sin = np.cos(angles), np.sin(angles)
         start, far = float(rng.uniform(0.0, 0.5)), float(rng.uniform(1.0, 12.0))
-        ranges, hits = _cast(centers, radii, *geometry, x0, y0, start, far, cos, sin, -1, (0.0, 0.0))
+        ranges, hits = _cast(centers, radii, tuple(geometry), x0, y0, start, far, cos, sin, -1, (0.0, 0.0))
         origins = np.stack([x0 + start * cos, y0 + start * sin], axis=1)
         alphas, labels = _pymunk_alphas(
             space, origins, np.stack([x0 + far * cos, y0 + far * sin], 1), _SENSOR_FILTER
@@ -498,7 +498,7 @@ def test_obstacle_kernel_matches_pymunk_on_rounded_shapes():
         x0, y0 = rng.uniform(-3.5, 3.5, 2)
         angles = rng.uniform(-np.pi, np.pi, 200)
         cos, sin = np.cos(angles), np.sin(angles)
-        ranges, hits = _cast(*no_discs, *geometry, x0, y0, 0.0, 8.0, cos, sin, -1, (0.0, 0.0))
+        ranges, hits = _cast(*no_discs, tuple(geometry), x0, y0, 0.0, 8.0, cos, sin, -1, (0.0, 0.0))
         ends = np.stack([x0 + 8.0 * cos, y0 + 8.0 * sin], axis=1)
         origins = np.tile([x0, y0], (len(angles), 1))
         alphas, _ = _pymunk_alphas(space, origins, ends, pymunk.ShapeFilter())

@@ -302,27 +302,13 @@ def _shadow(dx, dy, reach, n_rays, theta0, step, max_range):
 
 
 @njit(cache=True)
-def _cast(
-    centers,
-    radii,
-    segments,
-    vertices,
-    normals,
-    polygons,
-    x0,
-    y0,
-    start_dist,
-    max_range,
-    cos,
-    sin,
-    own,
-    layout,
-):
+def _cast(centers, radii, obstacles, x0, y0, start_dist, max_range, cos, sin, own, layout):
     """Rays from (x0, y0) along (cos, sin), from ``start_dist`` to ``max_range``: each ray's range (inf
     where nothing was hit) and agent hit (-1 for obstacles and misses), as pymunk's ``segment_query_first``
     with radius 0 reports them: the static shapes first (segments (M, 7) as :func:`_segment_alpha` reads
     them; polygons as rows [first vertex, end, radius, bounding centre x, y, bounding radius] of
-    ``polygons`` into ``vertices`` and ``normals``), then the discs, each kept only when strictly nearer
+    ``polygons`` into ``vertices`` and ``normals``; ``obstacles`` holds the four arrays of
+    :class:`ObstacleGeometry`), then the discs, each kept only when strictly nearer
     than the best so far (a ray starting inside a shape hits it at once).  Agent ``own`` (the sensor's
     body, which rays start outside of and leave) is skipped.
 
@@ -331,6 +317,7 @@ def _cast(
     """
     n_rays = cos.shape[0]
     theta0, step = layout
+    segments, vertices, normals, polygons = obstacles
     best = np.ones(n_rays)
     hits = np.full(n_rays, -2, dtype=np.int64)
     for m in range(segments.shape[0]):
@@ -571,22 +558,8 @@ def _scan(
     """The noiseless scan of :meth:`LidarDetector.scene`'s arguments: ranges, hits, the rays' cos, sin."""
     cos, sin = _directions(unit, heading)
     layout = (heading + first, step)
-    ranges, hits = _cast(
-        centers,
-        radii,
-        segments,
-        vertices,
-        normals,
-        polygons,
-        x0,
-        y0,
-        start_dist,
-        max_range,
-        cos,
-        sin,
-        0,
-        layout,
-    )
+    obstacles = (segments, vertices, normals, polygons)
+    ranges, hits = _cast(centers, radii, obstacles, x0, y0, start_dist, max_range, cos, sin, 0, layout)
     return ranges, hits, cos, sin
 
 
