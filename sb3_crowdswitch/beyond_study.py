@@ -156,11 +156,24 @@ class Runs:
         return record
 
 
-def _models(paths: Sequence[str]) -> list[Any]:
+def awac_files(entries: Sequence[str]) -> dict[int, str]:
+    """``SEED=PATH`` entries (or bare paths, numbered from 0) as ``{AWAC seed: model file}``."""
+    files = {}
+    for k, entry in enumerate(entries):
+        seed, sep, path = entry.partition("=")
+        if not sep:
+            seed, path = str(k), entry
+        if not seed.isdigit() or int(seed) in files:
+            raise ValueError(f"--awac entries are SEED=PATH with distinct seeds, got {entry!r}")
+        files[int(seed)] = path
+    return files
+
+
+def _models(files: dict[int, str]) -> list[tuple[int, Any]]:
     from sb3_crowdswitch.model_files import load_model
     from sb3_crowdswitch.model_view import SpaceFitted
 
-    return [SpaceFitted(load_model(p, device="cpu")) for p in paths]
+    return [(seed, SpaceFitted(load_model(path, device="cpu"))) for seed, path in files.items()]
 
 
 def _scenario_options(name: str) -> dict:
@@ -171,7 +184,7 @@ def _scenario_options(name: str) -> dict:
 
 def validate(
     out: Path,
-    awac: Sequence[str],
+    awac: dict[int, str],
     grid: Sequence[tuple[float, float, int]],
     cases: int,
     target_success: float,
@@ -184,7 +197,7 @@ def validate(
     runs, seeds = Runs(out), [VALIDATION_OFFSET + i for i in range(cases)]
     env = _scenario_options("circle_crossing")
     rows = []
-    for a, model in enumerate(_models(awac)):
+    for a, model in _models(awac):
         learning = runs.get(
             f"val circle learning a{a}", run_method, model, seeds, env, rule="learning", awac=a
         )
@@ -252,7 +265,7 @@ def _knn_matched(dataset_id: str, model: Any, rate: float, seeds: Sequence[int],
 
 def test(
     out: Path,
-    awac: Sequence[str],
+    awac: dict[int, str],
     paper_flows: Sequence[str],
     dataset_id: str | None,
     cases: int,
@@ -278,7 +291,7 @@ def test(
             record["outcome_changes"] = outcome_changes(reference, record)
         by_rule.setdefault(rule, []).append(record)
 
-    for a, model in enumerate(_models(awac)):
+    for a, model in _models(awac):
         learning = runs.get(f"test circle learning a{a}", run_method, model, seeds, circle, awac=a)
         add("learning", learning, learning)
         rule = runs.get(f"test circle {label} a{a}", _trigger_run, model, chosen, seeds, circle, awac=a)
@@ -317,7 +330,7 @@ def test(
     others: dict[str, dict[str, list[dict]]] = {}
     for scenario in scenarios:
         options = _scenario_options(scenario)
-        for a, model in enumerate(_models(awac)):
+        for a, model in _models(awac):
             record = runs.get(
                 f"test {scenario} {label} a{a}", _trigger_run, model, chosen, seeds, options, awac=a
             )
@@ -451,7 +464,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     )
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--out", required=True, type=Path)
-    common.add_argument("--awac", nargs="+", required=True, help="AWAC model files, one per AWAC seed")
+    common.add_argument(
+        "--awac", nargs="+", required=True, help="AWAC model files (SEED=PATH), one per AWAC seed"
+    )
     common.add_argument("--cases", type=int, default=500)
     sub = parser.add_subparsers(dest="phase", required=True)
     val = sub.add_parser("validate", parents=[common])
@@ -474,12 +489,12 @@ def main(argv: Sequence[str] | None = None) -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     if args.phase == "validate":
         grid = list(itertools.product(args.horizons, args.margins, args.holds))
-        doc = validate(args.out, args.awac, grid, args.cases, args.target_success)
+        doc = validate(args.out, awac_files(args.awac), grid, args.cases, args.target_success)
         print(json.dumps(doc["choice"], indent=2))
     elif args.phase == "test":
         doc = test(
             args.out,
-            args.awac,
+            awac_files(args.awac),
             args.paper_flows,
             args.dataset_id,
             args.cases,

@@ -9,6 +9,7 @@ from crowdsim import LinearPolicy
 from crowdsim.rollout import rollout
 from sb3_crowdswitch.beyond_study import (
     Runs,
+    awac_files,
     choose,
     mean_std,
     outcome_changes,
@@ -56,6 +57,10 @@ def test_records_table_iii_and_the_validation_choice(tmp_path):
     chosen = choose(rows, 0.99)
     assert (chosen["horizon"], chosen["reached_target"]) == (1.0, True)  # the fastest one that reaches 99 %
     assert choose(rows, 0.999)["horizon"] == 1.5  # none reaches: the most successful
+    assert awac_files(["a.safetensors", "b.safetensors"]) == {0: "a.safetensors", 1: "b.safetensors"}
+    assert awac_files(["0=a", "2=b"]) == {0: "a", 2: "b"}
+    with pytest.raises(ValueError, match="distinct seeds"):
+        awac_files(["1=a", "1=b"])
     assert mean_std(rows[:2])["success"] == {"mean": pytest.approx(0.985), "std": 0.0, "n": 2}
 
     runs = Runs(tmp_path)
