@@ -57,11 +57,14 @@ from sb3_crowdswitch.sweep.tasks import package_version
 STUDY_RECIPE = "experiments/online_agents.yml"
 
 
-def study_preset(name: str, settings: Sequence[str] | None = None) -> tuple[Preset, dict]:
+def study_preset(
+    name: str, settings: Sequence[str] | None = None, scenarios: Sequence[str] | None = None
+) -> tuple[Preset, dict]:
     """The reproduction preset ``name`` for the study (first seed, the study's shield settings as its
     administrator settings) and the study's own entry of ``zoo/experiments/online_agents.yml``.
 
     :param settings: shield settings instead of the study preset's ``shield_settings``
+    :param scenarios: a subset of the preset's scenarios (default: all)
     """
     presets = load_recipe(STUDY_RECIPE).get("presets", {})
     if name not in presets:
@@ -76,8 +79,17 @@ def study_preset(name: str, settings: Sequence[str] | None = None) -> tuple[Pres
     if not settings or not all(isinstance(s, str) for s in settings):
         raise ValueError(f"{STUDY_RECIPE} preset {name!r}: shield_settings must name flow.yml settings")
     reproduction = Preset.load(name)
+    unknown = sorted(set(scenarios or ()) - set(reproduction.scenarios))
+    if unknown:
+        raise ValueError(
+            f"preset {name!r} has no scenario(s) {unknown}; known: {list(reproduction.scenarios)}"
+        )
+    chosen = {s: o for s, o in reproduction.scenarios.items() if scenarios is None or s in scenarios}
     preset = dataclasses.replace(
-        reproduction.with_seeds(reproduction.seeds[:1]), flow_settings=tuple(settings), random_switch_match=()
+        reproduction.with_seeds(reproduction.seeds[:1]),
+        flow_settings=tuple(settings),
+        random_switch_match=(),
+        scenarios=chosen,
     )
     return preset, study
 
@@ -262,12 +274,10 @@ def evaluate(
     else:
         context = multiprocessing.get_context("spawn")  # torch and numba are not fork-safe
         with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
-            ready = {None} | {s for s, task in flow_tasks.items() if task.done(storage)}
-            futures = {  # the fits first: local_ensemble's is the longest job of the study
-                pool.submit(run_task, task, storage): setting
-                for setting, task in flow_tasks.items()
-                if setting not in ready
-            }
+            to_fit = {s: task for s, task in flow_tasks.items() if not task.done(storage)}
+            ready = {item.setting for item in items} - set(to_fit)
+            # the fits first: local_ensemble's is the longest job of the study
+            futures = {pool.submit(run_task, task, storage): setting for setting, task in to_fit.items()}
             waiting = list(items)
 
             def submit_ready() -> None:
@@ -317,6 +327,7 @@ def run_online_agents(
     workers: int = 1,
     settings: Sequence[str] | None = None,
     flow_files: dict[str, str] | None = None,
+    scenarios: Sequence[str] | None = None,
 ) -> dict:
     """
     Run the study and write its outputs under ``out_dir``; returns ``online_agents.json``'s dict.
@@ -333,6 +344,7 @@ def run_online_agents(
     :param workers: evaluation processes (each on one torch thread; results do not depend on it)
     :param settings: shield settings instead of ``zoo/experiments/online_agents.yml``'s
     :param flow_files: setting -> administrator file to use instead of the reproduction's ``flow`` task
+    :param scenarios: a subset of the preset's scenarios (default: all)
     """
     if not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers must be a positive integer, got {workers!r}")
@@ -341,7 +353,7 @@ def run_online_agents(
     default = Storage.at(out)
     storage = default if cache_dir is None else Storage(str(Path(cache_dir).resolve()), default.datasets)
     cache = storage.open()
-    chosen, study = study_preset(preset, settings)
+    chosen, study = study_preset(preset, settings, scenarios)
     algos = list(study["algos"] if algos is None else algos)
     graph = build_graph(chosen)
     stages = Stages()
@@ -429,6 +441,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument("--workers", type=_positive, default=1, help="evaluation processes (default 1)")
     parser.add_argument("--settings", nargs="+", help="shield settings (default: online_agents.yml's)")
+    parser.add_argument("--scenarios", nargs="+", help="a subset of the preset's scenarios (default: all)")
     parser.add_argument(
         "--flow",
         nargs="+",
@@ -463,6 +476,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         workers=args.workers,
         settings=args.settings,
         flow_files=flow_files,
+        scenarios=args.scenarios,
     )
     return 0
 

@@ -154,6 +154,10 @@ def test_study_preset_and_plan_read_every_recipe_and_run_nothing(tmp_path):
     assert not (tmp_path / "cache").exists()  # a plan computes and writes nothing
     with pytest.raises(ValueError, match="no preset 'nope'"):
         study_preset("nope")
+    subset, _ = study_preset("quick", ["paper"], ["square_crossing"])
+    assert list(subset.scenarios) == ["square_crossing"] and subset.flow_settings == ("paper",)
+    with pytest.raises(ValueError, match="no scenario"):
+        study_preset("quick", None, ["corridor_nope"])
 
 
 def test_online_recipe_refuses_a_bad_entry(tmp_path, monkeypatch):

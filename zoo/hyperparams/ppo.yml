@@ -4,8 +4,9 @@
 # policy_kwargs is evaluated by rl_zoo3 (its schema): importlib.import_module reaches our graph extractor
 # without extra --gym-packages. ProgressReward adds 1 per metre towards the goal (the sparse CrowdNav reward
 # alone is almost never reached by exploration); evaluation reads the env's own is_success.
-# Budget: 200,000 env steps (8 envs); 198 s wall on one thread of the shared, loaded 2-core machine (load
-# average 8-11). Deterministic success on the 500 square-crossing test cases: 0.904 (seed 0; docs/agents.md).
+# Budget (15 minutes on two cores): 200,000 env steps (8 envs) took 198 s wall on one torch thread of the
+# loaded 2-core machine (load average 8-11), an upper bound of its CPU time. Deterministic success on the
+# 500 square-crossing test cases: 0.904 (seed 0; docs/agents.md).
 crowdsim/SquareCrossing-v0:
   policy: MultiInputPolicy
   n_timesteps: 200000
