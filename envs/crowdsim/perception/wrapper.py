@@ -8,7 +8,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from numba import njit
+from numba import njit, objmode
 from scipy.optimize import linear_sum_assignment
 
 from crowdsim.batch import CrowdBatch
@@ -17,6 +17,7 @@ from crowdsim.perception.detector import (
     Detections,
     LidarDetector,
     ParametricDetector,
+    lidar_draws,
     lidar_frame,
     obstacle_geometry,
     parametric_draws,
@@ -63,11 +64,21 @@ class PerceptionInfo:
     __hash__ = None
 
     @classmethod
-    def _of(cls, *values) -> PerceptionInfo:
-        """An instance from the field values in order, without the frozen dataclass's ``__init__`` (a
+    def _of(cls, detections, detection_sources, track_ids, track_positions, track_velocities, track_sources,
+            missed, false_tracks) -> PerceptionInfo:  # fmt: skip
+        """An instance from the field values, without the frozen dataclass's ``__init__`` (a
         ``object.__setattr__`` per field, a noticeable share of a perceived step)."""
         info = object.__new__(cls)
-        info.__dict__.update(zip(_INFO_FIELDS, values, strict=True))
+        info.__dict__.update(
+            detections=detections,
+            detection_sources=detection_sources,
+            track_ids=track_ids,
+            track_positions=track_positions,
+            track_velocities=track_velocities,
+            track_sources=track_sources,
+            missed=missed,
+            false_tracks=false_tracks,
+        )
         return info
 
     @property
@@ -77,9 +88,6 @@ class PerceptionInfo:
     @property
     def n_tracks(self) -> int:
         return len(self.track_ids)
-
-
-_INFO_FIELDS = tuple(f.name for f in fields(PerceptionInfo))
 
 
 def _truth_tracks(state: dict) -> tuple[Detections, Tracks]:
@@ -140,10 +148,26 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
         self._episodes = 0
         self._geometry: tuple | None = None  # (world, the LiDAR's fixed arguments for it): read once
         self._fused = False  # whether this episode's steps run as _fused_observation (set at reset)
+        self._parametric = isinstance(self.config.detector, ParametricDetector)
+        self._truth = False  # whether this episode's truth is read from the batch's arrays (set at reset)
+        self._track_radius = float(self.config.track_radius)
         detector = self.config.detector
         # the LiDAR's per-ray uniforms are drawn into one buffer every step (the kernels only read them)
         n_rays = int(detector.n_rays) if isinstance(detector, LidarDetector) else 0
         self._ray_noise = np.empty(n_rays + n_rays % 2)
+        # the draws' settings as Python numbers, read every step (parametric_draws indexes its params;
+        # lidar_draws takes them in LidarDetector.draws' order)
+        self._draw_settings: tuple = ()
+        if isinstance(detector, ParametricDetector):
+            self._draw_settings = tuple(float(value) for value in detector._params[:3])
+        elif isinstance(detector, LidarDetector):
+            settings = (
+                int(detector.n_rays),
+                detector.range_std,
+                detector.miss_prob,
+                int(detector.min_points),
+            )
+            self._draw_settings = settings
 
     # -- gymnasium ----------------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -155,6 +179,7 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
         self._rng = np.random.default_rng(key)
         self.tracker.reset()
         self._fused = self._fuses()
+        self._truth = self.config.detector is None and _single_world(self._base)
         if self.config.detector is not None:
             state = self.env.unwrapped.state()
             self._sites = self.config.detector.start(self._rng, state["robot_position"], _heading(state))
@@ -164,12 +189,16 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
-        return self.observation(obs), reward, terminated, truncated, {**info, "perception": self.last}
+        obs = self._fused_observation(obs) if self._fused else self.observation(obs)
+        return obs, reward, terminated, truncated, {**info, "perception": self.last}
 
     def observation(self, observation: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Perceive the current world and rebuild the crowd rows of ``observation`` from the tracks."""
         if self._fused:
             return self._fused_observation(observation)
+        if self._truth:
+            self.last = self._truth_info()
+            return observation  # the truth's rows are the env's own (every human fits: n <= max_humans)
         state = self.env.unwrapped.state()
         detections, tracks = self.perceive(state)
         self.last = _info(detections, tracks, len(state["human_positions"]))
@@ -178,33 +207,45 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
         return self.crowd_observation(observation, state, tracks)
 
     def _fuses(self) -> bool:
-        """Whether this step runs as :meth:`_fused_observation`: a parametric detector, or a LiDAR with a
-        world to cast its rays in."""
+        """Whether this episode's steps run as :meth:`_fused_observation`: a single-world
+        :class:`~crowdsim.batch.CrowdBatch` (the kernels read its arrays) seen by a parametric detector or by
+        a LiDAR casting in its world."""
         detector = self.config.detector
+        if not _single_world(self._base):
+            return False
         if isinstance(detector, ParametricDetector):
             return True
-        return isinstance(detector, LidarDetector) and getattr(self.env.unwrapped, "world", None) is not None
+        return isinstance(detector, LidarDetector) and getattr(self._base, "world", None) is not None
+
+    def _truth_info(self) -> PerceptionInfo:
+        """:func:`_info` of :func:`_truth_tracks` read from a single-world batch's arrays: the same copies
+        and indices, without ``state()``'s other copies (every pedestrian is followed, no track is
+        false)."""
+        sim = self._base.sim
+        humans = sim.positions[0, 1:]
+        index = np.arange(len(humans))
+        velocities = sim.velocities[0, 1:].copy()
+        return PerceptionInfo._of(humans.copy(), index, index, humans.copy(), velocities, index, 0, 0)
 
     def _episode_scene(self, world) -> tuple:
-        """The LiDAR scene's fixed parts for ``world`` (see :meth:`LidarDetector.scene`): the agents'
-        positions array and radii with the obstacles' geometry, and the rays' start distance, read once per
-        world: each reset builds a new world, whose obstacles never move, whose agents keep their radii and
-        whose positions array is updated in place."""
+        """The LiDAR scene's fixed parts for ``world`` (see :meth:`LidarDetector.scene`): the agents' radii
+        with the obstacles' geometry, the rays' start distance, first angle and spacing as one array, and
+        the rays' unit vectors, read once per world: each reset builds a new world, whose obstacles never
+        move and whose agents keep their radii (their positions are the batch's, read by the kernel)."""
         if self._geometry is None or self._geometry[0] is not world:
             geometry = obstacle_geometry(world.obstacle_shapes)
             radii = np.asarray(world.radii, dtype=np.float64)
             scene = self.config.detector.scene(world, 0.0, geometry, radii)
-            self._geometry = (world, scene[:6], scene[8])
-        return self._geometry[1:]
+            unit, first, step = self.config.detector._rays
+            self._geometry = (world, (*scene[1:6], np.array([scene[8], first, step]), unit))
+        return self._geometry[1]
 
     def _fused_observation(self, observation: dict) -> dict[str, np.ndarray]:
-        """:meth:`perceive`, :func:`_info` and :meth:`crowd_observation` in one kernel call, or in two around
-        the Hungarian assignment when detections compete (or the tracker needs room): the same numbers,
-        without the per-step Python of the parts."""
-        base = self._base
-        robot, velocity, radius, goal, humans = _snapshot(base)
-        tracker, detector = self.tracker, self.config.detector
-        angle = math.atan2(goal[1] - robot[1], goal[0] - robot[0])  # the goal frame (see crowd_observation)
+        """:meth:`perceive`, :func:`_info` and :meth:`crowd_observation` in one kernel call (the Hungarian
+        solver called back from it when detections compete), or finished here when the tracker needs room
+        first: the same numbers, without the per-step Python of the parts."""
+        sim, tracker, detector = self._base.sim, self.tracker, self.config.detector
+        world = (sim.positions, sim.velocities, sim.goals, sim.radii)
         table = (
             tracker._state,
             tracker._books,
@@ -213,20 +254,23 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
             tracker._costs,
             tracker._pairs,
         )
-        crowd = (robot, velocity, radius, goal, angle, self.config.track_radius, len(humans), self.max_humans)
-        if isinstance(detector, ParametricDetector):
-            draws = parametric_draws(self._rng, len(humans), len(self._sites), detector._params)
-            frame = (humans, detector._params, self._sites, draws)
-            status, z, labels, *done = _detect_and_track(*frame, *table, tracker._next_id, *crowd)
+        tail = (tracker._next_id, self._track_radius, self.max_humans)
+        if self._parametric:
+            draws = parametric_draws(
+                self._rng, sim.positions.shape[1] - 1, len(self._sites), self._draw_settings
+            )
+            status, z, labels, *done = _detect_and_track(
+                *world, detector._params, self._sites, draws, *table, *tail
+            )
         else:
-            fixed, start = self._episode_scene(base.world)
-            draws = detector.draws(self._rng, self._ray_noise)
-            frame = (*fixed, start, *detector._rays, detector._params, *draws)
-            status, z, labels, *done = _scan_and_track(*frame, *table, tracker._next_id, *crowd)
-        if status < 0:  # no room for the detections, or detections compete: the Hungarian solver decides
-            if status == _RESERVE:
-                tracker._reserve(len(z))
-                status = tracker._gate(z)
+            scene = self._episode_scene(sim.worlds[0])
+            noise, uniform = lidar_draws(self._rng, *self._draw_settings, self._ray_noise)
+            status, z, labels, *done = _scan_and_track(
+                *world, *scene, detector._params, noise, uniform, *table, *tail
+            )
+        if status == _RESERVE:  # no room for the detections: grow the table, then gate and finish here
+            tracker._reserve(len(z))
+            status = tracker._gate(z)
             assigned_rows, assigned_cols = _NO_PAIRS, _NO_PAIRS
             if status == _COMPETING:
                 assigned_rows, assigned_cols = linear_sum_assignment(tracker._costs[: tracker._n, : len(z)])
@@ -243,10 +287,21 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
                 tracker._pairs,
                 tracker._constants,
                 tracker._next_id,
-                *crowd,
+                *_crowd(*world, self._track_radius, self.max_humans),
             )
-        tracker._n, tracker._next_id, *tracks, rows, mask = done
-        self.last = PerceptionInfo._of(z, labels, *tracks)
+        (
+            tracker._n,
+            tracker._next_id,
+            ids,
+            positions,
+            velocities,
+            sources,
+            missed,
+            false_tracks,
+            rows,
+            mask,
+        ) = done
+        self.last = PerceptionInfo._of(z, labels, ids, positions, velocities, sources, missed, false_tracks)
         return {**observation, "humans": rows, "mask": mask}
 
     # -- perception ---------------------------------------------------------------------------------------
@@ -295,8 +350,22 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
 
 
 @njit(cache=True)
+def _crowd(positions, velocities, goals, radii, track_radius, max_humans):
+    """The crowd rows' arguments of :func:`_update_and_rows` from a single-world batch's arrays: the robot
+    (agent 0), its goal direction (libm's atan2; the sensor's heading too: the robot faces its goal), the
+    tracks' radius and the counts."""
+    robot, goal = positions[0, 0], goals[0, 0]
+    angle = math.atan2(goal[1] - robot[1], goal[0] - robot[0])
+    n_humans = positions.shape[1] - 1
+    return robot, velocities[0, 0], radii[0, 0], goal, angle, track_radius, n_humans, max_humans
+
+
+@njit(cache=True)
 def _detect_and_track(
-    humans,
+    positions,
+    velocities,
+    goals,
+    radii,
     params,
     sites,
     uniform,
@@ -307,27 +376,30 @@ def _detect_and_track(
     costs,
     pairs,
     next_id,
-    *crowd,
+    track_radius,
+    max_humans,
 ):
-    """A parametric frame (:func:`parametric_frame`) and, unless the Hungarian solver must decide, the
-    tracker's whole step with the crowd rows: see :func:`_track_unless_competing`."""
-    x0, y0, heading = _sensor_pose(crowd[0], crowd[3])
-    z, labels = parametric_frame(humans, x0, y0, heading, params, sites, uniform)
+    """A parametric frame (:func:`parametric_frame`) of a single-world batch's arrays, then the tracker's
+    whole step with the crowd rows: see :func:`_track_unless_competing`."""
+    crowd = _crowd(positions, velocities, goals, radii, track_radius, max_humans)
+    robot = crowd[0]
+    z, labels = parametric_frame(positions[0, 1:], robot[0], robot[1], crowd[4], params, sites, uniform)
     return _track_unless_competing(z, labels, state, books, n, constants, costs, pairs, next_id, *crowd)
 
 
 @njit(cache=True)
 def _scan_and_track(
-    centers,
+    positions,
+    velocities,
+    goals,
+    agent_radii,
     radii,
     segments,
     vertices,
     normals,
     polygons,
-    start,
+    layout,
     unit,
-    first,
-    step,
     params,
     noise,
     uniform,
@@ -338,35 +410,43 @@ def _scan_and_track(
     costs,
     pairs,
     next_id,
-    *crowd,
+    track_radius,
+    max_humans,
 ):
-    """A LiDAR scan (:func:`lidar_frame`), then as :func:`_detect_and_track`."""
-    x0, y0, heading = _sensor_pose(crowd[0], crowd[3])
-    scene = (centers, radii, segments, vertices, normals, polygons, x0, y0, start, heading, unit, first, step)
-    z, labels = lidar_frame(*scene, params, noise, uniform)
+    """A LiDAR scan (:func:`lidar_frame`; ``radii`` the world's, ``layout`` the rays' start distance, first
+    angle and spacing), then as :func:`_detect_and_track`."""
+    crowd = _crowd(positions, velocities, goals, agent_radii, track_radius, max_humans)
+    x0, y0, heading = crowd[0][0], crowd[0][1], crowd[4]
+    obstacles = (segments, vertices, normals, polygons)
+    rays = (layout[0], heading, unit, layout[1], layout[2])
+    z, labels = lidar_frame(positions[0], radii, *obstacles, x0, y0, *rays, params, noise, uniform)
     return _track_unless_competing(z, labels, state, books, n, constants, costs, pairs, next_id, *crowd)
-
-
-@njit(cache=True)
-def _sensor_pose(robot, goal) -> tuple[float, float, float]:
-    """The sensor's position and heading: the robot faces its goal (libm's atan2, as :func:`_heading`)."""
-    x0, y0 = robot[0], robot[1]
-    return x0, y0, math.atan2(goal[1] - y0, goal[0] - x0)
 
 
 @njit(cache=True)
 def _track_unless_competing(z, labels, state, books, n, constants, costs, pairs, next_id, *crowd):
     """(status, z, labels, then :func:`_update_and_rows`'s results): the frame tracked and the rows
-    written when the gate found no competition (status >= 0); otherwise status ``_RESERVE`` (tracker
-    untouched) or ``_COMPETING`` (tracks predicted, costs written) with placeholders, for the caller to
-    finish."""
+    written, the Hungarian solver called from the kernel when detections compete (status ``_COMPETING``);
+    status ``_RESERVE`` (tracker untouched, placeholders for the rest) when the tracker needs room first,
+    for the caller to finish."""
     status = _gate_frame(z, state, books, n, constants, costs, pairs)
-    if status < 0:
+    if status == _RESERVE:
         empty, none = np.zeros(0, dtype=np.int64), np.zeros((0, 2))
         no_rows, no_mask = np.zeros((0, HUMAN_DIM), dtype=np.float32), np.zeros(0, dtype=np.float32)
         return status, z, labels, n, next_id, empty, none, none, empty, 0, 0, no_rows, no_mask
-    done = _update_and_rows(state, books, n, z, labels, pairs, status, constants, next_id, *crowd)
+    count = _hungarian_pairs(costs, n, z.shape[0], pairs) if status == _COMPETING else status
+    done = _update_and_rows(state, books, n, z, labels, pairs, count, constants, next_id, *crowd)
     return (status, z, labels) + done
+
+
+@njit(cache=True)
+def _hungarian_pairs(costs, n, k, pairs) -> int:
+    """The assigned pairs within the gate of ``linear_sum_assignment`` on the gated (n, k) costs, in
+    ``pairs``; returns how many.  The solver is scipy's, called back from the kernel: one round trip to
+    Python instead of returning to it between the gate and the update."""
+    with objmode(rows="int64[:]", cols="int64[:]"):
+        rows, cols = linear_sum_assignment(costs[:n, :k])
+    return _gated_pairs(costs, rows, cols, pairs)
 
 
 @njit(cache=True)
@@ -462,17 +542,11 @@ def _crowd_rows(robot, robot_velocity, robot_radius, goal, angle, positions, vel
     )
 
 
-def _snapshot(base) -> tuple[np.ndarray, np.ndarray, float, np.ndarray, np.ndarray]:
-    """(robot position, velocity, radius, goal, human positions) of the world now: views of a
-    :class:`~crowdsim.env.CrowdNavEnv`'s batch arrays, which the kernels only read (``state()`` copies), else
-    from ``state()``."""
+def _single_world(base) -> bool:
+    """Whether ``base`` steps a single-world :class:`~crowdsim.batch.CrowdBatch`, whose arrays the fused
+    paths read in place of ``state()``'s copies."""
     sim = getattr(base, "sim", None)
-    if isinstance(sim, CrowdBatch) and sim.num_envs == 1:
-        positions = sim.positions[0]
-        return positions[0], sim.velocities[0, 0], float(sim.radii[0, 0]), sim.goals[0, 0], positions[1:]
-    state = base.state()
-    robot, goal = state["robot_position"], state["robot_goal"]
-    return robot, state["robot_velocity"], float(state["robot_radius"]), goal, state["human_positions"]
+    return isinstance(sim, CrowdBatch) and sim.num_envs == 1
 
 
 def _heading(state: dict) -> float:
