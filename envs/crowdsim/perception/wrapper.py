@@ -14,10 +14,10 @@ from scipy.optimize import linear_sum_assignment
 from crowdsim.batch import CrowdBatch
 from crowdsim.observation import HUMAN_DIM, fill_crowd_rows
 from crowdsim.perception.detector import (
+    _NO_DRAWS,
     Detections,
     LidarDetector,
     ParametricDetector,
-    lidar_draws,
     lidar_frame,
     obstacle_geometry,
     parametric_draws,
@@ -152,22 +152,22 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
         self._truth = False  # whether this episode's truth is read from the batch's arrays (set at reset)
         self._track_radius = float(self.config.track_radius)
         detector = self.config.detector
-        # the LiDAR's per-ray uniforms are drawn into one buffer every step (the kernels only read them)
-        n_rays = int(detector.n_rays) if isinstance(detector, LidarDetector) else 0
-        self._ray_noise = np.empty(n_rays + n_rays % 2)
-        # the draws' settings as Python numbers, read every step (parametric_draws indexes its params;
-        # lidar_draws takes them in LidarDetector.draws' order)
+        # parametric_draws' settings as Python numbers (it indexes them every step)
         self._draw_settings: tuple = ()
         if isinstance(detector, ParametricDetector):
             self._draw_settings = tuple(float(value) for value in detector._params[:3])
-        elif isinstance(detector, LidarDetector):
-            settings = (
-                int(detector.n_rays),
-                detector.range_std,
-                detector.miss_prob,
-                int(detector.min_points),
-            )
-            self._draw_settings = settings
+        # a scan's uniforms (lidar_draws: the rays' then the clusters') are drawn by one call into one
+        # buffer, read through two fixed views (the kernels only read them): the same numbers in the same
+        # order as lidar_draws' two calls
+        self._scan_draws = np.empty(0)
+        self._scan_views = (_NO_DRAWS, _NO_DRAWS)
+        if isinstance(detector, LidarDetector):
+            n_rays = int(detector.n_rays)
+            n_noise = n_rays + n_rays % 2 if detector.range_std > 0 else 0
+            n_uniform = n_rays // int(detector.min_points) if detector.miss_prob > 0 else 0
+            self._scan_draws = np.empty(n_noise + n_uniform)
+            noise, uniform = self._scan_draws[:n_noise], self._scan_draws[n_noise:]
+            self._scan_views = (noise if n_noise else _NO_DRAWS, uniform if n_uniform else _NO_DRAWS)
 
     # -- gymnasium ----------------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -264,7 +264,9 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
             )
         else:
             scene = self._episode_scene(sim.worlds[0])
-            noise, uniform = lidar_draws(self._rng, *self._draw_settings, self._ray_noise)
+            if len(self._scan_draws):
+                self._rng.random(out=self._scan_draws)
+            noise, uniform = self._scan_views
             status, z, labels, *done = _scan_and_track(
                 *world, *scene, detector._params, noise, uniform, *table, *tail
             )
