@@ -424,6 +424,14 @@ def _positive(text: str) -> int:
     return value
 
 
+def setting_file(text: str) -> tuple[str, str]:
+    """``SETTING=FILE`` as (setting, file): an argparse type."""
+    setting, sep, path = text.partition("=")
+    if not sep or not setting or not path:
+        raise argparse.ArgumentTypeError(f"expected SETTING=FILE, got {text!r}")
+    return setting, path
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m sb3_crowdswitch.online_agents",
@@ -446,18 +454,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--flow",
         nargs="+",
         default=[],
+        type=setting_file,
         metavar="SETTING=FILE",
         help="administrator file for a setting instead of the reproduction's flow task",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--check", action="store_true", help="read the recipes, print the plan, run nothing")
     args = parser.parse_args(argv)
-    flow_files = {}
-    for entry in args.flow:
-        setting, sep, path = entry.partition("=")
-        if not sep or not setting or not path:
-            parser.error(f"--flow takes SETTING=FILE, got {entry!r}")
-        flow_files[setting] = path
+    flow_files = dict(args.flow)
     if args.check:
         default = Storage.at(args.out)
         storage = (

@@ -1,6 +1,7 @@
 """Online agents: model files without unpickling (PPO, SAC, TQC), the progress reward, and the study's
 bookkeeping (recipes, presets, its plan, monitor traces, the shield check, the table)."""
 
+import argparse
 import shutil
 
 import gymnasium as gym
@@ -14,7 +15,13 @@ from stable_baselines3 import PPO, SAC
 import crowdsim  # noqa: F401  (registers the envs)
 from sb3_crowdswitch import recipes
 from sb3_crowdswitch.extractors import RelationalGraphExtractor
-from sb3_crowdswitch.online_agents import evaluation_items, flow_sources, study_plan, study_preset
+from sb3_crowdswitch.online_agents import (
+    evaluation_items,
+    flow_sources,
+    setting_file,
+    study_plan,
+    study_preset,
+)
 from sb3_crowdswitch.online_models import is_online_model_file, load_online_model, save_online_model
 from sb3_crowdswitch.online_report import render_tables, shield_check, training_row
 from sb3_crowdswitch.online_training import Agent, monitor_trace, online_recipe
@@ -198,3 +205,6 @@ def test_evaluation_items_use_the_reproductions_tasks_for_awac(tmp_path):
         flow_sources(graph, Storage.at(tmp_path), {"calibrated": str(tmp_path / "x.pt")})
     with pytest.raises(FileNotFoundError, match="not found"):
         flow_sources(graph, Storage.at(tmp_path), {"paper": str(tmp_path / "x.pt")})
+    assert setting_file("paper=a/b=c.pt") == ("paper", "a/b=c.pt")
+    with pytest.raises(argparse.ArgumentTypeError, match="SETTING=FILE"):
+        setting_file("paper")
