@@ -64,10 +64,21 @@ class PerceptionInfo:
     __hash__ = None
 
     @classmethod
+    def _packed(cls, floats, ints, k, missed, false_tracks) -> PerceptionInfo:
+        """An instance whose arrays are unpacked from the fused kernel's two on first read (see
+        :func:`_update_and_rows`: ``floats`` the K detections then the confirmed tracks' [px, py, vx, vy],
+        ``ints`` the detections' sources then the tracks' ids then their sources): a step pays for two
+        arrays, not six, and reading any field gives every field as fresh arrays, as a built instance
+        holds them.  Made without the frozen dataclass's ``__init__`` (a ``object.__setattr__`` per field,
+        a noticeable share of a perceived step)."""
+        info = object.__new__(cls)
+        info.__dict__.update(_arrays=(floats, ints, k), missed=missed, false_tracks=false_tracks)
+        return info
+
+    @classmethod
     def _of(cls, detections, detection_sources, track_ids, track_positions, track_velocities, track_sources,
             missed, false_tracks) -> PerceptionInfo:  # fmt: skip
-        """An instance from the field values, without the frozen dataclass's ``__init__`` (a
-        ``object.__setattr__`` per field, a noticeable share of a perceived step)."""
+        """An instance from the field values, without the frozen dataclass's ``__init__``."""
         info = object.__new__(cls)
         info.__dict__.update(
             detections=detections,
@@ -81,6 +92,25 @@ class PerceptionInfo:
         )
         return info
 
+    def __getattr__(self, name: str):
+        # called only for attributes not set: the array fields of a packed instance, on first read
+        arrays = self.__dict__.get("_arrays") if name in _ARRAY_FIELDS else None
+        if arrays is None:
+            raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+        floats, ints, k = arrays
+        c = (len(ints) - k) // 2
+        motion = floats[2 * k :].reshape(c, 4)
+        self.__dict__.update(
+            detections=floats[: 2 * k].reshape(k, 2).copy(),
+            detection_sources=ints[:k].copy(),
+            track_ids=ints[k : k + c].copy(),
+            track_positions=motion[:, :2].copy(),
+            track_velocities=motion[:, 2:].copy(),
+            track_sources=ints[k + c :].copy(),
+        )
+        del self.__dict__["_arrays"]
+        return self.__dict__[name]
+
     @property
     def n_detections(self) -> int:
         return len(self.detections)
@@ -88,6 +118,11 @@ class PerceptionInfo:
     @property
     def n_tracks(self) -> int:
         return len(self.track_ids)
+
+
+_ARRAY_FIELDS = frozenset(
+    ("detections", "detection_sources", "track_ids", "track_positions", "track_velocities", "track_sources")
+)
 
 
 def _truth_tracks(state: dict) -> tuple[Detections, Tracks]:
@@ -259,18 +294,15 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
             draws = parametric_draws(
                 self._rng, sim.positions.shape[1] - 1, len(self._sites), self._draw_settings
             )
-            status, z, labels, *done = _detect_and_track(
-                *world, detector._params, self._sites, draws, *table, *tail
-            )
+            status, *done = _detect_and_track(*world, detector._params, self._sites, draws, *table, *tail)
         else:
             scene = self._episode_scene(sim.worlds[0])
             if len(self._scan_draws):
                 self._rng.random(out=self._scan_draws)
             noise, uniform = self._scan_views
-            status, z, labels, *done = _scan_and_track(
-                *world, *scene, detector._params, noise, uniform, *table, *tail
-            )
+            status, *done = _scan_and_track(*world, *scene, detector._params, noise, uniform, *table, *tail)
         if status == _RESERVE:  # no room for the detections: grow the table, then gate and finish here
+            z, labels = done[2].reshape(-1, 2), done[3]  # the frame's detections, returned packed
             tracker._reserve(len(z))
             status = tracker._gate(z)
             assigned_rows, assigned_cols = _NO_PAIRS, _NO_PAIRS
@@ -291,19 +323,8 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
                 tracker._next_id,
                 *_crowd(*world, self._track_radius, self.max_humans),
             )
-        (
-            tracker._n,
-            tracker._next_id,
-            ids,
-            positions,
-            velocities,
-            sources,
-            missed,
-            false_tracks,
-            rows,
-            mask,
-        ) = done
-        self.last = PerceptionInfo._of(z, labels, ids, positions, velocities, sources, missed, false_tracks)
+        tracker._n, tracker._next_id, floats, ints, k, missed, false_tracks, rows, mask = done
+        self.last = PerceptionInfo._packed(floats, ints, k, missed, false_tracks)
         return {**observation, "humans": rows, "mask": mask}
 
     # -- perception ---------------------------------------------------------------------------------------
@@ -427,18 +448,17 @@ def _scan_and_track(
 
 @njit(cache=True)
 def _track_unless_competing(z, labels, state, books, n, constants, costs, pairs, next_id, *crowd):
-    """(status, z, labels, then :func:`_update_and_rows`'s results): the frame tracked and the rows
-    written, the Hungarian solver called from the kernel when detections compete (status ``_COMPETING``);
-    status ``_RESERVE`` (tracker untouched, placeholders for the rest) when the tracker needs room first,
-    for the caller to finish."""
+    """(status, then :func:`_update_and_rows`'s results): the frame tracked and the rows written, the
+    Hungarian solver called from the kernel when detections compete (status ``_COMPETING``); status
+    ``_RESERVE`` (tracker untouched; the detections and their sources as the packed arrays, placeholders
+    for the rest) when the tracker needs room first, for the caller to finish."""
     status = _gate_frame(z, state, books, n, constants, costs, pairs)
     if status == _RESERVE:
-        empty, none = np.zeros(0, dtype=np.int64), np.zeros((0, 2))
         no_rows, no_mask = np.zeros((0, HUMAN_DIM), dtype=np.float32), np.zeros(0, dtype=np.float32)
-        return status, z, labels, n, next_id, empty, none, none, empty, 0, 0, no_rows, no_mask
+        return status, n, next_id, z.copy().reshape(-1), labels.copy(), z.shape[0], 0, 0, no_rows, no_mask
     count = _hungarian_pairs(costs, n, z.shape[0], pairs) if status == _COMPETING else status
     done = _update_and_rows(state, books, n, z, labels, pairs, count, constants, next_id, *crowd)
-    return (status, z, labels) + done
+    return (status,) + done
 
 
 @njit(cache=True)
@@ -503,10 +523,14 @@ def _update_and_rows(
         robot, robot_velocity, robot_radius, goal, angle, motion[:, :2], motion[:, 2:], radii, rows, mask
     )
     missed, false_tracks = _track_counts(books_out[2], n_humans)
-    # the confirmed tracks as tracks_from_table lays them out, split here rather than by numpy slicing
-    ids, sources = books_out[0].copy(), books_out[2].copy()
-    positions, velocities = motion[:, :2].copy(), motion[:, 2:].copy()
-    return kept, next_id, ids, positions, velocities, sources, missed, false_tracks, rows, mask
+    # PerceptionInfo's arrays packed into two (see PerceptionInfo._packed): one boxed array costs more
+    # than the copies that split them when they are read
+    k, c = z.shape[0], motion.shape[0]
+    floats, ints = np.empty(2 * k + 4 * c), np.empty(k + 2 * c, dtype=np.int64)
+    floats[: 2 * k] = z.reshape(-1)
+    floats[2 * k :] = motion.reshape(-1)
+    ints[:k], ints[k : k + c], ints[k + c :] = labels, books_out[0], books_out[2]
+    return kept, next_id, floats, ints, k, missed, false_tracks, rows, mask
 
 
 @njit(cache=True)
