@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
+import pickle
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -15,6 +18,7 @@ from crowdsim.perception import (
     MultiObjectTracker,
     ParametricDetector,
     PerceivedCrowd,
+    PerceptionInfo,
     TrackerConfig,
     perceived_rollout,
 )
@@ -328,6 +332,56 @@ def test_fused_parametric_path_equals_the_parts():
         np.testing.assert_array_equal(info["perception"].track_velocities, tracks.velocities)
         if terminated or truncated:
             break
+
+
+@pytest.mark.parametrize(
+    ("scenario", "level", "params"),
+    [
+        ("CircleCrossing-v0", "none", {}),
+        ("CircleCrossing-v0", "lidar", {}),
+        ("CircleCrossing-v0", "lidar", {"miss_prob": 0.3}),
+        ("PillarCrossing-v0", "lidar", {"range_std": 0.0, "miss_prob": 0.2}),
+        ("PillarCrossing-v0", "paper", {}),
+    ],
+)
+def test_fast_paths_equal_the_parts(scenario, level, params):
+    # the truth read from the batch's arrays and the fused LiDAR kernel (its uniforms drawn by one call)
+    # give the observation and info["perception"] of perceive() + crowd_observation(), field by field
+    from crowdsim.perception.wrapper import _info
+
+    fused = PerceivedCrowd(gym.make(f"crowdsim/{scenario}"), level=level, seed=4, **params)
+    parts = PerceivedCrowd(gym.make(f"crowdsim/{scenario}"), level=level, seed=4, **params)
+    fused.reset(seed=1002)
+    parts.reset(seed=1002)
+    for _ in range(30):
+        obs, _, terminated, truncated, info = fused.step(np.array([0.5, -0.2]))
+        raw, *_ = parts.env.step(np.array([0.5, -0.2]))
+        state = parts.unwrapped.state()
+        detections, tracks = parts.perceive(state)
+        expected = raw if level == "none" else parts.crowd_observation(raw, state, tracks)
+        for key in expected:
+            np.testing.assert_array_equal(obs[key], expected[key], strict=True)
+        got, want = info["perception"], _info(detections, tracks, len(state["human_positions"]))
+        for name in PerceptionInfo.__dataclass_fields__:
+            np.testing.assert_array_equal(getattr(got, name), getattr(want, name), strict=True)
+        if terminated or truncated:
+            break
+
+
+def test_packed_perception_info_reads_like_a_built_one():
+    env = PerceivedCrowd(gym.make("crowdsim/CircleCrossing-v0"), level="harsh", seed=1)
+    env.reset(seed=1001)
+    for _ in range(8):
+        *_, info = env.step(np.array([0.6, 0.0]))
+    packed = info["perception"]
+    built = PerceptionInfo(**{name: getattr(packed, name) for name in PerceptionInfo.__dataclass_fields__})
+    assert packed == built and repr(packed) == repr(built)
+    assert pickle.loads(pickle.dumps(packed)) == built
+    assert dataclasses.replace(packed, missed=7).missed == 7
+    assert packed.n_tracks == len(built.track_positions) and packed.track_positions.flags.c_contiguous
+    assert packed.track_positions is not packed.track_velocities and packed.track_positions.base is None
+    with pytest.raises(AttributeError, match="no attribute 'tracks'"):
+        packed.tracks  # noqa: B018
 
 
 def test_parametric_frame_is_the_model_on_numpys_draws():
