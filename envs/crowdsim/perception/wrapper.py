@@ -289,7 +289,10 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
             tracker._costs,
             tracker._pairs,
         )
-        tail = (tracker._next_id, self._track_radius, self.max_humans)
+        # the observation's crowd rows, filled by the kernel (fresh arrays: an observation is kept)
+        rows = np.zeros((self.max_humans, HUMAN_DIM), dtype=np.float32)
+        mask = np.zeros(self.max_humans, dtype=np.float32)
+        tail = (tracker._next_id, self._track_radius, rows, mask)
         if self._parametric:
             draws = parametric_draws(
                 self._rng, sim.positions.shape[1] - 1, len(self._sites), self._draw_settings
@@ -321,9 +324,9 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
                 tracker._pairs,
                 tracker._constants,
                 tracker._next_id,
-                *_crowd(*world, self._track_radius, self.max_humans),
+                *_crowd(*world, self._track_radius, rows, mask),
             )
-        tracker._n, tracker._next_id, floats, ints, k, missed, false_tracks, rows, mask = done
+        tracker._n, tracker._next_id, floats, ints, k, missed, false_tracks = done
         self.last = PerceptionInfo._packed(floats, ints, k, missed, false_tracks)
         return {**observation, "humans": rows, "mask": mask}
 
@@ -373,14 +376,14 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
 
 
 @njit(cache=True)
-def _crowd(positions, velocities, goals, radii, track_radius, max_humans):
+def _crowd(positions, velocities, goals, radii, track_radius, rows, mask):
     """The crowd rows' arguments of :func:`_update_and_rows` from a single-world batch's arrays: the robot
     (agent 0), its goal direction (libm's atan2; the sensor's heading too: the robot faces its goal), the
-    tracks' radius and the counts."""
+    tracks' radius, the pedestrians' count and the rows to fill."""
     robot, goal = positions[0, 0], goals[0, 0]
     angle = math.atan2(goal[1] - robot[1], goal[0] - robot[0])
     n_humans = positions.shape[1] - 1
-    return robot, velocities[0, 0], radii[0, 0], goal, angle, track_radius, n_humans, max_humans
+    return robot, velocities[0, 0], radii[0, 0], goal, angle, track_radius, n_humans, rows, mask
 
 
 @njit(cache=True)
@@ -400,11 +403,12 @@ def _detect_and_track(
     pairs,
     next_id,
     track_radius,
-    max_humans,
+    rows,
+    mask,
 ):
     """A parametric frame (:func:`parametric_frame`) of a single-world batch's arrays, then the tracker's
     whole step with the crowd rows: see :func:`_track_unless_competing`."""
-    crowd = _crowd(positions, velocities, goals, radii, track_radius, max_humans)
+    crowd = _crowd(positions, velocities, goals, radii, track_radius, rows, mask)
     robot = crowd[0]
     z, labels = parametric_frame(positions[0, 1:], robot[0], robot[1], crowd[4], params, sites, uniform)
     return _track_unless_competing(z, labels, state, books, n, constants, costs, pairs, next_id, *crowd)
@@ -434,11 +438,12 @@ def _scan_and_track(
     pairs,
     next_id,
     track_radius,
-    max_humans,
+    rows,
+    mask,
 ):
     """A LiDAR scan (:func:`lidar_frame`; ``radii`` the world's, ``layout`` the rays' start distance, first
     angle and spacing), then as :func:`_detect_and_track`."""
-    crowd = _crowd(positions, velocities, goals, agent_radii, track_radius, max_humans)
+    crowd = _crowd(positions, velocities, goals, agent_radii, track_radius, rows, mask)
     x0, y0, heading = crowd[0][0], crowd[0][1], crowd[4]
     obstacles = (segments, vertices, normals, polygons)
     rays = (layout[0], heading, unit, layout[1], layout[2])
@@ -450,12 +455,11 @@ def _scan_and_track(
 def _track_unless_competing(z, labels, state, books, n, constants, costs, pairs, next_id, *crowd):
     """(status, then :func:`_update_and_rows`'s results): the frame tracked and the rows written, the
     Hungarian solver called from the kernel when detections compete (status ``_COMPETING``); status
-    ``_RESERVE`` (tracker untouched; the detections and their sources as the packed arrays, placeholders
-    for the rest) when the tracker needs room first, for the caller to finish."""
+    ``_RESERVE`` (tracker untouched; the detections and their sources as the packed arrays, zero counts;
+    the rows untouched) when the tracker needs room first, for the caller to finish."""
     status = _gate_frame(z, state, books, n, constants, costs, pairs)
     if status == _RESERVE:
-        no_rows, no_mask = np.zeros((0, HUMAN_DIM), dtype=np.float32), np.zeros(0, dtype=np.float32)
-        return status, n, next_id, z.copy().reshape(-1), labels.copy(), z.shape[0], 0, 0, no_rows, no_mask
+        return status, n, next_id, z.copy().reshape(-1), labels.copy(), z.shape[0], 0, 0
     count = _hungarian_pairs(costs, n, z.shape[0], pairs) if status == _COMPETING else status
     done = _update_and_rows(state, books, n, z, labels, pairs, count, constants, next_id, *crowd)
     return (status,) + done
@@ -466,8 +470,9 @@ def _hungarian_pairs(costs, n, k, pairs) -> int:
     """The assigned pairs within the gate of ``linear_sum_assignment`` on the gated (n, k) costs, in
     ``pairs``; returns how many.  The solver is scipy's, called back from the kernel: one round trip to
     Python instead of returning to it between the gate and the update."""
+    gated = costs[:n, :k]
     with objmode(rows="int64[:]", cols="int64[:]"):
-        rows, cols = linear_sum_assignment(costs[:n, :k])
+        rows, cols = linear_sum_assignment(gated)
     return _gated_pairs(costs, rows, cols, pairs)
 
 
@@ -508,13 +513,12 @@ def _update_and_rows(
     angle,
     track_radius,
     n_humans,
-    max_humans,
+    rows,
+    mask,
 ):
     """The tracker's update (see :func:`_update_and_select`), the confirmed tracks' crowd rows (radius
-    ``track_radius``; ``max_humans`` rows and their mask, the last two results) and
-    :class:`PerceptionInfo`'s counts."""
-    rows = np.zeros((max_humans, HUMAN_DIM), dtype=np.float32)
-    mask = np.zeros(max_humans, dtype=np.float32)
+    ``track_radius``) written to ``rows`` and ``mask`` (zeros on entry), and :class:`PerceptionInfo`'s
+    arrays packed with its counts."""
     kept, next_id, motion, books_out = _update_and_select(
         state, books, n, z, labels, pairs, count, constants, next_id
     )
@@ -530,7 +534,7 @@ def _update_and_rows(
     floats[: 2 * k] = z.reshape(-1)
     floats[2 * k :] = motion.reshape(-1)
     ints[:k], ints[k : k + c], ints[k + c :] = labels, books_out[0], books_out[2]
-    return kept, next_id, floats, ints, k, missed, false_tracks, rows, mask
+    return kept, next_id, floats, ints, k, missed, false_tracks
 
 
 @njit(cache=True)
