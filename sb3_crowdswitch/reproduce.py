@@ -3,8 +3,8 @@
 Stages (tasks of :mod:`sb3_crowdswitch.sweep`): collect the 200-episode square-crossing dataset -> train
 AWAC -> fit the flow administrators (every setting of ``zoo/hyperparams/flow.yml``: the paper's and ours) ->
 evaluate every method over the test cases of every scenario (ORCA, straight line, learning-only, the proposed
-method in each setting, random switching at the measured rate of each setting the preset's
-``random_switch_match`` names) -> tables and figures.  Every task's product is cached under ``DIR/cache`` by a
+method in each setting and in each of ``flow.yml``'s ``rules`` (triggers, nothing fitted), random switching at
+the measured rate of each setting the preset's ``random_switch_match`` names) -> tables and figures.  Every task's product is cached under ``DIR/cache`` by a
 hash of its whole configuration and its stage's code version, so a rerun (or a run resumed after an
 interruption) computes only what is missing.  Cache files load without unpickling (see
 :mod:`sb3_crowdswitch.sweep.storage`); a damaged entry is refused by name (delete it to recompute).  All
@@ -246,6 +246,7 @@ def run(
             }
             for name, (admin, _) in flows.items()
         },
+        "rules": graph.rules,
         "figures": figures,
         "timings_s": timings,
         "version": package_version(),

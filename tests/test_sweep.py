@@ -62,8 +62,11 @@ def test_graph_dependencies_and_shared_rule_based_tasks(tiny):
     position = {key: i for i, key in enumerate(graph.tasks)}
     for key, task in graph.tasks.items():  # topological: every dependency comes first
         assert all(position[d] < position[key] for d in task.deps)
-    # 1 dataset, 2 AWAC, 2 x 2 flows, per scenario 2 rule-based + 2 seeds x (learning, 2 proposed, random)
-    assert len(graph.tasks) == 1 + 2 + 4 + 2 * (2 + 2 * 4)
+    # 1 dataset, 2 AWAC, 2 x 2 flows, per scenario 2 rule-based + 2 seeds x (learning, 2 proposed, the
+    # clearance rule, random)
+    assert len(graph.tasks) == 1 + 2 + 4 + 2 * (2 + 2 * 5)
+    rule = graph.tasks[graph.evals[0, "circle_crossing", "proposed (clearance)"]]
+    assert rule.deps == (graph.awac[0],) and rule.params["rule"]["administrator"] == "none"
     assert graph.evals[0, "circle_crossing", "ORCA"] == graph.evals[1, "circle_crossing", "ORCA"]
     assert graph.evals[0, "circle_crossing", "learning"] != graph.evals[1, "circle_crossing", "learning"]
 
@@ -96,6 +99,37 @@ def test_cache_keys_follow_the_whole_configuration(tiny, monkeypatch):
     )
     code = _keys(tiny)
     assert code[(*cell, "ORCA")] != base[(*cell, "ORCA")] and code["awac", 0] == base["awac", 0]
+
+
+def test_rule_settings_are_evaluated_without_moving_other_keys(tiny, monkeypatch):
+    with_rules, without = build_graph(tiny), build_graph(dataclasses.replace(tiny, rule_settings=()))
+    assert without.rules == {} and list(with_rules.rules) == ["clearance"]
+    rule_evals = {k for k, t in with_rules.tasks.items() if "rule" in t.params}
+    assert len(rule_evals) == 2 * 2  # seeds x scenarios, and nothing fitted for them
+    assert {k: t.label for k, t in with_rules.tasks.items() if k not in rule_evals} == {
+        k: t.label for k, t in without.tasks.items()
+    }
+    assert [m.name for m in with_rules.methods][-2:] == [
+        "proposed (clearance)",
+        "random switching (paper rate)",
+    ]
+    cell = (0, "circle_crossing", "proposed (clearance)")
+    # the rule's own code and its options reach its evaluations, not the others
+    real = sweep_tasks.code_version
+    monkeypatch.setattr(
+        sweep_tasks, "code_version", lambda stage: real(stage) + ("x" if stage == "rule" else "")
+    )
+    changed = build_graph(tiny)
+    assert changed.evals[cell] != with_rules.evals[cell]
+    assert {k: v for k, v in changed.evals.items() if k != cell and k[2] != cell[2]} == {
+        k: v for k, v in with_rules.evals.items() if k != cell and k[2] != cell[2]
+    }
+    with pytest.raises(ValueError, match="rule setting"):
+        build_graph(dataclasses.replace(tiny, rule_settings=("clearence",)))
+    # random switching may copy a rule's rate
+    matched = build_graph(dataclasses.replace(tiny, random_switch_match=("clearance",)))
+    random = matched.tasks[matched.evals[0, "circle_crossing", "random switching (clearance rate)"]]
+    assert random.params["proposed"] == matched.evals[cell]
 
 
 def test_ray_missing_says_how_to_install(monkeypatch, tmp_path, capsys):

@@ -92,3 +92,129 @@ def test_make_triggers_from_a_recipe_list():
         make_triggers([{"kind": "clearance", "speed": 2.0}])
     with pytest.raises(TypeError):
         make_triggers({"kind": "clearance"})
+
+
+# --- the named rule settings of zoo/hyperparams/flow.yml ------------------------------------------------
+
+
+class Forward:
+    """A stand-in SB3 model: full speed towards the goal in every row."""
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        return np.tile(np.array([1.0, 0.0], dtype=np.float32), (len(observation["robot"]), 1)), None
+
+
+def _two_rows():
+    """Row 0: a pedestrian 1 m ahead walking at the robot; row 1: one 3 m behind walking away."""
+    near, far = _obs([(1.0, 0.0, -0.5, 0.0, 0.3)]), _obs([(-3.0, 0.0, -0.5, 0.0, 0.3)])
+    return {key: np.concatenate([near[key], far[key]]) for key in near}
+
+
+def test_clearance_setting_builds_from_the_recipe():
+    from sb3_crowdswitch import switch_setting
+    from sb3_crowdswitch.switch_settings import needs_administrator, rule_settings
+    from sb3_crowdswitch.triggers import NeverSwitch
+
+    administrator, (clearance, obstacle) = switch_setting("clearance")
+    assert isinstance(administrator, NeverSwitch) and administrator.min_dwell == 1
+    assert (clearance.horizon, clearance.margin, clearance.sensing_radius, obstacle.radius) == (
+        2.0,
+        0.1,
+        None,
+        4.0,
+    )
+    assert rule_settings()["clearance"]["administrator"] == "none" and not needs_administrator("clearance")
+    # a fitted setting is the caller's administrator, without triggers
+    fitted = object()
+    assert needs_administrator("local_ensemble") and switch_setting("local_ensemble", fitted) == (fitted, [])
+
+
+def test_switching_policy_with_the_clearance_setting():
+    from sb3_crowdswitch import SwitchingPolicy, switch_setting
+
+    administrator, triggers = switch_setting("clearance")
+    policy = SwitchingPolicy(Forward(), administrator, triggers=triggers)
+    batch = _two_rows()
+    actions, _ = policy.predict(batch)
+    assert policy.last_active.tolist() == [True, False]  # ORCA drives only where the action closes in
+    assert policy.last_triggered.tolist() == [[True, False], [False, False]]
+    np.testing.assert_array_equal(actions[1], [1.0, 0.0])
+
+
+def test_switching_shield_with_the_clearance_setting():
+    import gymnasium as gym
+
+    import crowdsim  # noqa: F401  (registers the envs)
+    from sb3_crowdswitch import SwitchingShield, switch_setting
+
+    administrator, triggers = switch_setting("clearance")
+    env = SwitchingShield(gym.make("crowdsim/CircleCrossing-v0"), administrator, triggers=triggers)
+    env.reset(seed=1000)
+    seen = []
+    for _ in range(40):  # straight through the crossing crowd: the trigger must hand over at some step
+        _, _, terminated, truncated, info = env.step(np.array([1.0, 0.0], dtype=np.float32))
+        seen.append((bool(info["shield"]["triggered"]), bool(info["shield"]["active"])))
+        if terminated or truncated:
+            break
+    assert any(t for t, _ in seen) and all(active for triggered, active in seen if triggered)
+    env.close()
+
+
+def _recipe_copy(tmp_path, monkeypatch, rules):
+    import shutil
+
+    import yaml
+
+    from sb3_crowdswitch.recipes import zoo_dir
+
+    folder = tmp_path / f"zoo{len(list(tmp_path.glob('zoo*')))}"  # a fresh copy per call
+    shutil.copytree(zoo_dir(), folder)
+    path = folder / "hyperparams" / "flow.yml"
+    recipe = yaml.safe_load(path.read_text())
+    recipe["crowdsim/SquareCrossing-v0"]["rules"] = rules
+    path.write_text(yaml.safe_dump(recipe))
+    monkeypatch.setenv("CROWDSWITCH_ZOO", str(folder))
+
+
+@pytest.mark.parametrize(
+    "rule, message",
+    [
+        ({"triggers": [{"kind": "nope"}]}, "unknown trigger kind"),
+        ({"triggers": [{"kind": "clearance", "horizon": -1.0}]}, "horizon must be"),
+        ({"triggers": [{"horizon": 1.0}]}, "needs a 'kind'"),
+        ({"triggers": {"kind": "obstacle"}}, "must be a list"),
+        ({"triggers": []}, "non-empty 'triggers'"),
+        ({"administrator": "oracle", "triggers": [{"kind": "obstacle"}]}, "administrator must be 'none'"),
+        ({"admin": "none", "triggers": [{"kind": "obstacle"}]}, "unknown key"),
+        ({"min_dwell": 0, "triggers": [{"kind": "obstacle"}]}, "min_dwell"),
+    ],
+)
+def test_bad_rule_settings_are_clear_value_errors(tmp_path, monkeypatch, rule, message):
+    from sb3_crowdswitch import switch_setting
+
+    _recipe_copy(tmp_path, monkeypatch, {"bad": rule})
+    with pytest.raises(ValueError, match=message):
+        switch_setting("bad")
+
+
+def test_unknown_settings_and_missing_administrators(tmp_path, monkeypatch):
+    from sb3_crowdswitch import switch_setting
+
+    with pytest.raises(ValueError, match="unknown switch setting 'clearence'.*clearance"):
+        switch_setting("clearence")
+    with pytest.raises(ValueError, match="needs the fitted administrator"):
+        switch_setting("paper")
+    with pytest.raises(ValueError, match="uses no administrator"):
+        switch_setting("clearance", object())
+    with pytest.raises(ValueError, match="no entry"):
+        switch_setting("clearance", env_id="crowdsim/Nowhere-v0")
+    # a rule on a fitted setting takes that setting's administrator, with its own triggers
+    _recipe_copy(
+        tmp_path, monkeypatch, {"guarded": {"administrator": "local", "triggers": [{"kind": "obstacle"}]}}
+    )
+    fitted = object()
+    administrator, (obstacle,) = switch_setting("guarded", fitted)
+    assert administrator is fitted and obstacle.radius == 4.0
+    _recipe_copy(tmp_path, monkeypatch, {"local": {"triggers": [{"kind": "obstacle"}]}})
+    with pytest.raises(ValueError, match="both as a setting and as a rule"):
+        switch_setting("local")

@@ -48,7 +48,7 @@ def _entry(cache: Cache, stage: str, key: str) -> tuple[Any, list[Episode]]:
 def seed_results(graph: Graph, cache: Cache, seed: int, keep_episodes: bool = False) -> SeedResults:
     """What the sweep stored for ``seed``."""
     out = SeedResults()
-    methods = graph.preset.methods(graph.settings)
+    methods = graph.methods
     for scenario in graph.preset.scenarios:
         results, changes, episodes = {}, {}, {}
         for method in methods:

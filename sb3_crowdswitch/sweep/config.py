@@ -67,6 +67,7 @@ class Preset:
     :param dataset_overrides: on top of the recipes' ``dataset`` blocks (AWAC and flow alike).
     :param flow_overrides: ``FlowAdministrator`` arguments on top of ``zoo/hyperparams/flow.yml``.
     :param flow_settings: the administrator settings to fit (None: all of ``flow.yml``).
+    :param rule_settings: the ``rules`` of ``flow.yml`` to evaluate (None: all of them; they fit nothing).
     :param orca: ``ORCAPolicy`` options of the ORCA method and of the switching fallback.
     :param random_switch_seeds: random-switching seeds per scenario, or ``default``.
     :param random_switch_match: settings whose measured rate random switching copies.
@@ -89,6 +90,7 @@ class Preset:
     dataset_overrides: dict = field(default_factory=dict)
     flow_overrides: dict = field(default_factory=dict)
     flow_settings: tuple[str, ...] | None = None
+    rule_settings: tuple[str, ...] | None = None
     orca: dict = field(default_factory=dict)
     random_switch_seeds: dict = field(default_factory=lambda: {"default": 1})
     random_switch_match: tuple[str, ...] = ()
@@ -130,7 +132,7 @@ class Preset:
         unknown = set(entry) - fields
         if unknown:
             raise ValueError(f"preset {name!r} has unknown key(s) {sorted(unknown)}; known: {sorted(fields)}")
-        for key in ("seeds", "flow_settings", "random_switch_match"):
+        for key in ("seeds", "flow_settings", "rule_settings", "random_switch_match"):
             if entry.get(key) is not None:
                 entry[key] = tuple(entry[key])
         if seeds is not None:
@@ -155,7 +157,8 @@ class Preset:
         return int(self.random_switch_seeds.get(scenario, self.random_switch_seeds["default"]))
 
     def methods(self, settings: list[str]) -> list[Method]:
-        """Every evaluated method, in the tables' order, for the fitted administrator ``settings``."""
+        """Every evaluated method, in the tables' order, for the administrator ``settings`` (fitted ones,
+        then rules)."""
         return (
             [Method("orca"), Method("linear"), Method("learning")]
             + [Method("proposed", s) for s in settings]
@@ -179,7 +182,7 @@ def as_preset(settings: Preset | dict[str, Any], name: str = "custom") -> Preset
     entry = {k: v for k, v in settings.items() if k in {f.name for f in dataclasses.fields(Preset)}}
     entry["scenarios"] = dict(settings["scenario_options"])
     entry["seeds"] = tuple(settings["seeds"]) if "seeds" in settings else (int(settings["train_seed"]),)
-    for key in ("flow_settings", "random_switch_match"):
+    for key in ("flow_settings", "rule_settings", "random_switch_match"):
         if entry.get(key) is not None:
             entry[key] = tuple(entry[key])
     entry.pop("name", None)

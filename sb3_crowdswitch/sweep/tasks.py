@@ -32,6 +32,8 @@ STAGE_CODE = {
     "awac": (
         "sb3_crowdswitch.awac",
         "sb3_crowdswitch.training",
+        "sb3_crowdswitch.replay",
+        "sb3_crowdswitch.dataset_files",
         "sb3_crowdswitch.extractors",
         "sb3_crowdswitch.model_files",
         "sb3_crowdswitch.model_view",
@@ -47,6 +49,13 @@ STAGE_CODE = {
     ),
 }
 STAGE_CODE["random"] = STAGE_CODE["eval"]
+#: what an evaluation of a rule setting runs on top of ``eval``'s code: its digest is one of those tasks'
+#: parameters (not ``eval``'s code list, so that the other evaluations keep their keys)
+STAGE_CODE["rule"] = (
+    "sb3_crowdswitch.switch_settings",
+    "sb3_crowdswitch.triggers",
+    "sb3_crowdswitch.flows.data",
+)
 
 
 @cache
@@ -137,6 +146,8 @@ class Graph:
 
     preset: Preset
     settings: list[str]
+    #: the rule settings evaluated (:func:`~sb3_crowdswitch.switch_settings.rule_settings`' entries)
+    rules: dict[str, dict] = field(default_factory=dict)
     tasks: dict[str, Task] = field(default_factory=dict)
     awac: dict[int, str] = field(default_factory=dict)
     flows: dict[tuple[int, str], str] = field(default_factory=dict)
@@ -147,13 +158,21 @@ class Graph:
         self.tasks.setdefault(task.key, task)
         return task.key
 
+    @property
+    def methods(self) -> list[Method]:
+        """Every evaluated method, in the tables' order (fitted settings, then rules)."""
+        return self.preset.methods([*self.settings, *self.rules])
+
     def flow_file(self, seed: int, setting: str) -> str:
         """The administrator file of ``seed`` and ``setting`` (under the cache folder)."""
         return self.tasks[self.flows[seed, setting]].outputs[0]
 
 
-def flow_recipe(preset: Preset) -> tuple[dict, list[str]]:
-    """The administrator recipe of the preset's training env and the settings the preset fits."""
+def flow_recipe(preset: Preset) -> tuple[dict, list[str], dict[str, dict]]:
+    """The administrator recipe of the preset's training env, the settings the preset fits and the rule
+    settings it evaluates."""
+    from sb3_crowdswitch.switch_settings import rule_settings
+
     recipe = load_recipe("hyperparams/flow.yml")
     if preset.train_env not in recipe:
         raise ValueError(f"zoo/hyperparams/flow.yml has no entry for {preset.train_env!r}")
@@ -164,13 +183,24 @@ def flow_recipe(preset: Preset) -> tuple[dict, list[str]]:
         raise ValueError(
             f"preset {preset.name!r} names flow setting(s) {sorted(missing)} that flow.yml lacks"
         )
-    unmatched = set(preset.random_switch_match) - set(settings)
+    known_rules = rule_settings(preset.train_env)
+    chosen = list(known_rules if preset.rule_settings is None else preset.rule_settings)
+    missing = set(chosen) - set(known_rules)
+    if missing:
+        raise ValueError(
+            f"preset {preset.name!r} names rule setting(s) {sorted(missing)} that flow.yml's rules lack"
+        )
+    rules = {name: known_rules[name] for name in chosen}
+    needs = {n: r["administrator"] for n, r in rules.items() if r["administrator"] not in ("none", *settings)}
+    if needs:
+        raise ValueError(f"preset {preset.name!r}: rule setting(s) {needs} need setting(s) it does not fit")
+    unmatched = set(preset.random_switch_match) - set(settings) - set(rules)
     if unmatched:  # before any fit: a typo in the preset should not cost the flows' training time
         raise ValueError(
             f"random_switch_match names setting(s) {sorted(unmatched)} that zoo/hyperparams/flow.yml lacks"
             " or the preset does not fit"
         )
-    return entry, settings
+    return entry, settings, rules
 
 
 def awac_recipe(preset: Preset) -> dict:
@@ -185,9 +215,9 @@ def build_graph(preset: Preset) -> Graph:
     from sb3_crowdswitch.flows.ensemble import FILE_VERSION as ENSEMBLE_FILE_VERSION
     from sb3_crowdswitch.model_files import FORMAT_VERSION as MODEL_FILE_VERSION
 
-    entry, settings = flow_recipe(preset)
+    entry, settings, rules = flow_recipe(preset)
     hyper = awac_recipe(preset)
-    graph = Graph(preset, settings)
+    graph = Graph(preset, settings, rules)
     env_id = preset.train_env
 
     def dataset(spec: dict) -> str:
@@ -245,7 +275,7 @@ def _add_evaluations(graph: Graph, scenario: str, options: dict) -> None:
     }
     for seed in preset.seeds:
         model = graph.awac[seed]
-        for method in preset.methods(graph.settings):
+        for method in graph.methods:
             if not method.per_seed:
                 graph.evals[seed, scenario, method.name] = shared[method.name]
                 continue
@@ -253,6 +283,15 @@ def _add_evaluations(graph: Graph, scenario: str, options: dict) -> None:
             params = {**base, "method": method.kind, "setting": method.setting, "model": model}
             if method.kind == "learning":
                 task = _task("eval", label, params, (model,))
+            elif method.kind == "proposed" and method.setting in graph.rules:
+                rule = graph.rules[method.setting]
+                params.update(rule=rule, rule_code=code_version("rule"), orca=orca)
+                deps: tuple[str, ...] = (model,)
+                if rule["administrator"] != "none":
+                    flow = graph.flows[seed, rule["administrator"]]
+                    params.update(flow=flow, flow_file=graph.tasks[flow].outputs[0])
+                    deps += (flow,)
+                task = _task("eval", label, params, deps)
             elif method.kind == "proposed":
                 flow = graph.flows[seed, method.setting]
                 params.update(flow=flow, flow_file=graph.tasks[flow].outputs[0], orca=orca)
@@ -362,6 +401,12 @@ def _policy(params: dict, cache: Cache):
     model = load_model(cache, params["model"])
     if kind == "learning":
         return SpaceFitted(model)
+    if "rule" in params:  # a rule setting: triggers, on a fitted administrator or none
+        from sb3_crowdswitch.switch_settings import rule_shield
+
+        flow = load_flow(cache, params["flow_file"]) if "flow_file" in params else None
+        administrator, triggers = rule_shield(params["rule"], flow, params["setting"])
+        return SwitchingPolicy(model, administrator, fallback=ORCAPolicy(**params["orca"]), triggers=triggers)
     return SwitchingPolicy(
         model, load_flow(cache, params["flow_file"]), fallback=ORCAPolicy(**params["orca"])
     )

@@ -6,7 +6,9 @@
 # summed over pedestrians, mean training threshold, memoryless); `calibrated` is our better-posed one (full NLL
 # z-statistic, 5 % false alarms, hysteresis); `local` judges the pedestrians within 4 m by the least familiar of
 # them, which gives the paper's trade-off (docs/shield.md, "a sparser switch"). An entry with `members: K` is a
-# FlowEnsemble of K such flows (seeds seed .. seed + K - 1).
+# FlowEnsemble of K such flows (seeds seed .. seed + K - 1). `rules` are named settings that fit nothing: triggers
+# (sb3_crowdswitch.triggers) on top of `administrator: none` (the triggers alone decide) or of a fitted setting;
+# sb3_crowdswitch.switch_setting(name) builds either kind for a shield (docs/shield.md, "Named settings").
 crowdsim/SquareCrossing-v0:
   dataset:
     n_episodes: 200
@@ -26,3 +28,11 @@ crowdsim/SquareCrossing-v0:
     # three `local` flows (seeds 0, 1, 2) scoring together: the fit's randomness averages out; 8 % false
     # alarms, chosen on validation cases (docs/shield.md, "FlowEnsemble")
     local_ensemble: {setting: local, members: 3, false_alarm: 0.08}
+  rules:
+    # ORCA takes the step when the proposed action, held for 2 s against constant-velocity pedestrians, leaves
+    # < 0.1 m clearance, or when a static edge is within 4 m; chosen on validation cases 5000-5499
+    # (docs/results.md, "Beyond Table II")
+    clearance:
+      administrator: none
+      min_dwell: 1
+      triggers: [{kind: clearance, horizon: 2.0, margin: 0.1}, {kind: obstacle, radius: 4.0}]
