@@ -18,6 +18,9 @@
   ``SwitchingShield(env, load_administrator(PATH))`` through rl_zoo3's own ``env_wrapper`` mechanism, as the
   innermost wrapper (the shield reads the crowd ``Dict`` observation). The same wrapper can be named in a recipe:
   ``env_wrapper: [{sb3_crowdswitch.zoo.flow_shield: {flow: path/to/flow.pt}}]``.
+- ``--shield-setting NAME`` (enjoy / record_video): the named setting of ``zoo/hyperparams/flow.yml``
+  (:func:`sb3_crowdswitch.switch_setting`); a rule such as ``clearance`` needs no ``--shield-flow``, a rule on a
+  fitted setting takes that setting's file as ``--shield-flow`` (recipe: ``{setting: clearance}``).
 
 Hooks into rl_zoo3, each set only for the duration of one command, then restored, and each the one name rl_zoo3
 reads the object through at run time (it offers no option for any of them):
@@ -47,6 +50,7 @@ Examples::
     python -m sb3_crowdswitch.zoo enjoy --algo sac --env crowdsim/SquareCrossing-v0 --shield-flow flow.pt -n 200
     python -m sb3_crowdswitch.zoo enjoy --env crowdsim/SquareCrossing-v0 --no-render -n 200
     python -m sb3_crowdswitch.zoo enjoy --env crowdsim/SquareCrossing-v0 --shield-flow flow.pt -n 200
+    python -m sb3_crowdswitch.zoo enjoy --env crowdsim/CircleCrossing-v0 --shield-setting clearance -n 200
     python -m sb3_crowdswitch.zoo record_video --env crowdsim/SquareCrossing-v0 --shield-flow flow.pt -n 100
 """
 
@@ -158,14 +162,17 @@ def _fallback(name: str) -> Fallback:
 
 def flow_shield(
     env: gym.Env,
-    flow: str,
+    flow: str | None = None,
     threshold: float | None = None,
     exit_threshold: float | None = None,
     min_dwell: int | None = None,
     fallback: str | None = None,
     verbose: int = 1,
+    setting: str | None = None,
 ) -> gym.Env:
-    """``SwitchingShield(env, load_administrator(flow), ...)`` for rl_zoo3's ``env_wrapper`` hyperparameter.
+    """``SwitchingShield(env, load_administrator(flow), ...)`` for rl_zoo3's ``env_wrapper`` hyperparameter;
+    with ``setting``, the administrator and triggers of that named setting of ``zoo/hyperparams/flow.yml``
+    (:func:`sb3_crowdswitch.switch_setting`, which takes the loaded ``flow`` where the setting needs one).
 
     rl_zoo3 builds wrappers from YAML as ``wrapper(env, **kwargs)``, so everything is a plain value here: the
     administrator is a file written by ``FlowAdministrator.save`` or ``FlowEnsemble.save`` and ``fallback`` a name
@@ -177,8 +184,14 @@ def flow_shield(
     # imported here: the shield and the flows are optional for train-only use of this module
     from sb3_crowdswitch.flows import load_administrator
     from sb3_crowdswitch.shield import SwitchingShield
+    from sb3_crowdswitch.switch_settings import switch_setting
 
-    administrator = load_administrator(flow)
+    if flow is None and setting is None:
+        raise ValueError("flow_shield needs flow= (an administrator file) or setting= (a flow.yml setting)")
+    administrator = None if flow is None else load_administrator(flow)
+    triggers = []
+    if setting is not None:
+        administrator, triggers = switch_setting(setting, administrator)
     fallback_policy = _fallback(fallback) if fallback else None
     shield = SwitchingShield(
         env,
@@ -187,6 +200,7 @@ def flow_shield(
         threshold=threshold,
         exit_threshold=exit_threshold,
         min_dwell=min_dwell,
+        triggers=triggers,
     )
     return ShieldLog(shield, verbose=verbose)
 
@@ -336,6 +350,12 @@ SHIELD_OPTIONS.add_argument(
     help="wrap the env in SwitchingShield(env, load_administrator(PATH)) (a FlowAdministrator or FlowEnsemble file)",
 )
 SHIELD_OPTIONS.add_argument(
+    "--shield-setting",
+    metavar="NAME",
+    help="shield with the named setting of zoo/hyperparams/flow.yml (e.g. clearance: triggers alone, no "
+    "--shield-flow; a fitted setting or a rule on one also needs its --shield-flow file)",
+)
+SHIELD_OPTIONS.add_argument(
     "--trust-zip",
     action="store_true",
     help="load a run's SB3 zip when no .safetensors model file lies beside it (unpickles: trusted input only)",
@@ -351,8 +371,11 @@ SHIELD_OPTIONS.add_argument(
 
 
 def _split_shield_options(args: Sequence[str]) -> tuple[dict[str, Any] | None, bool, list[str]]:
-    """Our ``--shield-*`` options as ``flow_shield`` kwargs (None without ``--shield-flow``), ``--trust-zip``,
-    and the rest."""
+    """Our ``--shield-*`` options as ``flow_shield`` kwargs (None without ``--shield-flow`` or
+    ``--shield-setting``), ``--trust-zip``, and the rest.
+
+    :raises ValueError: an unknown ``--shield-setting``, or a ``--shield-flow`` it needs and lacks (or refuses).
+    """
     if "-h" in args or "--help" in args:
         SHIELD_OPTIONS.print_help()
         print()
@@ -363,15 +386,32 @@ def _split_shield_options(args: Sequence[str]) -> tuple[dict[str, Any] | None, b
         "min_dwell": options.shield_min_dwell,
         "fallback": options.shield_fallback,
     }
-    if options.shield_flow is None:
+    if options.shield_flow is None and options.shield_setting is None:
         given = [f"--shield-{k.replace('_', '-')}" for k, v in extra.items() if v is not None]
         if given:
-            SHIELD_OPTIONS.error(f"{', '.join(given)} need(s) --shield-flow")
+            SHIELD_OPTIONS.error(f"{', '.join(given)} need(s) --shield-flow or --shield-setting")
         return None, options.trust_zip, rest
-    flow = Path(options.shield_flow).expanduser().resolve()
-    if not flow.is_file():
-        raise FileNotFoundError(f"--shield-flow: no administrator file at {str(flow)!r}")
-    return {"flow": str(flow), **{k: v for k, v in extra.items() if v is not None}}, options.trust_zip, rest
+    shield: dict[str, Any] = {}
+    if options.shield_setting is not None:
+        from sb3_crowdswitch.switch_settings import needs_administrator
+
+        needed = needs_administrator(options.shield_setting)  # an unknown name fails here, before rl_zoo3
+        if needed != (options.shield_flow is not None):
+            raise ValueError(
+                f"--shield-setting {options.shield_setting}: "
+                + (
+                    "needs its fitted administrator file as --shield-flow"
+                    if needed
+                    else "takes no --shield-flow"
+                )
+            )
+        shield["setting"] = options.shield_setting
+    if options.shield_flow is not None:
+        flow = Path(options.shield_flow).expanduser().resolve()
+        if not flow.is_file():
+            raise FileNotFoundError(f"--shield-flow: no administrator file at {str(flow)!r}")
+        shield["flow"] = str(flow)
+    return {**shield, **{k: v for k, v in extra.items() if v is not None}}, options.trust_zip, rest
 
 
 def _shield_envs(shield: dict[str, Any] | None) -> contextlib.AbstractContextManager:
@@ -446,7 +486,7 @@ USAGE = """usage: python -m sb3_crowdswitch.zoo {train,enjoy,record_video} [rl_z
 
 rl_zoo3's train / enjoy / record_video with AWAC registered (--algo awac by default), the crowdsim envs and
 zoo/hyperparams/<algo>.yml as default conf file (awac, ppo, sac, tqc). enjoy and record_video also take
---shield-flow PATH (see `python -m sb3_crowdswitch.zoo enjoy --help`).
+--shield-flow PATH and --shield-setting NAME (see `python -m sb3_crowdswitch.zoo enjoy --help`).
 """
 
 

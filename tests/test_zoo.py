@@ -132,6 +132,50 @@ def test_enjoy_shielded(run_dir, flow_file, capsys):
     assert f"threshold {threshold:.4g}" in capsys.readouterr().out
 
 
+def test_enjoy_with_the_clearance_setting(run_dir, capsys):
+    # a rule setting: no administrator file, the triggers alone hand steps to ORCA
+    base = ["enjoy", "--env", ENV_ID, "--exp-id", "1", "--no-render", "-n", "20"]
+    assert zoo.main([*base, "--shield-setting", "clearance"]) == 0
+    assert "Shield: the fallback drove" in capsys.readouterr().out
+
+
+def test_shield_setting_option(tmp_path, flow_file):
+    rest = ["--env", ENV_ID, "-n", "5"]
+    assert zoo._split_shield_options(["--shield-setting", "clearance", *rest]) == (
+        {"setting": "clearance"},
+        False,
+        rest,
+    )
+    # a fitted setting takes its administrator file as --shield-flow
+    shield, _, _ = zoo._split_shield_options(["--shield-setting", "paper", "--shield-flow", str(flow_file)])
+    assert shield == {"setting": "paper", "flow": str(flow_file.resolve())}
+    with pytest.raises(ValueError, match="unknown switch setting 'nope'"):
+        zoo._split_shield_options(["--shield-setting", "nope", *rest])
+    with pytest.raises(ValueError, match="takes no --shield-flow"):
+        zoo._split_shield_options(["--shield-setting", "clearance", "--shield-flow", str(flow_file)])
+    with pytest.raises(ValueError, match="needs its fitted administrator"):
+        zoo._split_shield_options(["--shield-setting", "local"])
+    with pytest.raises(ValueError, match="flow= .* or setting="):
+        zoo.flow_shield(gym.make(ENV_ID))
+
+
+def test_flow_shield_takes_a_named_setting():
+    from sb3_crowdswitch.triggers import NeverSwitch
+
+    env = zoo.flow_shield(gym.make("crowdsim/CircleCrossing-v0"), setting="clearance", verbose=0)
+    shield = env.env  # ShieldLog(SwitchingShield(env))
+    assert isinstance(shield.administrator, NeverSwitch) and shield.triggers.names
+    env.reset(seed=1000)
+    fired = []
+    for _ in range(40):  # straight through the crossing crowd
+        _, _, terminated, truncated, info = env.step(np.array([1.0, 0.0], dtype=np.float32))
+        fired.append(bool(info["shield"]["triggered"]))
+        if terminated or truncated:
+            break
+    assert any(fired)
+    env.close()
+
+
 def test_record_video_plain_and_shielded(run_dir, flow_file):
     base = ["record_video", "--env", ENV_ID, "--exp-id", "1", "-n", "6"]
     assert zoo.main(base) == 0
