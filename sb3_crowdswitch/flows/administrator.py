@@ -27,6 +27,7 @@ from sb3_crowdswitch.flows.data import (
     CrowdInput,
     crowd_arrays,
     dataset_states,
+    finite_states,
     graph_nodes,
     node_features,
     obstacle_distances,
@@ -231,7 +232,7 @@ class FlowAdministrator(Configured):
     def _standardised(
         self, feats: np.ndarray, valid: np.ndarray
     ) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
-        ok = (np.isfinite(feats).all(axis=2) | ~valid).all(axis=1)
+        ok = finite_states(feats, valid)
         # padded and broken rows are zeroed so nothing non-finite reaches the network (broken states score NaN)
         feats = np.where((valid & ok[:, None])[..., None], feats, 0.0).astype(np.float32)
         x, nodes = torch.from_numpy(feats), torch.from_numpy(valid)

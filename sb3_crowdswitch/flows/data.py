@@ -6,6 +6,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from crowdsim.observation import stack_observations
+
 #: the per-human observation row (crowdsim.observation)
 HUMAN_FEATURES = ("px", "py", "vx", "vy", "radius", "dist", "radius_sum")
 
@@ -52,6 +54,11 @@ def node_features(humans: np.ndarray, kind: str) -> np.ndarray:
         return np.stack([np.log(dist), np.arctan2(py, px), vx * cos + vy * sin, vy * cos - vx * sin], axis=-1)
 
 
+def finite_states(features: np.ndarray, nodes: np.ndarray) -> np.ndarray:
+    """(B,) states whose node features are finite on every node (padded rows are not looked at)."""
+    return (np.isfinite(features).all(axis=2) | ~nodes).all(axis=1)
+
+
 def graph_nodes(humans: np.ndarray, mask: np.ndarray, sensing_radius: float | None) -> np.ndarray:
     """(B, n) bool nodes of the crowd graphs: real pedestrians (``mask`` 1), within ``sensing_radius`` of the
     robot when one is set."""
@@ -68,7 +75,7 @@ def crowd_arrays(observation) -> tuple[np.ndarray, np.ndarray, bool]:
     if isinstance(observation, (list, tuple)):
         if not observation:
             raise ValueError("empty list of observations")
-        observation = {k: np.stack([o[k] for o in observation]) for k in ("humans", "mask")}
+        observation = stack_observations([{k: o[k] for k in ("humans", "mask")} for o in observation])
     if not isinstance(observation, dict) or "humans" not in observation or "mask" not in observation:
         raise TypeError("expected a crowd observation dict with 'humans' and 'mask' (before any flattening)")
     humans = np.asarray(observation["humans"], dtype=np.float32)
@@ -91,7 +98,9 @@ def obstacle_distances(observation, batch: int) -> np.ndarray:
     if isinstance(observation, (list, tuple)):
         if not all("obstacles" in o for o in observation):
             return np.full(batch, np.inf)
-        observation = {k: np.stack([o[k] for o in observation]) for k in ("obstacles", "obstacle_mask")}
+        observation = stack_observations(
+            [{k: o[k] for k in ("obstacles", "obstacle_mask")} for o in observation]
+        )
     if "obstacles" not in observation:
         return np.full(batch, np.inf)
     edges = np.asarray(observation["obstacles"], dtype=np.float64).reshape(batch, -1, 4)
@@ -112,18 +121,11 @@ def dataset_states(data) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     Minari stores T + 1 observations per episode; all of them are states the robot saw, so all are kept.
     """
     if hasattr(data, "iterate_episodes"):
-        humans, masks, groups = [], [], []
-        for k, episode in enumerate(data.iterate_episodes()):
-            obs = episode.observations
-            if not isinstance(obs, dict) or "humans" not in obs:
-                raise TypeError(
-                    "the dataset's observations are not crowd observations (Dict with 'humans', 'mask')"
-                )
-            humans.append(np.asarray(obs["humans"], dtype=np.float32))
-            masks.append(np.asarray(obs["mask"], dtype=np.float32))
-            groups.append(np.full(len(humans[-1]), k))
-        if not humans:
-            raise ValueError("the dataset has no episodes")
-        return np.concatenate(humans), np.concatenate(masks), np.concatenate(groups)
+        from sb3_crowdswitch.dataset_files import (
+            episode_observations,
+        )  # Minari's one reader, only when needed
+
+        states, groups = episode_observations(data, ("humans", "mask"))
+        return states["humans"].astype(np.float32), states["mask"].astype(np.float32), groups
     humans, mask, _ = crowd_arrays(data)
     return humans, mask, None

@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from sb3_crowdswitch.flows.config import TrainingConfig
-from sb3_crowdswitch.flows.data import dataset_states, graph_nodes, node_features
+from sb3_crowdswitch.flows.data import dataset_states, finite_states, graph_nodes, node_features
 from sb3_crowdswitch.flows.flow import GraphFlow
 
 #: ``(x (B, n, d), valid (B, n)) -> scalar loss``
@@ -39,7 +39,7 @@ def fit_states(
         groups = found
     valid = graph_nodes(humans, mask, sensing_radius)
     feats = node_features(humans, features)
-    finite = (np.isfinite(feats).all(axis=2) | ~valid).all(axis=1)
+    finite = finite_states(feats, valid)
     keep = valid.any(axis=1) & finite
     if keep.sum() < 2:
         where = "" if sensing_radius is None else f" within {sensing_radius} m of the robot"
