@@ -261,3 +261,35 @@ def test_private_ray_instance_listens_on_loopback_only():
     assert ray_sockets, "no Ray socket found"
     outside = [addr for addr in ray_sockets if not addr.rsplit(":", 1)[0].strip("[]").endswith("127.0.0.1")]
     assert not outside, f"Ray listens beyond loopback: {outside}"
+
+
+def test_local_pool_keeps_busy_threads_within_the_cores(monkeypatch):
+    # two 2-thread fits side by side on 2 cores would crawl (their threads wait for each other): the pool
+    # runs a task only while the threads already busy leave room for it
+    import threading
+    import time
+    from concurrent.futures import ThreadPoolExecutor
+    from types import SimpleNamespace
+
+    from sb3_crowdswitch.sweep import executors
+
+    lock, state = threading.Lock(), {"busy": 0, "peak": 0}
+
+    def fake_run(task, storage):
+        with lock:
+            state["busy"] += task.threads
+            state["peak"] = max(state["peak"], state["busy"])
+        time.sleep(0.05)
+        with lock:
+            state["busy"] -= task.threads
+        return {"key": task.key, "label": task.key, "computed": True, "seconds": 0.05}
+
+    monkeypatch.setattr(executors, "run_task", fake_run)
+    tasks = [
+        SimpleNamespace(key=f"t{i}", label=f"t{i}", threads=t) for i, t in enumerate([2, 1, 2, 1, 1, 2, 1])
+    ]
+    bar, failed = executors.Progress(len(tasks), 0, False), set()
+    with ThreadPoolExecutor(4) as pool:
+        executors.LocalExecutor._share_cores(pool, tasks, None, bar, failed, cores=2)
+    assert state["peak"] == 2 and not failed
+    assert sorted(r["key"] for r in bar.computed) == sorted(t.key for t in tasks)

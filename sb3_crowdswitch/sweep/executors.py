@@ -13,7 +13,7 @@ import multiprocessing
 import os
 import sys
 from collections.abc import Iterable
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from typing import Any
 
 from tqdm.auto import tqdm
@@ -112,20 +112,41 @@ class LocalExecutor:
                 if pool is None:  # spawn: no fork after torch has started its threads
                     context = multiprocessing.get_context("spawn")
                     pool = ProcessPoolExecutor(worker_count(self.workers, len(pending)), mp_context=context)
-                futures = {pool.submit(run_task, t, storage): t for t in runnable}
-                for future in as_completed(futures):
-                    task = futures[future]
-                    try:
-                        bar.finished(future.result())
-                    except Exception as error:
-                        bar.fail(task, error)
-                        failed.add(task.key)
+                self._share_cores(
+                    pool, runnable, storage, bar, failed, worker_count(self.workers, len(pending))
+                )
         finally:
             if pool is not None:
                 pool.shutdown()
             bar.close()
         bar.raise_failures()
         return bar.computed
+
+    @staticmethod
+    def _share_cores(
+        pool, tasks: list[Task], storage: Storage, bar: Progress, failed: set[str], cores: int
+    ) -> None:
+        """Run ``tasks`` in the pool with at most ``cores`` torch threads busy at once (a task takes as many as
+        it uses, as on Ray): two 2-thread fits side by side on two cores would each crawl, their threads
+        waiting for one another; a task that fits goes first, in order."""
+        queue, running, busy = list(tasks), {}, 0
+        while queue or running:
+            for task in list(queue):
+                need = min(task.threads, cores)
+                if running and busy + need > cores:
+                    continue
+                queue.remove(task)
+                running[pool.submit(run_task, task, storage)] = (task, need)
+                busy += need
+            done, _ = wait(running, return_when=FIRST_COMPLETED)
+            for future in done:
+                task, need = running.pop(future)
+                busy -= need
+                try:
+                    bar.finished(future.result())
+                except Exception as error:
+                    bar.fail(task, error)
+                    failed.add(task.key)
 
     @staticmethod
     def _one(task: Task, storage: Storage, bar: Progress, failed: set[str]) -> None:
