@@ -77,3 +77,20 @@ def test_records_table_iii_and_the_validation_choice(tmp_path):
     assert [r["cases"] for r in runs.matching("val circle *")] == [SEEDS[:2]] and not runs.matching("test *")
     assert json.loads((tmp_path / "runs" / "val_circle_linear.json").read_text())["cases"] == SEEDS[:2]
     assert run_record(rollout(LinearPolicy(), SEEDS[:1], env_kwargs=ENV), 1.5)["seconds"] == 1.5
+
+
+def test_the_clearance_setting_is_the_studied_rule(monkeypatch):
+    # flow.yml's `clearance`, as the sweep's evaluation task builds it, drives as the study's chosen rule
+    from sb3_crowdswitch.sweep import tasks
+    from sb3_crowdswitch.sweep.config import Preset
+
+    graph = tasks.build_graph(Preset.load("tiny"))
+    params = graph.tasks[graph.evals[0, "circle_crossing", "proposed (clearance)"]].params
+    monkeypatch.setattr(tasks, "load_model", lambda cache, key: LinearPolicy())
+    swept = run_method(tasks._policy(params, cache=None), SEEDS[:2], ENV)
+    studied = run_method(trigger_rule(LinearPolicy(), 2.0, 0.1, hold=1, obstacle_radius=4.0), SEEDS[:2], ENV)
+    for a, b in zip(swept, studied, strict=True):
+        np.testing.assert_array_equal(a.extras["active"], b.extras["active"])
+        np.testing.assert_array_equal(a.robot, b.robot)
+        assert a.outcome == b.outcome
+    assert np.concatenate([e.extras["active"] for e in swept]).any()  # the rule did hand steps over
