@@ -19,6 +19,7 @@ METRICS |= {"personal_space_share", "jerk", "switching_rate"}
 METHODS = {"ORCA", "Linear", "learning", "proposed (paper)", "proposed (calibrated)", "proposed (local)"}
 METHODS |= {
     "proposed (local_ensemble)",
+    "proposed (clearance)",
     "random switching (paper rate)",
     "random switching (local_ensemble rate)",
 }
