@@ -4,10 +4,14 @@ Everything the published numbers assume -- exact positions and velocities of eve
 what a robot's perception would report: :class:`PerceivedCrowd` wraps a crowdsim environment and turns its
 true crowd into the tracked crowd, in the same observation space. numpy, scipy and pymunk only (no torch).
 
-* :mod:`~crowdsim.perception.detector` -- :class:`ParametricDetector` and the ray-cast :class:`LidarDetector`;
+* :mod:`~crowdsim.perception.detector` -- :class:`ParametricDetector` (:mod:`~crowdsim.perception.parametric`)
+  and the ray-cast :class:`LidarDetector` (:mod:`~crowdsim.perception.lidar`, casting with
+  :mod:`~crowdsim.perception.raycast`, clustering with :mod:`~crowdsim.perception.clustering`);
 * :mod:`~crowdsim.perception.tracker` -- :class:`MultiObjectTracker` (Kalman + Hungarian);
 * :mod:`~crowdsim.perception.presets` -- the named levels (``none``, ``ideal``, ``paper``, ``harsh``, ``lidar``);
-* :mod:`~crowdsim.perception.wrapper` -- the gymnasium wrapper;
+* :mod:`~crowdsim.perception.wrapper` -- the gymnasium wrapper, its steps fused into one kernel call by
+  :mod:`~crowdsim.perception.fused`; what it reports, :class:`PerceptionInfo`, in
+  :mod:`~crowdsim.perception.info`;
 * :mod:`~crowdsim.perception.rollout` -- batched evaluation of a policy under perception.
 """
 

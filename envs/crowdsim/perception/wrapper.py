@@ -3,136 +3,39 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields, replace
+from dataclasses import replace
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from numba import njit, objmode
 from scipy.optimize import linear_sum_assignment
 
 from crowdsim.batch import CrowdBatch
-from crowdsim.observation import HUMAN_DIM, fill_crowd_rows
+from crowdsim.observation import HUMAN_DIM
 from crowdsim.perception.detector import (
     _NO_DRAWS,
     Detections,
     LidarDetector,
     ParametricDetector,
-    lidar_frame,
     obstacle_geometry,
     parametric_draws,
-    parametric_frame,
 )
+from crowdsim.perception.fused import (
+    _NO_PAIRS,
+    _RESERVE,
+    _assigned_update_and_rows,
+    _crowd,
+    _crowd_rows,
+    _detect_and_track,
+    _scan_and_track,
+)
+from crowdsim.perception.info import PerceptionInfo, _info, _truth_tracks
 from crowdsim.perception.presets import PerceptionConfig, perception_config
 from crowdsim.perception.tracker import (
     _COMPETING,
     MultiObjectTracker,
     Tracks,
-    _gated_pairs,
-    _predict_and_gate,
-    _update_and_select,
 )
-
-#: the fused kernel's status when the tracker needs room for the frame's detections first
-_RESERVE = -3
-_NO_PAIRS = np.zeros(0, dtype=np.int64)
-
-
-@dataclass(frozen=True, eq=False)
-class PerceptionInfo:
-    """What perception did this step (world frame), in ``info["perception"]``.
-
-    ``missed`` counts true pedestrians no confirmed track follows; ``false_tracks`` counts confirmed tracks
-    whose last detection was clutter.
-    """
-
-    detections: np.ndarray  # (K, 2)
-    detection_sources: np.ndarray  # (K,) pedestrian index, -1 for clutter
-    track_ids: np.ndarray  # (N,)
-    track_positions: np.ndarray  # (N, 2)
-    track_velocities: np.ndarray  # (N, 2)
-    track_sources: np.ndarray  # (N,)
-    missed: int
-    false_tracks: int
-
-    def __eq__(self, other: object) -> bool:
-        # value equality over the arrays (gymnasium's checker compares infos of identical resets)
-        if not isinstance(other, PerceptionInfo):
-            return NotImplemented
-        return all(np.array_equal(getattr(self, f.name), getattr(other, f.name)) for f in fields(self))
-
-    __hash__ = None
-
-    @classmethod
-    def _packed(cls, floats, ints, k, missed, false_tracks) -> PerceptionInfo:
-        """An instance whose arrays are unpacked from the fused kernel's two on first read (see
-        :func:`_update_and_rows`: ``floats`` the K detections then the confirmed tracks' [px, py, vx, vy],
-        ``ints`` the detections' sources then the tracks' ids then their sources): a step pays for two
-        arrays, not six, and reading any field gives every field as fresh arrays, as a built instance
-        holds them.  Made without the frozen dataclass's ``__init__`` (a ``object.__setattr__`` per field,
-        a noticeable share of a perceived step)."""
-        info = object.__new__(cls)
-        info.__dict__.update(_arrays=(floats, ints, k), missed=missed, false_tracks=false_tracks)
-        return info
-
-    @classmethod
-    def _of(cls, detections, detection_sources, track_ids, track_positions, track_velocities, track_sources,
-            missed, false_tracks) -> PerceptionInfo:  # fmt: skip
-        """An instance from the field values, without the frozen dataclass's ``__init__``."""
-        info = object.__new__(cls)
-        info.__dict__.update(
-            detections=detections,
-            detection_sources=detection_sources,
-            track_ids=track_ids,
-            track_positions=track_positions,
-            track_velocities=track_velocities,
-            track_sources=track_sources,
-            missed=missed,
-            false_tracks=false_tracks,
-        )
-        return info
-
-    def __getattr__(self, name: str):
-        # called only for attributes not set: the array fields of a packed instance, on first read
-        arrays = self.__dict__.get("_arrays") if name in _ARRAY_FIELDS else None
-        if arrays is None:
-            raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
-        floats, ints, k = arrays
-        c = (len(ints) - k) // 2
-        motion = floats[2 * k :].reshape(c, 4)
-        self.__dict__.update(
-            detections=floats[: 2 * k].reshape(k, 2).copy(),
-            detection_sources=ints[:k].copy(),
-            track_ids=ints[k : k + c].copy(),
-            track_positions=motion[:, :2].copy(),
-            track_velocities=motion[:, 2:].copy(),
-            track_sources=ints[k + c :].copy(),
-        )
-        del self.__dict__["_arrays"]
-        return self.__dict__[name]
-
-    @property
-    def n_detections(self) -> int:
-        return len(self.detections)
-
-    @property
-    def n_tracks(self) -> int:
-        return len(self.track_ids)
-
-
-_ARRAY_FIELDS = frozenset(
-    ("detections", "detection_sources", "track_ids", "track_positions", "track_velocities", "track_sources")
-)
-
-
-def _truth_tracks(state: dict) -> tuple[Detections, Tracks]:
-    n = len(state["human_positions"])
-    index = np.arange(n)
-    detections = Detections(state["human_positions"].copy(), index)
-    tracks = Tracks(
-        index, state["human_positions"].copy(), state["human_velocities"].copy(), np.zeros(n, np.int64), index
-    )
-    return detections, tracks
 
 
 class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
@@ -292,18 +195,19 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
         # the observation's crowd rows, filled by the kernel (fresh arrays: an observation is kept)
         rows = np.zeros((self.max_humans, HUMAN_DIM), dtype=np.float32)
         mask = np.zeros(self.max_humans, dtype=np.float32)
-        tail = (tracker._next_id, self._track_radius, rows, mask)
+        table = (*table, tracker._next_id)
+        out = (self._track_radius, rows, mask)
         if self._parametric:
             draws = parametric_draws(
                 self._rng, sim.positions.shape[1] - 1, len(self._sites), self._draw_settings
             )
-            status, *done = _detect_and_track(*world, detector._params, self._sites, draws, *table, *tail)
+            status, *done = _detect_and_track(world, table, out, detector._params, self._sites, draws)
         else:
             scene = self._episode_scene(sim.worlds[0])
             if len(self._scan_draws):
                 self._rng.random(out=self._scan_draws)
             noise, uniform = self._scan_views
-            status, *done = _scan_and_track(*world, *scene, detector._params, noise, uniform, *table, *tail)
+            status, *done = _scan_and_track(world, table, out, scene, detector._params, noise, uniform)
         if status == _RESERVE:  # no room for the detections: grow the table, then gate and finish here
             z, labels = done[2].reshape(-1, 2), done[3]  # the frame's detections, returned packed
             tracker._reserve(len(z))
@@ -375,203 +279,6 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
         return {**observation, "humans": humans, "mask": mask}
 
 
-@njit(cache=True)
-def _crowd(positions, velocities, goals, radii, track_radius, rows, mask):
-    """The crowd rows' arguments of :func:`_update_and_rows` from a single-world batch's arrays: the robot
-    (agent 0), its goal direction (libm's atan2; the sensor's heading too: the robot faces its goal), the
-    tracks' radius, the pedestrians' count and the rows to fill."""
-    robot, goal = positions[0, 0], goals[0, 0]
-    angle = math.atan2(goal[1] - robot[1], goal[0] - robot[0])
-    n_humans = positions.shape[1] - 1
-    return robot, velocities[0, 0], radii[0, 0], goal, angle, track_radius, n_humans, rows, mask
-
-
-@njit(cache=True)
-def _detect_and_track(
-    positions,
-    velocities,
-    goals,
-    radii,
-    params,
-    sites,
-    uniform,
-    state,
-    books,
-    n,
-    constants,
-    costs,
-    pairs,
-    next_id,
-    track_radius,
-    rows,
-    mask,
-):
-    """A parametric frame (:func:`parametric_frame`) of a single-world batch's arrays, then the tracker's
-    whole step with the crowd rows: see :func:`_track_unless_competing`."""
-    crowd = _crowd(positions, velocities, goals, radii, track_radius, rows, mask)
-    robot = crowd[0]
-    z, labels = parametric_frame(positions[0, 1:], robot[0], robot[1], crowd[4], params, sites, uniform)
-    return _track_unless_competing(z, labels, state, books, n, constants, costs, pairs, next_id, *crowd)
-
-
-@njit(cache=True)
-def _scan_and_track(
-    positions,
-    velocities,
-    goals,
-    agent_radii,
-    radii,
-    segments,
-    vertices,
-    normals,
-    polygons,
-    layout,
-    unit,
-    params,
-    noise,
-    uniform,
-    state,
-    books,
-    n,
-    constants,
-    costs,
-    pairs,
-    next_id,
-    track_radius,
-    rows,
-    mask,
-):
-    """A LiDAR scan (:func:`lidar_frame`; ``radii`` the world's, ``layout`` the rays' start distance, first
-    angle and spacing), then as :func:`_detect_and_track`."""
-    crowd = _crowd(positions, velocities, goals, agent_radii, track_radius, rows, mask)
-    x0, y0, heading = crowd[0][0], crowd[0][1], crowd[4]
-    obstacles = (segments, vertices, normals, polygons)
-    rays = (layout[0], heading, unit, layout[1], layout[2])
-    z, labels = lidar_frame(positions[0], radii, *obstacles, x0, y0, *rays, params, noise, uniform)
-    return _track_unless_competing(z, labels, state, books, n, constants, costs, pairs, next_id, *crowd)
-
-
-@njit(cache=True)
-def _track_unless_competing(z, labels, state, books, n, constants, costs, pairs, next_id, *crowd):
-    """(status, then :func:`_update_and_rows`'s results): the frame tracked and the rows written, the
-    Hungarian solver called from the kernel when detections compete (status ``_COMPETING``); status
-    ``_RESERVE`` (tracker untouched; the detections and their sources as the packed arrays, zero counts;
-    the rows untouched) when the tracker needs room first, for the caller to finish."""
-    status = _gate_frame(z, state, books, n, constants, costs, pairs)
-    if status == _RESERVE:
-        return status, n, next_id, z.copy().reshape(-1), labels.copy(), z.shape[0], 0, 0
-    count = _hungarian_pairs(costs, n, z.shape[0], pairs) if status == _COMPETING else status
-    done = _update_and_rows(state, books, n, z, labels, pairs, count, constants, next_id, *crowd)
-    return (status,) + done
-
-
-@njit(cache=True)
-def _hungarian_pairs(costs, n, k, pairs) -> int:
-    """The assigned pairs within the gate of ``linear_sum_assignment`` on the gated (n, k) costs, in
-    ``pairs``; returns how many.  The solver is scipy's, called back from the kernel: one round trip to
-    Python instead of returning to it between the gate and the update."""
-    gated = costs[:n, :k]
-    with objmode(rows="int64[:]", cols="int64[:]"):
-        rows, cols = linear_sum_assignment(gated)
-    return _gated_pairs(costs, rows, cols, pairs)
-
-
-@njit(cache=True)
-def _gate_frame(z, state, books, n, constants, costs, pairs) -> int:
-    """The gate's count for detections ``z``, or ``_RESERVE`` (tracker untouched) when there is no room."""
-    k = z.shape[0]
-    if n + k > state.shape[0] or n > costs.shape[0] or k > costs.shape[1]:
-        return _RESERVE
-    return _predict_and_gate(state, books, n, z, constants, costs, pairs)
-
-
-@njit(cache=True)
-def _assigned_update_and_rows(
-    status, rows, cols, costs, state, books, n, z, labels, pairs, constants, next_id, *crowd
-):
-    """:func:`_update_and_rows` after the gate (``status``: its pair count, or ``_COMPETING`` with the
-    Hungarian assignment ``rows``, ``cols`` on the gated costs, whose pairs beyond the gate are dropped)."""
-    count = _gated_pairs(costs, rows, cols, pairs) if status == _COMPETING else status
-    return _update_and_rows(state, books, n, z, labels, pairs, count, constants, next_id, *crowd)
-
-
-@njit(cache=True)
-def _update_and_rows(
-    state,
-    books,
-    n,
-    z,
-    labels,
-    pairs,
-    count,
-    constants,
-    next_id,
-    robot,
-    robot_velocity,
-    robot_radius,
-    goal,
-    angle,
-    track_radius,
-    n_humans,
-    rows,
-    mask,
-):
-    """The tracker's update (see :func:`_update_and_select`), the confirmed tracks' crowd rows (radius
-    ``track_radius``) written to ``rows`` and ``mask`` (zeros on entry), and :class:`PerceptionInfo`'s
-    arrays packed with its counts."""
-    kept, next_id, motion, books_out = _update_and_select(
-        state, books, n, z, labels, pairs, count, constants, next_id
-    )
-    radii = np.full(motion.shape[0], track_radius)
-    _crowd_rows(
-        robot, robot_velocity, robot_radius, goal, angle, motion[:, :2], motion[:, 2:], radii, rows, mask
-    )
-    missed, false_tracks = _track_counts(books_out[2], n_humans)
-    # PerceptionInfo's arrays packed into two (see PerceptionInfo._packed): one boxed array costs more
-    # than the copies that split them when they are read
-    k, c = z.shape[0], motion.shape[0]
-    floats, ints = np.empty(2 * k + 4 * c), np.empty(k + 2 * c, dtype=np.int64)
-    floats[: 2 * k] = z.reshape(-1)
-    floats[2 * k :] = motion.reshape(-1)
-    ints[:k], ints[k : k + c], ints[k + c :] = labels, books_out[0], books_out[2]
-    return kept, next_id, floats, ints, k, missed, false_tracks
-
-
-@njit(cache=True)
-def _crowd_rows(robot, robot_velocity, robot_radius, goal, angle, positions, velocities, radii, humans, mask):
-    """Fill ``humans`` and ``mask`` with the crowd's rows, the nearest ``len(humans)`` first if there are more
-    (stable order by centre distance), through the env's own row builder."""
-    rows = humans.shape[0]
-    order = np.arange(positions.shape[0])
-    if positions.shape[0] > rows:
-        distance = np.empty(positions.shape[0])
-        for i in range(positions.shape[0]):
-            distance[i] = math.hypot(positions[i, 0] - robot[0], positions[i, 1] - robot[1])
-        order = np.argsort(distance, kind="mergesort")[:rows]
-    count = order.shape[0]
-    all_positions, all_velocities = np.empty((1, 1 + count, 2)), np.empty((1, 1 + count, 2))
-    all_radii = np.empty((1, 1 + count))
-    all_positions[0, 0], all_velocities[0, 0], all_radii[0, 0] = robot, robot_velocity, robot_radius
-    for row in range(count):
-        all_positions[0, 1 + row] = positions[order[row]]
-        all_velocities[0, 1 + row] = velocities[order[row]]
-        all_radii[0, 1 + row] = radii[order[row]]
-    cos, sin = np.full(1, math.cos(angle)), np.full(1, math.sin(angle))
-    robot_row = np.empty((1, 6), dtype=np.float32)  # the env's robot row stands: only the crowd is perceived
-    fill_crowd_rows(
-        all_positions,
-        all_velocities,
-        all_radii,
-        goal.reshape(1, 2),
-        np.zeros(1),
-        cos,
-        sin,
-        robot_row,
-        humans.reshape(1, rows, humans.shape[1]),
-        mask.reshape(1, rows),
-    )
-
-
 def _single_world(base) -> bool:
     """Whether ``base`` steps a single-world :class:`~crowdsim.batch.CrowdBatch`, whose arrays the fused
     paths read in place of ``state()``'s copies."""
@@ -583,30 +290,3 @@ def _heading(state: dict) -> float:
     """The robot faces its goal (the observation's x axis): the sensor's field of view is centred there."""
     delta = state["robot_goal"] - state["robot_position"]
     return math.atan2(float(delta[1]), float(delta[0]))
-
-
-def _info(detections: Detections, tracks: Tracks, n_humans: int) -> PerceptionInfo:
-    missed, false_tracks = _track_counts(tracks.sources, n_humans)
-    return PerceptionInfo(
-        detections=detections.positions,
-        detection_sources=detections.sources,
-        track_ids=tracks.ids,
-        track_positions=tracks.positions,
-        track_velocities=tracks.velocities,
-        track_sources=tracks.sources,
-        missed=missed,
-        false_tracks=false_tracks,
-    )
-
-
-@njit(cache=True)
-def _track_counts(sources, n_humans) -> tuple[int, int]:
-    """(pedestrians no track follows, tracks whose last detection was clutter) from the tracks' sources."""
-    followed = np.zeros(n_humans, dtype=np.bool_)
-    false_tracks = 0
-    for source in sources:
-        if source < 0:
-            false_tracks += 1
-        elif source < n_humans:
-            followed[source] = True
-    return n_humans - followed.sum(), false_tracks

@@ -1,0 +1,180 @@
+"""A perceived step in one kernel call: a single-world batch's arrays detected (parametric frame or
+LiDAR scan), tracked and turned into the observation's crowd rows, the Hungarian solver called back from
+the kernel when detections compete; :class:`~crowdsim.perception.wrapper.PerceivedCrowd` runs its steps
+through :func:`_detect_and_track` and :func:`_scan_and_track`."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, objmode
+from scipy.optimize import linear_sum_assignment
+
+from crowdsim.observation import fill_crowd_rows
+from crowdsim.perception.info import _track_counts
+from crowdsim.perception.lidar import lidar_frame
+from crowdsim.perception.parametric import parametric_frame
+from crowdsim.perception.tracker import _COMPETING, _gated_pairs, _predict_and_gate, _update_and_select
+
+#: the fused kernel's status when the tracker needs room for the frame's detections first
+_RESERVE = -3
+_NO_PAIRS = np.zeros(0, dtype=np.int64)
+
+
+@njit(cache=True)
+def _crowd(positions, velocities, goals, radii, track_radius, rows, mask):
+    """The crowd rows' arguments of :func:`_update_and_rows` from a single-world batch's arrays: the robot
+    (agent 0), its goal direction (libm's atan2; the sensor's heading too: the robot faces its goal), the
+    tracks' radius, the pedestrians' count and the rows to fill."""
+    robot, goal = positions[0, 0], goals[0, 0]
+    angle = math.atan2(goal[1] - robot[1], goal[0] - robot[0])
+    n_humans = positions.shape[1] - 1
+    return robot, velocities[0, 0], radii[0, 0], goal, angle, track_radius, n_humans, rows, mask
+
+
+@njit(cache=True)
+def _detect_and_track(world, table, out, params, sites, uniform):
+    """A parametric frame (:func:`parametric_frame`) of a single-world batch's arrays ``world`` (positions,
+    velocities, goals, radii), then the tracker's whole step (``table``: its arrays, count and next id) with
+    the crowd rows (``out``: the tracks' radius, the rows and mask to fill): see
+    :func:`_track_unless_competing`."""
+    crowd = _crowd(*world, *out)
+    robot, heading = crowd[0], crowd[4]
+    z, labels = parametric_frame(world[0][0, 1:], robot[0], robot[1], heading, params, sites, uniform)
+    return _track_unless_competing(z, labels, *table, *crowd)
+
+
+@njit(cache=True)
+def _scan_and_track(world, table, out, scene, params, noise, uniform):
+    """A LiDAR scan (:func:`lidar_frame`; ``scene``: the world's radii, its obstacles' four arrays, the
+    rays' start distance, first angle and spacing, their unit vectors), then as
+    :func:`_detect_and_track`."""
+    radii, segments, vertices, normals, polygons, layout, unit = scene
+    crowd = _crowd(*world, *out)
+    robot, heading = crowd[0], crowd[4]
+    rays = (layout[0], heading, unit, layout[1], layout[2])
+    obstacles = (segments, vertices, normals, polygons)
+    z, labels = lidar_frame(world[0][0], radii, *obstacles, robot[0], robot[1], *rays, params, noise, uniform)
+    return _track_unless_competing(z, labels, *table, *crowd)
+
+
+@njit(cache=True)
+def _track_unless_competing(z, labels, state, books, n, constants, costs, pairs, next_id, *crowd):
+    """(status, then :func:`_update_and_rows`'s results): the frame tracked and the rows written, the
+    Hungarian solver called from the kernel when detections compete (status ``_COMPETING``); status
+    ``_RESERVE`` (tracker untouched; the detections and their sources as the packed arrays, zero counts;
+    the rows untouched) when the tracker needs room first, for the caller to finish."""
+    status = _gate_frame(z, state, books, n, constants, costs, pairs)
+    if status == _RESERVE:
+        return status, n, next_id, z.copy().reshape(-1), labels.copy(), z.shape[0], 0, 0
+    count = _hungarian_pairs(costs, n, z.shape[0], pairs) if status == _COMPETING else status
+    done = _update_and_rows(state, books, n, z, labels, pairs, count, constants, next_id, *crowd)
+    return (status,) + done
+
+
+@njit(cache=True)
+def _hungarian_pairs(costs, n, k, pairs) -> int:
+    """The assigned pairs within the gate of ``linear_sum_assignment`` on the gated (n, k) costs, in
+    ``pairs``; returns how many.  The solver is scipy's, called back from the kernel: one round trip to
+    Python instead of returning to it between the gate and the update."""
+    gated = costs[:n, :k]
+    with objmode(rows="int64[:]", cols="int64[:]"):
+        rows, cols = linear_sum_assignment(gated)
+    return _gated_pairs(costs, rows, cols, pairs)
+
+
+@njit(cache=True)
+def _gate_frame(z, state, books, n, constants, costs, pairs) -> int:
+    """The gate's count for detections ``z``, or ``_RESERVE`` (tracker untouched) when there is no room."""
+    k = z.shape[0]
+    if n + k > state.shape[0] or n > costs.shape[0] or k > costs.shape[1]:
+        return _RESERVE
+    return _predict_and_gate(state, books, n, z, constants, costs, pairs)
+
+
+@njit(cache=True)
+def _assigned_update_and_rows(
+    status, rows, cols, costs, state, books, n, z, labels, pairs, constants, next_id, *crowd
+):
+    """:func:`_update_and_rows` after the gate (``status``: its pair count, or ``_COMPETING`` with the
+    Hungarian assignment ``rows``, ``cols`` on the gated costs, whose pairs beyond the gate are dropped)."""
+    count = _gated_pairs(costs, rows, cols, pairs) if status == _COMPETING else status
+    return _update_and_rows(state, books, n, z, labels, pairs, count, constants, next_id, *crowd)
+
+
+@njit(cache=True)
+def _update_and_rows(
+    state,
+    books,
+    n,
+    z,
+    labels,
+    pairs,
+    count,
+    constants,
+    next_id,
+    robot,
+    robot_velocity,
+    robot_radius,
+    goal,
+    angle,
+    track_radius,
+    n_humans,
+    rows,
+    mask,
+):
+    """The tracker's update (see :func:`_update_and_select`), the confirmed tracks' crowd rows (radius
+    ``track_radius``) written to ``rows`` and ``mask`` (zeros on entry), and :class:`PerceptionInfo`'s
+    arrays packed with its counts."""
+    kept, next_id, motion, books_out = _update_and_select(
+        state, books, n, z, labels, pairs, count, constants, next_id
+    )
+    radii = np.full(motion.shape[0], track_radius)
+    _crowd_rows(
+        robot, robot_velocity, robot_radius, goal, angle, motion[:, :2], motion[:, 2:], radii, rows, mask
+    )
+    missed, false_tracks = _track_counts(books_out[2], n_humans)
+    # PerceptionInfo's arrays packed into two (see PerceptionInfo._packed): one boxed array costs more
+    # than the copies that split them when they are read
+    k, c = z.shape[0], motion.shape[0]
+    floats, ints = np.empty(2 * k + 4 * c), np.empty(k + 2 * c, dtype=np.int64)
+    floats[: 2 * k] = z.reshape(-1)
+    floats[2 * k :] = motion.reshape(-1)
+    ints[:k], ints[k : k + c], ints[k + c :] = labels, books_out[0], books_out[2]
+    return kept, next_id, floats, ints, k, missed, false_tracks
+
+
+@njit(cache=True)
+def _crowd_rows(robot, robot_velocity, robot_radius, goal, angle, positions, velocities, radii, humans, mask):
+    """Fill ``humans`` and ``mask`` with the crowd's rows, the nearest ``len(humans)`` first if there are more
+    (stable order by centre distance), through the env's own row builder."""
+    rows = humans.shape[0]
+    order = np.arange(positions.shape[0])
+    if positions.shape[0] > rows:
+        distance = np.empty(positions.shape[0])
+        for i in range(positions.shape[0]):
+            distance[i] = math.hypot(positions[i, 0] - robot[0], positions[i, 1] - robot[1])
+        order = np.argsort(distance, kind="mergesort")[:rows]
+    count = order.shape[0]
+    all_positions, all_velocities = np.empty((1, 1 + count, 2)), np.empty((1, 1 + count, 2))
+    all_radii = np.empty((1, 1 + count))
+    all_positions[0, 0], all_velocities[0, 0], all_radii[0, 0] = robot, robot_velocity, robot_radius
+    for row in range(count):
+        all_positions[0, 1 + row] = positions[order[row]]
+        all_velocities[0, 1 + row] = velocities[order[row]]
+        all_radii[0, 1 + row] = radii[order[row]]
+    cos, sin = np.full(1, math.cos(angle)), np.full(1, math.sin(angle))
+    robot_row = np.empty((1, 6), dtype=np.float32)  # the env's robot row stands: only the crowd is perceived
+    fill_crowd_rows(
+        all_positions,
+        all_velocities,
+        all_radii,
+        goal.reshape(1, 2),
+        np.zeros(1),
+        cos,
+        sin,
+        robot_row,
+        humans.reshape(1, rows, humans.shape[1]),
+        mask.reshape(1, rows),
+    )
