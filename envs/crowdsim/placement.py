@@ -32,6 +32,26 @@ def _too_close(x, y, points, radii, count, radius, discomfort):
 
 
 @njit(cache=True)
+def _put(points, radii, k, discomfort, x, y) -> bool:
+    """Write (x, y) to row ``k + 1`` of ``points`` when it is clear of rows 0..k; whether it was."""
+    if _too_close(x, y, points, radii, k + 1, radii[k + 1], discomfort):
+        return False
+    points[k + 1, 0], points[k + 1, 1] = x, y
+    return True
+
+
+@njit(cache=True)
+def _exhausted(attempt, tries, k, cursor, need, n_draws) -> int:
+    """Why try ``attempt`` of human ``k`` cannot be made: ``IMPOSSIBLE - k`` after ``tries`` tries,
+    NEED_MORE when fewer than ``need`` draws are left; 0 when it can."""
+    if attempt == tries:
+        return IMPOSSIBLE - k
+    if cursor + need > n_draws:
+        return NEED_MORE
+    return 0
+
+
+@njit(cache=True)
 def _attributes(draws, cursor, k, radii, v_prefs, randomize):
     """Radius and v_pref of human ``k`` (row ``k + 1``); the cursor after its draws, or NEED_MORE."""
     if randomize:
@@ -54,23 +74,19 @@ def place_circle(
         if cursor < 0:
             return NEED_MORE
         radius, v_pref = radii[k + 1], v_prefs[k + 1]
-        placed = False
-        for _ in range(tries):
-            if cursor + 3 > len(draws):
-                return NEED_MORE
+        for attempt in range(tries + 1):
+            status = _exhausted(attempt, tries, k, cursor, 3, len(draws))
+            if status:
+                return status
             x = circle * cos_draws[cursor] + (draws[cursor + 1] - 0.5) * v_pref
             y = circle * sin_draws[cursor] + (draws[cursor + 2] - 0.5) * v_pref
             cursor += 3
-            if not (
-                _too_close(x, y, starts, radii, k + 1, radius, discomfort)
-                or _too_close(x, y, goals, radii, k + 1, radius, discomfort)
+            # the start is checked against the goals too; its goal is its mirror image
+            if not _too_close(x, y, goals, radii, k + 1, radius, discomfort) and _put(
+                starts, radii, k, discomfort, x, y
             ):
-                starts[k + 1, 0], starts[k + 1, 1] = x, y
                 goals[k + 1, 0], goals[k + 1, 1] = -x, -y
-                placed = True
                 break
-        if not placed:
-            return IMPOSSIBLE - k
     return cursor
 
 
@@ -82,23 +98,18 @@ def place_square(draws, starts, goals, radii, v_prefs, n, randomize, width, disc
         cursor = _attributes(draws, cursor, k, radii, v_prefs, randomize)
         if cursor < 0 or cursor + 1 > len(draws):
             return NEED_MORE
-        radius = radii[k + 1]
         sign = -1.0 if draws[cursor] > 0.5 else 1.0
         cursor += 1
         for side, points in ((sign, starts), (-sign, goals)):
-            placed = False
-            for _ in range(tries):
-                if cursor + 2 > len(draws):
-                    return NEED_MORE
+            for attempt in range(tries + 1):
+                status = _exhausted(attempt, tries, k, cursor, 2, len(draws))
+                if status:
+                    return status
                 x = draws[cursor] * width * 0.5 * side
                 y = (draws[cursor + 1] - 0.5) * width
                 cursor += 2
-                if not _too_close(x, y, points, radii, k + 1, radius, discomfort):
-                    points[k + 1, 0], points[k + 1, 1] = x, y
-                    placed = True
+                if _put(points, radii, k, discomfort, x, y):
                     break
-            if not placed:
-                return IMPOSSIBLE - k
     return cursor
 
 
@@ -114,23 +125,18 @@ def place_corridor(draws, starts, goals, radii, v_prefs, n, randomize, width, le
         radius = radii[k + 1]
         lateral = width / 2 - radius - 0.05
         direction = 1.0 if k % 2 == 0 else -1.0
-        placed = False
-        for _ in range(tries):
-            if cursor + 4 > len(draws):
-                return NEED_MORE
+        for attempt in range(tries + 1):
+            status = _exhausted(attempt, tries, k, cursor, 4, len(draws))
+            if status:
+                return status
             x0 = (draws[cursor] * 2 - 1) * lateral
             y0 = -direction * draws[cursor + 1] * half_l
             x1 = (draws[cursor + 2] * 2 - 1) * lateral
             y1 = direction * (half_l - draws[cursor + 3] * 3.0)
             cursor += 4
-            if not (
-                _too_close(x0, y0, starts, radii, k + 1, radius, discomfort)
-                or _too_close(x1, y1, goals, radii, k + 1, radius, discomfort)
+            if not _too_close(x1, y1, goals, radii, k + 1, radius, discomfort) and _put(
+                starts, radii, k, discomfort, x0, y0
             ):
-                starts[k + 1, 0], starts[k + 1, 1] = x0, y0
                 goals[k + 1, 0], goals[k + 1, 1] = x1, y1
-                placed = True
                 break
-        if not placed:
-            return IMPOSSIBLE - k
     return cursor
