@@ -22,8 +22,9 @@ import torch
 
 import crowdsim
 from sb3_crowdswitch.online_models import FORMAT_VERSION, load_online_model
-from sb3_crowdswitch.recipes import load_recipe, zoo_dir
+from sb3_crowdswitch.recipes import zoo_dir
 from sb3_crowdswitch.sweep.storage import Cache
+from sb3_crowdswitch.training import hyperparams_entry
 
 ONLINE_ALGOS = ("ppo", "sac", "tqc")
 MONITOR_WINDOW = 100  # episodes in the reported training success and the curves' moving average
@@ -40,12 +41,7 @@ class Agent(NamedTuple):
 
 def online_recipe(algo: str, env_id: str) -> dict:
     """The recipe entry of ``algo`` for ``env_id`` (``zoo/hyperparams/<algo>.yml``), checked."""
-    if algo not in ONLINE_ALGOS:
-        raise ValueError(f"unknown online algorithm {algo!r}; known: {ONLINE_ALGOS}")
-    recipe = load_recipe(f"hyperparams/{algo}.yml")
-    if env_id not in recipe:
-        raise ValueError(f"zoo/hyperparams/{algo}.yml has no entry for {env_id!r}")
-    hyper = recipe[env_id]
+    hyper = hyperparams_entry(algo, env_id, ONLINE_ALGOS, what="online algorithm")
     if not isinstance(hyper, dict) or hyper.get("policy") != "MultiInputPolicy":
         raise ValueError(f"zoo/hyperparams/{algo}.yml: {env_id!r} needs policy: MultiInputPolicy (Dict obs)")
     steps = hyper.get("n_timesteps")

@@ -8,7 +8,9 @@ command-line face of it; ``python -m sb3_crowdswitch.zoo`` runs the same recipe 
 from __future__ import annotations
 
 import time
+from collections.abc import Iterable
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import minari
@@ -26,14 +28,23 @@ ALGOS = {"awac": AWAC}
 RECIPE_ONLY = ("n_timesteps", "dataset", "policy", "n_envs", "normalize", "env_wrapper")
 
 
-def algo_recipe(algo: str, env_id: str) -> dict:
-    """The hyperparameters of ``algo`` for ``env_id`` from ``zoo/hyperparams/<algo>.yml``."""
-    if algo not in ALGOS:
-        raise ValueError(f"unknown algorithm {algo!r}; known: {sorted(ALGOS)}")
+def hyperparams_entry(algo: str, env_id: str, known: Iterable[str], what: str = "algorithm") -> Any:
+    """The entry of ``env_id`` in ``zoo/hyperparams/<algo>.yml``, for an ``algo`` among ``known``.
+
+    :param what: how the error calls an unknown ``algo``.
+    :raises ValueError: for an ``algo`` not in ``known``, or a file without an entry for ``env_id``.
+    """
+    if algo not in known:
+        raise ValueError(f"unknown {what} {algo!r}; known: {sorted(known)}")
     recipe = load_recipe(f"hyperparams/{algo}.yml")
     if env_id not in recipe:
         raise ValueError(f"zoo/hyperparams/{algo}.yml has no entry for {env_id!r}; entries: {sorted(recipe)}")
-    return dict(recipe[env_id])
+    return recipe[env_id]
+
+
+def algo_recipe(algo: str, env_id: str) -> dict:
+    """The hyperparameters of ``algo`` for ``env_id`` from ``zoo/hyperparams/<algo>.yml``."""
+    return dict(hyperparams_entry(algo, env_id, ALGOS))
 
 
 def recipe_dataset(env_id: str, spec: dict, progress: bool = False) -> minari.MinariDataset:
