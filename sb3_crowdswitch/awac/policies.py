@@ -403,7 +403,10 @@ class MultiInputPolicy(AWACPolicy):
 
     The default features extractor is :class:`~sb3_crowdswitch.extractors.RelationalGraphExtractor` on the crowd
     observation space (see :func:`~sb3_crowdswitch.extractors.is_crowd_observation_space`) and SB3's
-    ``CombinedExtractor`` on any other Dict space. Parameters are those of :class:`AWACPolicy`.
+    ``CombinedExtractor`` on any other Dict space.
+
+    :param features_extractor_class: Features extractor to use; None picks it from the observation space.
+    :param kwargs: The other parameters of :class:`AWACPolicy`, by keyword.
     """
 
     def __init__(
@@ -411,16 +414,8 @@ class MultiInputPolicy(AWACPolicy):
         observation_space: spaces.Dict,
         action_space: spaces.Box,
         lr_schedule: Schedule,
-        net_arch: list[int] | dict[str, list[int]] | None = None,
-        activation_fn: type[nn.Module] = nn.ReLU,
-        log_std_min: float = LOG_STD_MIN,
-        log_std_max: float = LOG_STD_MAX,
         features_extractor_class: type[BaseFeaturesExtractor] | None = None,
-        features_extractor_kwargs: dict[str, Any] | None = None,
-        normalize_images: bool = True,
-        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
-        optimizer_kwargs: dict[str, Any] | None = None,
-        n_critics: int = 2,
+        **kwargs: Any,
     ) -> None:
         if features_extractor_class is None:
             crowd = is_crowd_observation_space(observation_space)
@@ -429,14 +424,6 @@ class MultiInputPolicy(AWACPolicy):
             observation_space,
             action_space,
             lr_schedule,
-            net_arch=net_arch,
-            activation_fn=activation_fn,
-            log_std_min=log_std_min,
-            log_std_max=log_std_max,
             features_extractor_class=features_extractor_class,
-            features_extractor_kwargs=features_extractor_kwargs,
-            normalize_images=normalize_images,
-            optimizer_class=optimizer_class,
-            optimizer_kwargs=optimizer_kwargs,
-            n_critics=n_critics,
+            **kwargs,
         )
