@@ -80,36 +80,29 @@ class PerceptionConfig:
         return replace(self, detector=detector, tracker=tracker, **{k: params[k] for k in own & set(params)})
 
 
+def _confirming(measurement_std: float) -> TrackerConfig:
+    """The tracker of the detecting levels: three hits confirm a track, four misses drop it.
+
+    :param measurement_std: the detector's position noise (m), as the tracker models it.
+    """
+    return TrackerConfig(measurement_std=measurement_std, birth_hits=3, death_misses=4)
+
+
+def _parametric(std, miss_prob, clutter_rate, sites, site_prob, max_range, fov_deg) -> PerceptionConfig:
+    """A :class:`ParametricDetector` level (its fields in order, ``std`` its ``position_std``), tracked by
+    :func:`_confirming` with the detector's own noise."""
+    detector = ParametricDetector(std, miss_prob, clutter_rate, sites, site_prob, max_range, fov_deg)
+    return PerceptionConfig(detector, _confirming(std))
+
+
 PRESETS: dict[str, PerceptionConfig] = {
     "none": PerceptionConfig(),
     "ideal": PerceptionConfig(ParametricDetector(), TrackerConfig(measurement_std=0.05)),
-    "paper": PerceptionConfig(
-        ParametricDetector(
-            position_std=0.1,
-            miss_prob=0.1,
-            clutter_rate=1.0,
-            static_clutter=4,
-            static_clutter_prob=0.5,
-            max_range=8.0,
-            fov_deg=270.0,
-        ),
-        TrackerConfig(measurement_std=0.1, birth_hits=3, death_misses=4),
-    ),
-    "harsh": PerceptionConfig(
-        ParametricDetector(
-            position_std=0.25,
-            miss_prob=0.3,
-            clutter_rate=3.0,
-            static_clutter=6,
-            static_clutter_prob=0.6,
-            max_range=6.0,
-            fov_deg=180.0,
-        ),
-        TrackerConfig(measurement_std=0.25, birth_hits=3, death_misses=4),
-    ),
+    # std, misses, clutter per frame, clutter sites, their firing probability, range, field of view
+    "paper": _parametric(0.1, 0.1, 1.0, 4, 0.5, 8.0, 270.0),
+    "harsh": _parametric(0.25, 0.3, 3.0, 6, 0.6, 6.0, 180.0),
     "lidar": PerceptionConfig(
-        LidarDetector(n_rays=360, max_range=10.0, fov_deg=270.0, range_std=0.02),
-        TrackerConfig(measurement_std=0.1, birth_hits=3, death_misses=4),
+        LidarDetector(n_rays=360, max_range=10.0, fov_deg=270.0, range_std=0.02), _confirming(0.1)
     ),
 }
 
