@@ -28,6 +28,38 @@ class Detections(NamedTuple):
         return Detections(np.zeros((0, 2)), np.zeros(0, dtype=np.int64))
 
 
+class Detector:
+    """What :class:`~crowdsim.perception.wrapper.PerceivedCrowd` calls on a detector; a detector defines
+    ``_frame`` (the arguments of :meth:`detect`, the heading a float) returning positions and sources."""
+
+    def start(self, rng: np.random.Generator, robot_position: np.ndarray, heading: float) -> np.ndarray:
+        """This episode's persistent clutter sites (world frame, (S, 2)); none unless the detector draws some."""
+        return np.zeros((0, 2))
+
+    def detect(
+        self,
+        rng: np.random.Generator,
+        robot_position: np.ndarray,
+        heading: float,
+        human_positions: np.ndarray,
+        sites: np.ndarray,
+        world=None,
+    ) -> Detections:
+        """One frame of detections.
+
+        :param rng: the perception's generator (all randomness is drawn from it).
+        :param robot_position: (2,) sensor position (world frame).
+        :param heading: sensor heading (rad).
+        :param human_positions: (n, 2) true pedestrian positions.
+        :param sites: (S, 2) this episode's persistent clutter sites (from :meth:`start`).
+        :param world: the pymunk world, whose agent 0 is the robot (the LiDAR casts in it).
+        """
+        return Detections(*self._frame(rng, robot_position, float(heading), human_positions, sites, world))
+
+    def _frame(self, rng, robot_position, heading, human_positions, sites, world) -> tuple:
+        raise NotImplementedError
+
+
 def _check_probability(name: str, value: float) -> float:
     value = float(value)
     if not 0.0 <= value <= 1.0:

@@ -12,7 +12,7 @@ This module gathers them under one import path; each lives in its own module:
 * :mod:`~crowdsim.perception.detections` -- :class:`Detections`, what both report.
 """
 
-from crowdsim.perception.detections import _NO_DRAWS, Detections
+from crowdsim.perception.detections import _NO_DRAWS, Detections, Detector
 from crowdsim.perception.lidar import _RAY_START_MARGIN, LidarDetector, lidar_draws, lidar_frame
 from crowdsim.perception.parametric import ParametricDetector, in_view, parametric_draws, parametric_frame
 from crowdsim.perception.raycast import (
@@ -29,6 +29,7 @@ __all__ = [
     "_RAY_START_MARGIN",
     "_SENSOR_FILTER",
     "Detections",
+    "Detector",
     "LidarDetector",
     "ObstacleGeometry",
     "ParametricDetector",

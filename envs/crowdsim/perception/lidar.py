@@ -18,7 +18,7 @@ from numba import njit
 from crowdsim.perception.clustering import _people
 from crowdsim.perception.detections import (
     _NO_DRAWS,
-    Detections,
+    Detector,
     _box_muller,
     _check_fov,
     _check_non_negative,
@@ -47,23 +47,11 @@ def lidar_draws(
 
 
 @njit(cache=True)
-def _scan(
-    centers,
-    radii,
-    segments,
-    vertices,
-    normals,
-    polygons,
-    x0,
-    y0,
-    start_dist,
-    heading,
-    unit,
-    first,
-    step,
-    max_range,
-):
-    """The noiseless scan of :meth:`LidarDetector.scene`'s arguments: ranges, hits, the rays' cos, sin."""
+def _scan(scene, max_range):
+    """The noiseless scan of :meth:`LidarDetector.scene` (a tuple): ranges, hits, the rays' cos, sin."""
+    centers, radii, segments, vertices, normals, polygons, x0, y0, start_dist, heading, unit, first, step = (
+        scene
+    )
     cos, sin = _directions(unit, heading)
     layout = (heading + first, step)
     obstacles = (segments, vertices, normals, polygons)
@@ -117,7 +105,7 @@ def lidar_frame(
     )
     min_points, min_width, max_width, person_radius = int(params[5]), params[6], params[7], params[8]
     scene = (centers, radii, segments, vertices, normals, polygons, x0, y0, start, heading, unit, first, step)
-    ranges, hits, cos, sin = _scan(*scene, max_range)
+    ranges, hits, cos, sin = _scan(scene, max_range)
     if range_std > 0:
         _add_noise(ranges, noise, range_std)
     positions, sources = _people(
@@ -130,7 +118,7 @@ def lidar_frame(
 
 
 @dataclass(frozen=True)
-class LidarDetector:
+class LidarDetector(Detector):
     """A planar LiDAR whose returns are clustered into person detections.
 
     :param n_rays: rays per scan, evenly spread over the field of view.
@@ -193,10 +181,6 @@ class LidarDetector:
         params.flags.writeable = False
         object.__setattr__(self, "_params", params)
 
-    def start(self, rng: np.random.Generator, robot_position: np.ndarray, heading: float) -> np.ndarray:
-        """No per-episode state: clutter comes from the map."""
-        return np.zeros((0, 2))
-
     def ray_angles(self, heading: float) -> np.ndarray:
         """World-frame directions of the scan's rays, in scan order."""
         return heading - self._ray_shift + self._ray_offsets
@@ -236,26 +220,18 @@ class LidarDetector:
         and misses; ray angles (R,)). The robot is agent 0 and its own disc is never reported.  Ranges are
         pymunk's (``segment_query_first`` in the world's space along :meth:`ray_directions`, ray by ray)
         plus the noise of :meth:`draws`."""
-        ranges, hits, _, _ = _scan(*self.scene(world, heading), self.max_range)
+        ranges, hits, _, _ = _scan(self.scene(world, heading), self.max_range)
         noise, _ = self.draws(rng)
         if self.range_std > 0:
             _add_noise(ranges, noise, self.range_std)
         return ranges, hits, self.ray_angles(heading)
 
-    def detect(
-        self,
-        rng: np.random.Generator,
-        robot_position: np.ndarray,
-        heading: float,
-        human_positions: np.ndarray,
-        sites: np.ndarray,
-        world=None,
-    ) -> Detections:
-        """One scan's person detections (see :meth:`ParametricDetector.detect` for the arguments); needs
-        the pymunk ``world``, whose agent 0 is the robot."""
+    def _frame(self, rng, robot_position, heading, human_positions, sites, world) -> tuple:
+        """One scan's person detections; needs the pymunk ``world``, whose agent 0 is the robot (clutter
+        comes from its map: no per-episode sites)."""
         if world is None:
             raise ValueError("the LiDAR detector casts rays in the world: pass world=env.unwrapped.world")
-        return Detections(*lidar_frame(*self.scene(world, heading), self.params, *self.draws(rng)))
+        return lidar_frame(*self.scene(world, heading), self.params, *self.draws(rng))
 
     @property
     def params(self) -> np.ndarray:

@@ -18,7 +18,7 @@ from numba import njit
 
 from crowdsim.perception.detections import (
     _NO_DRAWS,
-    Detections,
+    Detector,
     _box_muller,
     _check_fov,
     _check_non_negative,
@@ -125,7 +125,7 @@ def _sample_sector(rng: np.random.Generator, count: int, max_range: float, fov_d
 
 
 @dataclass(frozen=True)
-class ParametricDetector:
+class ParametricDetector(Detector):
     """Detections drawn from a noise model around the true positions.
 
     :param position_std: standard deviation of the Gaussian position noise per axis (m).
@@ -171,26 +171,10 @@ class ParametricDetector:
         offsets = _sample_sector(rng, int(self.static_clutter), self.max_range, 360.0)
         return np.asarray(robot_position, dtype=np.float64) + offsets
 
-    def detect(
-        self,
-        rng: np.random.Generator,
-        robot_position: np.ndarray,
-        heading: float,
-        human_positions: np.ndarray,
-        sites: np.ndarray,
-        world=None,
-    ) -> Detections:
-        """One frame of detections.
-
-        :param rng: the perception's generator (all randomness is drawn from it).
-        :param robot_position: (2,) sensor position (world frame).
-        :param heading: sensor heading (rad).
-        :param human_positions: (n, 2) true pedestrian positions.
-        :param sites: (S, 2) this episode's persistent clutter sites (from :meth:`start`).
-        :param world: unused (the LiDAR needs it); accepted so both detectors share one call.
-        """
+    def _frame(self, rng, robot_position, heading, human_positions, sites, world) -> tuple:
+        """One frame of detections (``world`` unused: the LiDAR needs it)."""
         humans = np.ascontiguousarray(human_positions, dtype=np.float64).reshape(-1, 2)
         sites = np.ascontiguousarray(sites, dtype=np.float64).reshape(-1, 2)
         x0, y0 = float(robot_position[0]), float(robot_position[1])
         draws = parametric_draws(rng, len(humans), len(sites), self._params)
-        return Detections(*parametric_frame(humans, x0, y0, float(heading), self._params, sites, draws))
+        return parametric_frame(humans, x0, y0, heading, self._params, sites, draws)
