@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from typing import Any
 
 import torch
 from torch import nn
@@ -43,23 +44,11 @@ class GraphFlow(nn.Module):
 
     :param dim: features per node.
     :param depth: number of blocks (2 couplings each).
-    :param hidden: conditioner width.
-    :param heads: conditioner attention heads.
-    :param conv_layers: GATv2 layers per conditioner.
-    :param scale_clamp: bound on each coupling's log-scale.
-    :param share_conditioner: one GATv2 net for s and t per coupling (False: separate nets, as the paper).
+    :param coupling: every coupling's settings, by keyword: those of :class:`GATv2AffineCoupling` after its
+        mask (``hidden``, ``heads``, ``conv_layers``, ``scale_clamp``, ``share_conditioner``).
     """
 
-    def __init__(
-        self,
-        dim: int,
-        depth: int = 2,
-        hidden: int = 64,
-        heads: int = 4,
-        conv_layers: int = 1,
-        scale_clamp: float = 2.0,
-        share_conditioner: bool = True,
-    ) -> None:
+    def __init__(self, dim: int, depth: int = 2, **coupling: Any) -> None:
         super().__init__()
         if depth < 1:
             raise ValueError(f"depth must be >= 1, got {depth}")
@@ -67,9 +56,7 @@ class GraphFlow(nn.Module):
         couplings = []
         for mask in block_masks(dim, depth):
             for b in (mask, ~mask):
-                couplings.append(
-                    GATv2AffineCoupling(b, hidden, heads, conv_layers, scale_clamp, share_conditioner)
-                )
+                couplings.append(GATv2AffineCoupling(b, **coupling))
         self.couplings = nn.ModuleList(couplings)
 
     def forward(self, x: torch.Tensor, graph: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
