@@ -112,6 +112,10 @@ def administrator_config(setting: str = "calibrated", **options: Any) -> Adminis
     return AdministratorConfig.from_values(setting, {**SETTINGS[setting], **options})
 
 
+#: the NetworkConfig fields every coupling of the flow takes (GATv2AffineCoupling's settings)
+_COUPLING_SETTINGS = ("hidden", "heads", "conv_layers", "scale_clamp", "share_conditioner")
+
+
 class FlowAdministrator(Configured):
     """
     Switching administrator of Matsumoto et al. (Sec. IV.B-C): a graph normalizing flow over the pedestrians
@@ -203,15 +207,8 @@ class FlowAdministrator(Configured):
         # the initialisation is seeded without touching the global RNG of the caller
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.training.seed)
-            flow = GraphFlow(
-                len(self.feature_names),
-                depth=network.depth,
-                hidden=network.hidden,
-                heads=network.heads,
-                conv_layers=network.conv_layers,
-                scale_clamp=network.scale_clamp,
-                share_conditioner=network.share_conditioner,
-            )
+            coupling = {name: getattr(network, name) for name in _COUPLING_SETTINGS}
+            flow = GraphFlow(len(self.feature_names), depth=network.depth, **coupling)
         return flow.to(self.device).eval()
 
     def _setup_tensors(self) -> None:
