@@ -857,3 +857,20 @@ def test_multi_step_trajectory_matches_rvo2():
         ours_p = ours_p + 0.25 * ours_v
     rvo_p = np.array([sim.get_agent_position(i).to_tuple() for i in range(n)])
     np.testing.assert_allclose(ours_p, rvo_p, atol=1e-4)
+
+
+def test_obstacle_tree_build_asks_for_room_instead_of_overrunning():
+    # two crossing walls: building the tree splits one of them, so a ring without spare room is too small
+    from crowdsim.orca.obstacle_tree import NEED_ROOM, build_tree, vertex_ring
+
+    walls = [np.array([[-2.0, 0.0], [2.0, 0.0]]), np.array([[0.0, -2.0], [0.0, 2.0]])]
+    points, sizes = np.concatenate(walls), np.array([2, 2])
+    tight = vertex_ring(points, sizes, 4)
+    assert build_tree(4, *tight, np.empty(4, np.int64), np.empty(4, np.int64), 32)[0] == NEED_ROOM
+    roomy = vertex_ring(points, sizes, 16)
+    left, right = np.empty(16, np.int64), np.empty(16, np.int64)
+    root, count = build_tree(4, *roomy, left, right, 32)
+    built = Obstacles(walls)
+    assert count == built.num_vertices > 4 and root == built.tree_root
+    np.testing.assert_array_equal(roomy[0][:count], built.vertices)
+    np.testing.assert_array_equal(left[:count], built.tree_left)
