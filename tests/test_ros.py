@@ -325,7 +325,7 @@ def test_node_parameter_errors(ros, policy_files):
         make(model="orca", administrator=policy_files[1], rate_hz=0.0)
     with pytest.raises(ValueError, match=r"unknown parameter\(s\) \['rate'\]"):
         make(model="orca", administrator=policy_files[1], rate=4.0)
-    with pytest.raises(FileNotFoundError, match="administrator"):
+    with pytest.raises(FileNotFoundError, match="(?i)administrator"):
         make(model="orca", administrator="/nonexistent/adm.pt")
     node = ros["add"](make(model="orca", administrator=policy_files[1]))
     result = node.set_parameters([rclpy.parameter.Parameter("rate_hz", value=10.0)])[0]
