@@ -3,10 +3,9 @@
 # policy_kwargs is evaluated by rl_zoo3 (its schema): importlib.import_module reaches our graph extractor
 # without extra --gym-packages. ProgressReward adds 1 per metre towards the goal (the sparse CrowdNav reward
 # alone is almost never reached by exploration); evaluation reads the env's own is_success.
-# Budget (15 minutes on two cores): 20,000 env steps took 232 s of CPU time on one torch thread (86 env
-# steps per CPU second; 2,525 s wall under nice -n 19 at load average 20 on the shared 2-core machine),
-# so about 4 minutes on two free cores. Deterministic success on the 500 square-crossing test cases:
-# 0.936 (seed 0; docs/agents.md).
+# Budget (15 minutes on two cores): the 20,000 env steps took 177 s wall (175 s CPU) on one torch thread
+# of the 2-core machine, with a TQC run on the other core. Deterministic success on the 500 square-crossing
+# test cases: 0.936 (seed 0; docs/agents.md).
 crowdsim/SquareCrossing-v0:
   policy: MultiInputPolicy
   n_timesteps: 20000

@@ -3,10 +3,9 @@
 # policy_kwargs is evaluated by rl_zoo3 (its schema): importlib.import_module reaches our graph extractor
 # without extra --gym-packages. ProgressReward adds 1 per metre towards the goal (the sparse CrowdNav reward
 # alone is almost never reached by exploration); evaluation reads the env's own is_success.
-# Budget (15 minutes on two cores): a 6,000-step run took 87 s of CPU time on one torch thread (863 s
-# wall under nice -n 19 at load average 21 on the shared 2-core machine); at its rate after the 1,000
-# random steps the 20,000 steps take about 300 s of CPU time (at most 330 s), about 5 minutes on two free
-# cores. Deterministic success on the 500 square-crossing test cases: 0.954 (seed 0; docs/agents.md).
+# Budget (15 minutes on two cores): the 20,000 env steps took 245 s wall (228 s CPU) on one torch thread
+# of the 2-core machine, with a SAC run on the other core. Deterministic success on the 500 square-crossing
+# test cases: 0.954 (seed 0; docs/agents.md).
 crowdsim/SquareCrossing-v0:
   policy: MultiInputPolicy
   n_timesteps: 20000
