@@ -85,13 +85,29 @@ class Scenario:
         """
         robot_start = np.array([0.0, -self.robot_distance])
         robot_goal = np.array([0.0, self.robot_distance])
-        if draw_ahead and self._compiled():
-            return self._generate_compiled(rng, n_humans, robot, human, randomize_attributes)
+        place = self._humans_compiled if draw_ahead and self._compiled() else self._humans_python
+        starts, goals, radii, v_prefs = place(
+            rng, robot_start, robot_goal, n_humans, robot, human, randomize_attributes
+        )
+        return Layout(
+            robot_start=robot_start,
+            robot_goal=robot_goal,
+            robot_radius=robot.radius,
+            robot_v_pref=robot.v_pref,
+            human_starts=starts,
+            human_goals=goals,
+            human_radii=radii,
+            human_v_prefs=v_prefs,
+            obstacles=self.obstacles(),
+        )
+
+    def _humans_python(self, rng, robot_start, robot_goal, n_humans, robot, human, randomize):
+        """Human starts, goals, radii and v_prefs, drawn one call at a time (CrowdNav's order)."""
         placed = _Placed(robot_start, robot_goal, robot.radius, n_humans)
         radii, v_prefs = [], []
         for k in range(n_humans):
             radius, v_pref = human.radius, human.v_pref
-            if randomize_attributes:
+            if randomize:
                 # CrowdNav's Agent.sample_random_attributes, drawn before the position (same order)
                 v_pref = rng.uniform(0.5, 1.5)
                 radius = rng.uniform(0.3, 0.5)
@@ -99,16 +115,11 @@ class Scenario:
             placed.add(start, goal, radius)
             radii.append(radius)
             v_prefs.append(v_pref)
-        return Layout(
-            robot_start=robot_start,
-            robot_goal=robot_goal,
-            robot_radius=robot.radius,
-            robot_v_pref=robot.v_pref,
-            human_starts=placed.starts[1:].copy(),
-            human_goals=placed.goals[1:].copy(),
-            human_radii=np.asarray(radii, dtype=np.float64),
-            human_v_prefs=np.asarray(v_prefs, dtype=np.float64),
-            obstacles=self.obstacles(),
+        return (
+            placed.starts[1:].copy(),
+            placed.goals[1:].copy(),
+            np.asarray(radii, dtype=np.float64),
+            np.asarray(v_prefs, dtype=np.float64),
         )
 
     def _place_human(
@@ -126,11 +137,10 @@ class Scenario:
         """Run the compiled placement on ``draws``: draws used, or a ``crowdsim.placement`` code."""
         raise NotImplementedError
 
-    def _generate_compiled(
-        self, rng: np.random.RandomState, n_humans: int, robot: AgentSpec, human: AgentSpec, randomize: bool
-    ) -> Layout:
+    def _humans_compiled(self, rng, robot_start, robot_goal, n_humans, robot, human, randomize):
+        """:meth:`_humans_python`'s arrays from the compiled placement on values drawn ahead from ``rng``."""
         starts, goals = np.empty((1 + n_humans, 2)), np.empty((1 + n_humans, 2))
-        starts[0], goals[0] = (0.0, -self.robot_distance), (0.0, self.robot_distance)
+        starts[0], goals[0] = robot_start, robot_goal
         radii, v_prefs = (
             np.full(1 + n_humans, float(human.radius)),
             np.full(1 + n_humans, float(human.v_pref)),
@@ -141,17 +151,7 @@ class Scenario:
             if used != placement.NEED_MORE:
                 raise _impossible(self, placement.IMPOSSIBLE - used)
             draws = np.concatenate([draws, rng.random_sample(len(draws))])  # the same stream, continued
-        return Layout(
-            robot_start=starts[0].copy(),
-            robot_goal=goals[0].copy(),
-            robot_radius=robot.radius,
-            robot_v_pref=robot.v_pref,
-            human_starts=starts[1:],
-            human_goals=goals[1:],
-            human_radii=radii[1:],
-            human_v_prefs=v_prefs[1:],
-            obstacles=self.obstacles(),
-        )
+        return starts[1:], goals[1:], radii[1:], v_prefs[1:]
 
     def __repr__(self) -> str:
         fields = ", ".join(f"{k}={v!r}" for k, v in vars(self).items())
