@@ -82,13 +82,7 @@ class ORCAPolicy:
         ok = finite_rows(obs) & _physical_rows(robot, humans, mask)
         if "obstacles" not in obs or not (obs["obstacle_mask"] > 0.5).any():
             # one compiled call; the settings were checked at construction, the rows just now
-            params, max_neighbors = orca.kernel_settings(
-                self.time_step,
-                self.time_horizon,
-                self.neighbor_dist,
-                self.max_neighbors,
-                self.time_horizon_obst,
-            )
+            params, max_neighbors = orca.kernel_settings(**self._orca_settings())
             pad = ORCA_RADIUS_PADDING + self.safety_space
             actions = _free_robot_actions(
                 robot, humans, mask, ok, pad, self.human_max_speed, params, max_neighbors, _NO_OBSTACLES
@@ -105,15 +99,18 @@ class ORCAPolicy:
         positions, velocities, radii, pref, max_speeds, mask, update = _robot_problem(
             obs["robot"], obs["humans"], obs["mask"], pad, self.human_max_speed
         )
-        kwargs = dict(
+        args = (positions, velocities, radii, pref, max_speeds)
+        return self._plan_with_obstacles(obs, args, mask, update, self._orca_settings())
+
+    def _orca_settings(self) -> dict:
+        """The ORCA settings as :func:`crowdsim.orca.solve` and :func:`crowdsim.orca.kernel_settings` take them."""
+        return dict(
             dt=self.time_step,
             time_horizon=self.time_horizon,
             neighbor_dist=self.neighbor_dist,
             max_neighbors=self.max_neighbors,
             time_horizon_obst=self.time_horizon_obst,
         )
-        args = (positions, velocities, radii, pref, max_speeds)
-        return self._plan_with_obstacles(obs, args, mask, update, kwargs)
 
     def _plan_with_obstacles(self, obs, args, mask, update, kwargs) -> np.ndarray:
         """Rows see the same static map from different robot frames. Each row is moved by a rigid motion of
