@@ -290,18 +290,11 @@ class CrowdBatch:
         for b in np.flatnonzero(active):
             hit_obstacle[b] = self.worlds[b].swept_hit(0, new_vel[b, 0] * dt)
 
-        outcome = np.empty(n_envs, dtype=np.int8)
-        hit_human = np.empty(n_envs, dtype=bool)
-        discomfort = np.empty(n_envs, dtype=bool)
-        min_dist = np.empty(n_envs)
-        rewards = np.empty(n_envs)
-        overlaps = np.empty(n_envs, dtype=np.int64)
         # judged before anyone moves; then everybody moves, also on terminal steps (CrowdNav), and time advances
-        judge_step(
-            self.positions, self.velocities, self.radii, self.goals[:, 0], new_vel, self.time, active,
-            hit_obstacle, dt, cfg.time_limit - 1, cfg.discomfort_dist, cfg.discomfort_penalty_factor,
-            cfg.reward == "crowdnav", cfg.success_reward, cfg.collision_penalty, False, outcome,
-            hit_human, discomfort, min_dist, rewards, overlaps,
+        rewards, terminated, truncated, outcome, hit_human, discomfort, min_dist, overlaps = _judged(
+            self.positions, self.velocities, self.radii, self.goals, new_vel, self.time, active, hit_obstacle, dt,
+            cfg.time_limit - 1, cfg.discomfort_dist, cfg.discomfort_penalty_factor, cfg.reward == "crowdnav",
+            cfg.success_reward, cfg.collision_penalty, False,
         )  # fmt: skip
         for b in np.flatnonzero(active):  # pymunk moves the agents (contacts with obstacles)
             world = self.worlds[b]
@@ -309,7 +302,6 @@ class CrowdBatch:
             self.velocities[b] = new_vel[b]
             contacts[b] = world.contact_counts.sum()
         np.add(self.time, dt, out=self.time, where=active)
-        terminated, truncated = _episode_ends(outcome, active)
         return StepResult(
             rewards, terminated, truncated, active, outcome, hit_human, discomfort, min_dist, self.time.copy(),
             overlaps, contacts,
@@ -378,24 +370,15 @@ def _free_step(
 ):  # fmt: skip
     """A step of a batch without static obstacles: velocities, judgement and the move, in one call; returns
     the fields of a :class:`StepResult` but the obstacle contacts (rewards ... human_overlaps)."""
-    n_envs = positions.shape[0]
     new_vel = np.empty_like(positions)
     _plan_step(
         actions, cos, sin, positions, velocities, goals, orca_radii, v_prefs, present, visible, humans_update,
         active, obstacles, params, k_max, new_vel,
     )  # fmt: skip
-    outcome = np.empty(n_envs, dtype=np.int8)
-    hit_human = np.empty(n_envs, dtype=np.bool_)
-    discomfort = np.empty(n_envs, dtype=np.bool_)
-    min_dist = np.empty(n_envs)
-    rewards = np.empty(n_envs)
-    overlaps = np.empty(n_envs, dtype=np.int64)
-    judge_step(
-        positions, velocities, radii, goals[:, 0], new_vel, time, active, np.zeros(n_envs, dtype=np.bool_), dt,
-        timeout_at, discomfort_dist, discomfort_factor, scale_by_dt, success_reward, collision_penalty, True,
-        outcome, hit_human, discomfort, min_dist, rewards, overlaps,
+    rewards, terminated, truncated, outcome, hit_human, discomfort, min_dist, overlaps = _judged(
+        positions, velocities, radii, goals, new_vel, time, active, np.zeros(positions.shape[0], dtype=np.bool_),
+        dt, timeout_at, discomfort_dist, discomfort_factor, scale_by_dt, success_reward, collision_penalty, True,
     )  # fmt: skip
-    terminated, truncated = _episode_ends(outcome, active)
     return (
         rewards,
         terminated,
@@ -408,6 +391,29 @@ def _free_step(
         time.copy(),
         overlaps,
     )
+
+
+@njit(cache=True)
+def _judged(
+    positions, velocities, radii, goals, new_vel, time, active, hit_obstacle, dt, timeout_at, discomfort_dist,
+    discomfort_factor, scale_by_dt, success_reward, collision_penalty, move,
+):  # fmt: skip
+    """:func:`~crowdsim.outcomes.judge_step` into new arrays, and the episode ends; returns ``(rewards,
+    terminated, truncated, outcome, hit_human, discomfort, min_dist, human_overlaps)``."""
+    n_envs = positions.shape[0]
+    outcome = np.empty(n_envs, dtype=np.int8)
+    hit_human = np.empty(n_envs, dtype=np.bool_)
+    discomfort = np.empty(n_envs, dtype=np.bool_)
+    min_dist = np.empty(n_envs)
+    rewards = np.empty(n_envs)
+    overlaps = np.empty(n_envs, dtype=np.int64)
+    judge_step(
+        positions, velocities, radii, goals[:, 0], new_vel, time, active, hit_obstacle, dt, timeout_at,
+        discomfort_dist, discomfort_factor, scale_by_dt, success_reward, collision_penalty, move, outcome,
+        hit_human, discomfort, min_dist, rewards, overlaps,
+    )  # fmt: skip
+    terminated, truncated = _episode_ends(outcome, active)
+    return rewards, terminated, truncated, outcome, hit_human, discomfort, min_dist, overlaps
 
 
 @njit(cache=True)
