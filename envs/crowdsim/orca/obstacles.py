@@ -80,15 +80,10 @@ class Obstacles:
             return cls([])
         if seg.ndim != 3 or seg.shape[1:] != (2, 2):
             raise ValueError(f"segments must have shape (S, 2, 2), got {seg.shape}")
-        # the checks of _checked_polygon, for all segments at once
-        if not np.isfinite(seg).all():
-            bad = int(np.flatnonzero(~np.isfinite(seg).all(axis=(1, 2)))[0])
-            raise ValueError(f"obstacle polygon {bad} has non-finite vertices")
-        flat = np.flatnonzero((seg[:, 0] == seg[:, 1]).all(axis=1))
-        if len(flat):
-            raise ValueError(
-                f"obstacle polygon {int(flat[0])} has repeated consecutive vertices (zero-length edge)"
-            )
+        # _checked_polygon's checks for all segments at once; where one fails, it names the segment
+        if not (np.isfinite(seg).all() and (seg[:, 0] != seg[:, 1]).any(axis=1).all()):
+            for k, segment in enumerate(seg):
+                _checked_polygon(k, segment)
         seg.setflags(write=False)
         obstacles = cls.__new__(cls)
         obstacles._build(list(seg))
