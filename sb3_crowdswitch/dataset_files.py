@@ -17,7 +17,7 @@ from __future__ import annotations
 import json
 import os
 import warnings
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -360,6 +360,26 @@ def episode_observations(
     if not groups:
         raise ValueError("the dataset has no episodes")
     return {key: np.concatenate(values) for key, values in parts.items()}, np.concatenate(groups)
+
+
+def recorded_episodes(dataset: minari.MinariDataset) -> Iterator[tuple[int, np.ndarray, Any]]:
+    """
+    Each episode of a dataset written by :func:`sb3_crowdswitch.datasets.collect` as ``(case seed, actions,
+    observations)``: episode ``k`` was case ``crowdswitch_seed + k``, so resetting the env with that seed and
+    stepping the actions replays it.
+
+    :raises ValueError: the dataset's metadata has no integer ``crowdswitch_seed`` (not written by ``collect``)
+    """
+    first = dataset.storage.metadata.get("crowdswitch_seed")
+    if isinstance(first, np.integer):
+        first = int(first)
+    if not isinstance(first, int) or isinstance(first, bool):
+        raise ValueError(
+            f"dataset {_dataset_reference(dataset)!r} has no integer 'crowdswitch_seed' in its metadata "
+            f"(got {first!r}): its episodes cannot be replayed case by case"
+        )
+    for k, episode in enumerate(dataset.iterate_episodes()):
+        yield first + k, np.asarray(episode.actions), episode.observations
 
 
 def prepare_new_dataset(dataset_id: str, overwrite: bool) -> None:

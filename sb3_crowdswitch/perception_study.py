@@ -39,13 +39,14 @@ from crowdsim.env import CrowdNavEnv  # noqa: E402
 from crowdsim.perception import PerceivedCrowd, perceived_rollout, perception_config  # noqa: E402
 from crowdsim.render import plot_trajectory  # noqa: E402
 from crowdsim.rollout import Episode, case_seeds  # noqa: E402
+from sb3_crowdswitch.dataset_files import recorded_episodes  # noqa: E402
 from sb3_crowdswitch.evaluation import metrics  # noqa: E402
 from sb3_crowdswitch.flows import load_administrator, make_administrator  # noqa: E402
 from sb3_crowdswitch.model_view import SpaceFitted  # noqa: E402
-from sb3_crowdswitch.recipes import load_recipe  # noqa: E402
 from sb3_crowdswitch.recipes import preset as load_preset  # noqa: E402
 from sb3_crowdswitch.reproduce import Cache, Stages, _fit_flows, _fmt, _jsonable, trained_model  # noqa: E402
 from sb3_crowdswitch.shield import RandomSwitch, SwitchingPolicy  # noqa: E402
+from sb3_crowdswitch.switch_settings import fitted_setting_hparams  # noqa: E402
 from sb3_crowdswitch.training import algo_recipe, recipe_dataset  # noqa: E402
 
 LEVELS = ("none", "ideal", "paper", "harsh", "lidar")
@@ -76,23 +77,23 @@ def perceived_dataset_states(
 ) -> tuple[PerceivedEpisodes, float]:
     """The dataset's episodes replayed through :class:`PerceivedCrowd`: what the robot would have seen.
 
-    Episode ``k`` is case ``crowdswitch_seed + k`` (as :func:`sb3_crowdswitch.datasets.collect` wrote it);
-    its recorded actions are stepped again, so the world moves as it did and only the crowd rows differ.
+    Each episode is reset to its case seed and its recorded actions are stepped again
+    (:func:`sb3_crowdswitch.dataset_files.recorded_episodes`), so the world moves as it did and only the
+    crowd rows differ.
 
     :return: the perceived episodes and the largest deviation of the replayed robot row from the recorded
         one (the check that the replay is the same episode).
     """
-    first = int(dataset.storage.metadata["crowdswitch_seed"])
     episodes, deviation = [], 0.0
     env = PerceivedCrowd(CrowdNavEnv(**env_options), level, seed=seed)
-    for k, episode in enumerate(dataset.iterate_episodes()):
-        obs, _ = env.reset(seed=first + k)
+    for case_seed, actions, recorded in recorded_episodes(dataset):
+        obs, _ = env.reset(seed=case_seed)
         steps = [obs]
-        for action in episode.actions:
+        for action in actions:
             obs, *_ = env.step(action)
             steps.append(obs)
         replayed = np.stack([s["robot"] for s in steps])
-        deviation = max(deviation, float(np.abs(replayed - episode.observations["robot"]).max()))
+        deviation = max(deviation, float(np.abs(replayed - recorded["robot"]).max()))
         episodes.append({key: np.stack([o[key] for o in steps]) for key in steps[0]})
     return PerceivedEpisodes(episodes), deviation
 
@@ -100,16 +101,11 @@ def perceived_dataset_states(
 def _perceived_flows(settings, dataset, fit_level, cache, progress) -> dict:
     """Administrators of the ``random_switch_match`` settings fitted on perceived square-crossing states."""
     env_id = settings["train_env"]
-    entry = load_recipe("hyperparams/flow.yml")[env_id]
     options = dict(crowdsim.ENV_SPECS[env_id])
     states = None
     flows = {}
     for name in settings["random_switch_match"]:
-        hparams = {
-            **entry.get("network", {}),
-            **settings.get("flow_overrides", {}),
-            **entry["settings"][name],
-        }
+        hparams = fitted_setting_hparams(name, settings.get("flow_overrides"), env_id)
         key = Cache.key("perceived-flow", hparams, dataset.spec.dataset_id, fit_level, crowdsim.__version__)
         path = cache.path(f"perceived-flow-{name}", key, ".pt")
         if path.is_file():

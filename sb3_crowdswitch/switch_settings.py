@@ -26,6 +26,7 @@ from sb3_crowdswitch.triggers import NeverSwitch, SwitchTrigger, make_triggers
 __all__ = [
     "DEFAULT_ENV",
     "RULE_KEYS",
+    "fitted_setting_hparams",
     "needs_administrator",
     "rule_settings",
     "rule_shield",
@@ -44,6 +45,21 @@ def _entry(env_id: str) -> Mapping[str, Any]:
     if env_id not in recipe:
         raise ValueError(f"zoo/{_RECIPE} has no entry for {env_id!r}; known: {sorted(recipe)}")
     return recipe[env_id]
+
+
+def fitted_setting_hparams(
+    name: str, overrides: Mapping[str, Any] | None = None, env_id: str = DEFAULT_ENV
+) -> dict[str, Any]:
+    """The administrator arguments of the fitted setting ``name``: the entry's ``network`` block, then
+    ``overrides`` (a preset's ``flow_overrides``), then the setting's own values, later ones winning.
+
+    :raises ValueError: ``name`` is not a ``settings`` entry of ``env_id``.
+    """
+    entry = _entry(env_id)
+    fitted = entry.get("settings", {})
+    if name not in fitted:
+        raise ValueError(f"zoo/{_RECIPE} [{env_id}] has no fitted setting {name!r}; known: {sorted(fitted)}")
+    return {**entry.get("network", {}), **(overrides or {}), **fitted[name]}
 
 
 def _checked_rule(name: str, rule: Any, fitted: Mapping[str, Any]) -> dict[str, Any]:

@@ -109,3 +109,19 @@ def test_episode_observations_keeps_every_stored_state_with_its_episode():
     assert np.array_equal(states["humans"], np.concatenate([e.observations["humans"] for e in episodes]))
     with pytest.raises(TypeError, match="not_a_key"):
         episode_observations(dataset, ("humans", "not_a_key"))
+
+
+def test_recorded_episodes_replay_case_by_case():
+    from sb3_crowdswitch.dataset_files import recorded_episodes
+
+    dataset = collect(ENV_ID, 2, dataset_id="test/square/replay-v0", seed=2100)
+    env = gym.make(ENV_ID)
+    for case_seed, actions, recorded in recorded_episodes(dataset):
+        obs, _ = env.reset(seed=case_seed)
+        assert np.allclose(obs["humans"], recorded["humans"][0])
+        for action in actions:
+            obs, *_ = env.step(action)
+        assert np.allclose(obs["robot"], recorded["robot"][-1], atol=1e-5)
+    dataset.storage.update_metadata({"crowdswitch_seed": "2100"})
+    with pytest.raises(ValueError, match="crowdswitch_seed"):
+        next(recorded_episodes(minari.load_dataset("test/square/replay-v0")))

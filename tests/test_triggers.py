@@ -218,3 +218,17 @@ def test_unknown_settings_and_missing_administrators(tmp_path, monkeypatch):
     _recipe_copy(tmp_path, monkeypatch, {"local": {"triggers": [{"kind": "obstacle"}]}})
     with pytest.raises(ValueError, match="both as a setting and as a rule"):
         switch_setting("local")
+
+
+def test_fitted_setting_hparams_layers_network_overrides_and_setting():
+    from sb3_crowdswitch.recipes import load_recipe
+    from sb3_crowdswitch.switch_settings import fitted_setting_hparams
+
+    entry = load_recipe("hyperparams/flow.yml")["crowdsim/SquareCrossing-v0"]
+    hparams = fitted_setting_hparams("local_ensemble", {"hidden": 8, "false_alarm": 0.5})
+    assert hparams["hidden"] == 8  # the override beats the network block
+    assert hparams["false_alarm"] == entry["settings"]["local_ensemble"]["false_alarm"]  # the setting wins
+    assert hparams["members"] == 3
+    assert set(entry["network"]) <= set(hparams)
+    with pytest.raises(ValueError, match="no fitted setting 'clearance'"):
+        fitted_setting_hparams("clearance")  # a rule fits nothing

@@ -214,6 +214,7 @@ def build_graph(preset: Preset) -> Graph:
     from sb3_crowdswitch.flows.administrator import FILE_VERSION as FLOW_FILE_VERSION
     from sb3_crowdswitch.flows.ensemble import FILE_VERSION as ENSEMBLE_FILE_VERSION
     from sb3_crowdswitch.model_files import FORMAT_VERSION as MODEL_FILE_VERSION
+    from sb3_crowdswitch.switch_settings import fitted_setting_hparams
 
     entry, settings, rules = flow_recipe(preset)
     hyper = awac_recipe(preset)
@@ -238,8 +239,7 @@ def build_graph(preset: Preset) -> Graph:
         }
         graph.awac[seed] = graph.add(_task("awac", f"awac seed {seed}", params, (awac_data,)))
         for setting in settings:
-            hparams = {**entry.get("network", {}), **preset.flow_overrides, **entry["settings"][setting]}
-            hparams["seed"] = seed
+            hparams = {**fitted_setting_hparams(setting, preset.flow_overrides, env_id), "seed": seed}
             versions = [FLOW_FILE_VERSION] + (
                 [ENSEMBLE_FILE_VERSION] if hparams.get("members", 1) > 1 else []
             )
