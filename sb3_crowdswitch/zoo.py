@@ -17,7 +17,8 @@
 - ``--shield-flow PATH`` (enjoy / record_video): every env is wrapped in
   ``SwitchingShield(env, load_administrator(PATH))`` through rl_zoo3's own ``env_wrapper`` mechanism, as the
   innermost wrapper (the shield reads the crowd ``Dict`` observation). The same wrapper can be named in a recipe:
-  ``env_wrapper: [{sb3_crowdswitch.zoo.flow_shield: {flow: path/to/flow.pt}}]``.
+  ``env_wrapper: [{sb3_crowdswitch.zoo.flow_shield: {flow: path/to/flow.pt}}]`` (the wrapper and the
+  ``--shield-*`` options live in :mod:`sb3_crowdswitch.zoo_shield`).
 - ``--shield-setting NAME`` (enjoy / record_video): the named setting of ``zoo/hyperparams/flow.yml``
   (:func:`sb3_crowdswitch.switch_setting`); a rule such as ``clearance`` needs no ``--shield-flow``, a rule on a
   fitted setting takes that setting's file as ``--shield-flow`` (recipe: ``{setting: clearance}``).
@@ -68,7 +69,6 @@ from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
 from huggingface_sb3 import EnvironmentName
 
 import crowdsim  # noqa: F401  (registers the crowdsim/* environments)
@@ -83,7 +83,6 @@ except ImportError as error:  # pragma: no cover - depends on the optional extra
         "sb3_crowdswitch.zoo needs rl_zoo3: pip install 'sb3-crowdswitch[zoo]' (or 'rl_zoo3>=2.4')"
     ) from error
 
-from crowdsim import LinearPolicy, ORCAPolicy
 from sb3_crowdswitch.awac import AWAC
 from sb3_crowdswitch.model_files import SUFFIX, ZIP_WARNING, load_model, load_sb3_zip
 from sb3_crowdswitch.offline_experiment import OfflineExperimentManager
@@ -91,24 +90,23 @@ from sb3_crowdswitch.online_models import ALGORITHMS as ONLINE_ALGORITHMS
 from sb3_crowdswitch.online_models import load_online_model
 from sb3_crowdswitch.recipes import zoo_dir
 from sb3_crowdswitch.shield.log import ShieldLog
-from sb3_crowdswitch.shield.protocols import Fallback
+from sb3_crowdswitch.zoo_shield import FALLBACKS, SHIELD_OPTIONS, flow_shield, split_shield_options
 
-__all__ = ["OfflineExperimentManager", "ShieldLog", "flow_shield", "main", "model_file_loader", "register"]
+__all__ = [
+    "FALLBACKS",
+    "SHIELD_OPTIONS",
+    "OfflineExperimentManager",
+    "ShieldLog",
+    "flow_shield",
+    "main",
+    "model_file_loader",
+    "register",
+]
 
 ALGO_NAME = "awac"
 #: dotted path rl_zoo3's ``env_wrapper`` mechanism imports the shield from
 SHIELD_WRAPPER = "sb3_crowdswitch.zoo.flow_shield"
 COMMANDS = ("train", "enjoy", "record_video")
-#: the fallbacks ``flow_shield(fallback=...)`` may name (a recipe is a file: it names no class to import); each
-#: makes a :class:`~sb3_crowdswitch.shield.Fallback`
-FALLBACKS: dict[str, Callable[[], Fallback]] = {
-    "orca": ORCAPolicy,
-    "linear": LinearPolicy,
-    "crowdsim.ORCAPolicy": ORCAPolicy,
-    "crowdsim.LinearPolicy": LinearPolicy,
-    "crowdsim.policies.ORCAPolicy": ORCAPolicy,
-    "crowdsim.policies.LinearPolicy": LinearPolicy,
-}
 
 
 # ------------------------------------------------------------------------------------------ registration
@@ -154,57 +152,6 @@ register()
 
 
 # ---------------------------------------------------------------------------------------------- shield
-def _fallback(name: str) -> Fallback:
-    if name not in FALLBACKS:
-        raise ValueError(f"unknown fallback {name!r}; known: {sorted(FALLBACKS)}")
-    return FALLBACKS[name]()
-
-
-def flow_shield(
-    env: gym.Env,
-    flow: str | None = None,
-    threshold: float | None = None,
-    exit_threshold: float | None = None,
-    min_dwell: int | None = None,
-    fallback: str | None = None,
-    verbose: int = 1,
-    setting: str | None = None,
-) -> gym.Env:
-    """``SwitchingShield(env, load_administrator(flow), ...)`` for rl_zoo3's ``env_wrapper`` hyperparameter;
-    with ``setting``, the administrator and triggers of that named setting of ``zoo/hyperparams/flow.yml``
-    (:func:`sb3_crowdswitch.switch_setting`, which takes the loaded ``flow`` where the setting needs one).
-
-    rl_zoo3 builds wrappers from YAML as ``wrapper(env, **kwargs)``, so everything is a plain value here: the
-    administrator is a file written by ``FlowAdministrator.save`` or ``FlowEnsemble.save`` and ``fallback`` a name
-    of :data:`FALLBACKS` (``orca``, ``linear`` or their class paths; default: the shield's own, ``ORCAPolicy``). The shield must be the
-    innermost wrapper (first in an ``env_wrapper`` list): it reads the crowd ``Dict`` observation.
-
-    :return: the shield inside a :class:`ShieldLog`, which prints how often the fallback drove on ``close()``.
-    """
-    # imported here: the shield and the flows are optional for train-only use of this module
-    from sb3_crowdswitch.flows import load_administrator
-    from sb3_crowdswitch.shield import SwitchingShield
-    from sb3_crowdswitch.switch_settings import switch_setting
-
-    if flow is None and setting is None:
-        raise ValueError("flow_shield needs flow= (an administrator file) or setting= (a flow.yml setting)")
-    administrator = None if flow is None else load_administrator(flow)
-    triggers = []
-    if setting is not None:
-        administrator, triggers = switch_setting(setting, administrator)
-    fallback_policy = _fallback(fallback) if fallback else None
-    shield = SwitchingShield(
-        env,
-        administrator,
-        fallback=fallback_policy,
-        threshold=threshold,
-        exit_threshold=exit_threshold,
-        min_dwell=min_dwell,
-        triggers=triggers,
-    )
-    return ShieldLog(shield, verbose=verbose)
-
-
 def _wrapper_list(spec: Any) -> list:
     if spec is None:
         return []
@@ -338,82 +285,6 @@ def train(args: Sequence[str]) -> None:
         rl_zoo3.train.train()
 
 
-SHIELD_OPTIONS = argparse.ArgumentParser(
-    prog="python -m sb3_crowdswitch.zoo enjoy|record_video",
-    add_help=False,
-    allow_abbrev=False,
-    description="Options added to rl_zoo3's (every other argument goes to rl_zoo3 unchanged):",
-)
-SHIELD_OPTIONS.add_argument(
-    "--shield-flow",
-    metavar="PATH",
-    help="wrap the env in SwitchingShield(env, load_administrator(PATH)) (a FlowAdministrator or FlowEnsemble file)",
-)
-SHIELD_OPTIONS.add_argument(
-    "--shield-setting",
-    metavar="NAME",
-    help="shield with the named setting of zoo/hyperparams/flow.yml (e.g. clearance: triggers alone, no "
-    "--shield-flow; a fitted setting or a rule on one also needs its --shield-flow file)",
-)
-SHIELD_OPTIONS.add_argument(
-    "--trust-zip",
-    action="store_true",
-    help="load a run's SB3 zip when no .safetensors model file lies beside it (unpickles: trusted input only)",
-)
-SHIELD_OPTIONS.add_argument("--shield-threshold", type=float, help="enter the fallback above this score")
-SHIELD_OPTIONS.add_argument(
-    "--shield-exit-threshold", type=float, help="leave the fallback at/below this score"
-)
-SHIELD_OPTIONS.add_argument("--shield-min-dwell", type=int, help="minimum consecutive steps on the fallback")
-SHIELD_OPTIONS.add_argument(
-    "--shield-fallback", metavar="CLASS", help="fallback policy class (default crowdsim.policies.ORCAPolicy)"
-)
-
-
-def _split_shield_options(args: Sequence[str]) -> tuple[dict[str, Any] | None, bool, list[str]]:
-    """Our ``--shield-*`` options as ``flow_shield`` kwargs (None without ``--shield-flow`` or
-    ``--shield-setting``), ``--trust-zip``, and the rest.
-
-    :raises ValueError: an unknown ``--shield-setting``, or a ``--shield-flow`` it needs and lacks (or refuses).
-    """
-    if "-h" in args or "--help" in args:
-        SHIELD_OPTIONS.print_help()
-        print()
-    options, rest = SHIELD_OPTIONS.parse_known_args(list(args))
-    extra = {
-        "threshold": options.shield_threshold,
-        "exit_threshold": options.shield_exit_threshold,
-        "min_dwell": options.shield_min_dwell,
-        "fallback": options.shield_fallback,
-    }
-    if options.shield_flow is None and options.shield_setting is None:
-        given = [f"--shield-{k.replace('_', '-')}" for k, v in extra.items() if v is not None]
-        if given:
-            SHIELD_OPTIONS.error(f"{', '.join(given)} need(s) --shield-flow or --shield-setting")
-        return None, options.trust_zip, rest
-    shield: dict[str, Any] = {}
-    if options.shield_setting is not None:
-        from sb3_crowdswitch.switch_settings import needs_administrator
-
-        needed = needs_administrator(options.shield_setting)  # an unknown name fails here, before rl_zoo3
-        if needed != (options.shield_flow is not None):
-            raise ValueError(
-                f"--shield-setting {options.shield_setting}: "
-                + (
-                    "needs its fitted administrator file as --shield-flow"
-                    if needed
-                    else "takes no --shield-flow"
-                )
-            )
-        shield["setting"] = options.shield_setting
-    if options.shield_flow is not None:
-        flow = Path(options.shield_flow).expanduser().resolve()
-        if not flow.is_file():
-            raise FileNotFoundError(f"--shield-flow: no administrator file at {str(flow)!r}")
-        shield["flow"] = str(flow)
-    return {**shield, **{k: v for k, v in extra.items() if v is not None}}, options.trust_zip, rest
-
-
 def _shield_envs(shield: dict[str, Any] | None) -> contextlib.AbstractContextManager:
     """Within the block, rl_zoo3's test envs are shielded.
 
@@ -430,7 +301,7 @@ def _shield_envs(shield: dict[str, Any] | None) -> contextlib.AbstractContextMan
 
 def enjoy(args: Sequence[str]) -> None:
     """``rl_zoo3.enjoy.enjoy()`` with AWAC registered, ``-f logs`` by default and the optional shield."""
-    shield, trust_zip, rest = _split_shield_options(args)
+    shield, trust_zip, rest = split_shield_options(args)
     full, seen = _defaults(rest, ("-f", "--folder"))
     with (
         _argv("python -m sb3_crowdswitch.zoo enjoy", full),
@@ -468,7 +339,7 @@ def _video_folder(args: Sequence[str], seen: argparse.Namespace) -> str | None:
 
 def record_video(args: Sequence[str]) -> None:
     """rl_zoo3's ``record_video`` script (it only has a ``__main__`` block) with AWAC and the optional shield."""
-    shield, trust_zip, rest = _split_shield_options(args)
+    shield, trust_zip, rest = split_shield_options(args)
     full, seen = _defaults(rest, ("-f", "--folder"))
     if shield is not None and _peek(rest, (("-o", "--output-folder"), {"dest": "out"})).out is None:
         folder = _video_folder(rest, seen)

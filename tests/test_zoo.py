@@ -141,20 +141,20 @@ def test_enjoy_with_the_clearance_setting(run_dir, capsys):
 
 def test_shield_setting_option(tmp_path, flow_file):
     rest = ["--env", ENV_ID, "-n", "5"]
-    assert zoo._split_shield_options(["--shield-setting", "clearance", *rest]) == (
+    assert zoo.split_shield_options(["--shield-setting", "clearance", *rest]) == (
         {"setting": "clearance"},
         False,
         rest,
     )
     # a fitted setting takes its administrator file as --shield-flow
-    shield, _, _ = zoo._split_shield_options(["--shield-setting", "paper", "--shield-flow", str(flow_file)])
+    shield, _, _ = zoo.split_shield_options(["--shield-setting", "paper", "--shield-flow", str(flow_file)])
     assert shield == {"setting": "paper", "flow": str(flow_file.resolve())}
     with pytest.raises(ValueError, match="unknown switch setting 'nope'"):
-        zoo._split_shield_options(["--shield-setting", "nope", *rest])
+        zoo.split_shield_options(["--shield-setting", "nope", *rest])
     with pytest.raises(ValueError, match="takes no --shield-flow"):
-        zoo._split_shield_options(["--shield-setting", "clearance", "--shield-flow", str(flow_file)])
+        zoo.split_shield_options(["--shield-setting", "clearance", "--shield-flow", str(flow_file)])
     with pytest.raises(ValueError, match="needs its fitted administrator"):
-        zoo._split_shield_options(["--shield-setting", "local"])
+        zoo.split_shield_options(["--shield-setting", "local"])
     with pytest.raises(ValueError, match="flow= .* or setting="):
         zoo.flow_shield(gym.make(ENV_ID))
 
