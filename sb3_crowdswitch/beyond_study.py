@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
-import math
 import time
 from collections import Counter
 from collections.abc import Callable, Sequence
@@ -29,7 +28,8 @@ from typing import Any
 import numpy as np
 
 from crowdsim.rollout import Episode, rollout
-from sb3_crowdswitch.evaluation import OUTCOME_CHANGES, metrics, run_method
+from sb3_crowdswitch.beyond_report import frontier_figure, mean_std, render
+from sb3_crowdswitch.evaluation import count_outcome_changes, metrics, run_method
 from sb3_crowdswitch.triggers import ClearanceTrigger, NeverSwitch, ObstacleTrigger
 
 VALIDATION_OFFSET = 5000
@@ -57,6 +57,12 @@ def rule_label(horizon: float, margin: float, hold: int) -> str:
     return f"trigger h={horizon:g} m={margin:g} hold={hold}"
 
 
+def outcome_changes(reference: dict, record: dict) -> dict[str, int]:
+    """Table III counts of ``record`` against the learning-only ``reference`` run on the same cases."""
+    ref = dict(zip(reference["cases"], reference["successes"], strict=True))
+    return count_outcome_changes(ref, zip(record["cases"], record["successes"], strict=True))
+
+
 def run_record(episodes: Sequence[Episode], seconds: float, **extra: Any) -> dict[str, Any]:
     """The metrics of one run, its per-case successes (Table III) and how long it took."""
     m = metrics(episodes)
@@ -66,33 +72,6 @@ def run_record(episodes: Sequence[Episode], seconds: float, **extra: Any) -> dic
     record["successes"] = [bool(e.success) for e in episodes]
     record["seconds"] = seconds
     return {**extra, **record}
-
-
-def outcome_changes(reference: dict, record: dict) -> dict[str, int]:
-    """Table III counts of ``record`` against the learning-only ``reference`` run on the same cases."""
-    ref = dict(zip(reference["cases"], reference["successes"], strict=True))
-    counts = dict.fromkeys(OUTCOME_CHANGES, 0)
-    for case, success in zip(record["cases"], record["successes"], strict=True):
-        counts[("S" if ref[case] else "F") + "-" + ("S" if success else "F")] += 1
-    return counts
-
-
-def mean_std(records: Sequence[dict]) -> dict[str, Any]:
-    """Mean and population std over runs (seed pairs) of success, navigation time and switching rate."""
-    out = {}
-    for key in ("success", "collision", "nav_time_mean", "switching_rate"):
-        values = np.array([r[key] for r in records], dtype=np.float64)
-        values = values[np.isfinite(values)]
-        out[key] = {
-            "mean": float(values.mean()) if len(values) else math.nan,
-            "std": float(values.std()) if len(values) else math.nan,
-            "n": int(len(values)),
-        }
-    if records and "outcome_changes" in records[0]:
-        out["outcome_changes"] = {
-            k: float(np.mean([r["outcome_changes"][k] for r in records])) for k in OUTCOME_CHANGES
-        }
-    return out
 
 
 def choose(rows: Sequence[dict], target_success: float) -> dict[str, Any]:
@@ -360,102 +339,6 @@ def test(
     (out / "test.json").write_text(json.dumps(document, indent=2))
     (out / "tables.md").write_text(render(document))
     return document
-
-
-def _pm(stat: dict, digits: int = 3) -> str:
-    if not stat["n"]:
-        return "-"
-    return f"{stat['mean']:.{digits}f} ± {stat['std']:.{digits}f}"
-
-
-def render(document: dict) -> str:
-    """Markdown tables of ``test.json``: circle crossing (mean ± std over runs), Table III, other scenarios."""
-    lines = [
-        f"Test cases {document['cases']}; mean ± population std over the runs (AWAC seed x administrator"
-        " or switch seed).",
-        "",
-        "| rule | runs | success | nav time (s) | switching rate | S-S | S-F | F-S | F-F |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
-    for rule, entry in document["circle_crossing"].items():
-        ms = entry["mean_std"]
-        oc = ms.get("outcome_changes", {})
-        rate = _pm(ms["switching_rate"]) if ms["switching_rate"]["n"] else "-"
-        lines.append(
-            f"| {rule} | {len(entry['runs'])} | {_pm(ms['success'])} | {_pm(ms['nav_time_mean'], 2)} | {rate} | "
-            + " | ".join(f"{oc.get(k, float('nan')):.1f}" for k in OUTCOME_CHANGES)
-            + " |"
-        )
-    lines += [
-        "",
-        "| scenario | rule | runs | success | nav time (s) | switching rate |",
-        "|---|---|---|---|---|---|",
-    ]
-    for scenario, per in document["other_scenarios"].items():
-        for rule, entry in per.items():
-            ms = entry["mean_std"]
-            lines.append(
-                f"| {scenario} | {rule} | {len(entry['runs'])} | {_pm(ms['success'])} | "
-                f"{_pm(ms['nav_time_mean'], 2)} | {_pm(ms['switching_rate'])} |"
-            )
-    lines += [
-        "",
-        "Every run (circle crossing):",
-        "",
-        "| rule | AWAC seed | other seed | success | nav time (s) | switching rate |",
-        "|---|---|---|---|---|---|",
-    ]
-    for rule, entry in document["circle_crossing"].items():
-        for r in entry["runs"]:
-            other = r.get("flow", r.get("switch_seed", "-"))
-            lines.append(
-                f"| {rule} | {r['awac']} | {other} | {r['success']:.3f} | {r['nav_time_mean']:.3f} | "
-                f"{r['switching_rate']:.3f} |"
-            )
-    return "\n".join(lines) + "\n"
-
-
-def frontier_figure(validation: dict, path: Path) -> Path:
-    """Success against navigation time of every validated setting (mean over the models), learning-only too."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    settings: dict[tuple, list[dict]] = {}
-    for row in validation["rows"]:
-        if row["rule"] == "trigger":
-            settings.setdefault((row["horizon"], row["margin"], row["hold"]), []).append(row)
-    fig, ax = plt.subplots(figsize=(6.4, 4.4))
-    colours = plt.get_cmap("viridis")
-    horizons = sorted({key[0] for key in settings})
-    for key, runs in sorted(settings.items()):
-        ms = mean_std(runs)
-        x, y = ms["nav_time_mean"]["mean"], ms["success"]["mean"]
-        first = key == min(k for k in settings if k[0] == key[0])
-        colour = colours(horizons.index(key[0]) / max(1, len(horizons) - 1))
-        ax.scatter(x, y, color=colour, label=f"horizon {key[0]:g} s" if first else None)
-        ax.annotate(
-            f"{key[1]:g}" + (f" d{key[2]}" if key[2] != 1 else ""),
-            (x, y),
-            fontsize=7,
-            xytext=(3, -9),
-            textcoords="offset points",
-        )
-    learn = validation["learning"]
-    ax.scatter(
-        learn["nav_time_mean"]["mean"], learn["success"]["mean"], color="tab:red", label="learning only"
-    )
-    ax.axhline(validation["target_success"], color="gray", ls="--", lw=0.8)
-    ax.set_xlabel("mean navigation time (s)")
-    ax.set_ylabel("success rate")
-    ax.set_title(f"trigger settings on validation cases {validation['cases']}")
-    ax.legend(loc="center right", fontsize=8, title="labels: margin (m)", title_fontsize=8)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
-    return path
 
 
 def main(argv: Sequence[str] | None = None) -> None:

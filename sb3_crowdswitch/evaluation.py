@@ -7,7 +7,7 @@ A *method* is anything with SB3's batched ``predict`` -- a rule-based policy, an
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -47,16 +47,23 @@ def metrics(episodes: Sequence[Episode]) -> dict[str, float]:
     return result
 
 
+def count_outcome_changes(
+    reference: Mapping[int, bool], method: Iterable[tuple[int, bool]]
+) -> dict[str, int]:
+    """Table III counts: per ``(case, success)`` of ``method``, success (S) or failure (F) of the
+    ``reference`` (learning-only) on that case, then of the method."""
+    counts = dict.fromkeys(OUTCOME_CHANGES, 0)
+    for case, success in method:
+        if case not in reference:
+            raise ValueError(f"case {case} missing from the reference episodes")
+        counts[("S" if reference[case] else "F") + "-" + ("S" if success else "F")] += 1
+    return counts
+
+
 def outcome_changes(reference: Sequence[Episode], method: Sequence[Episode]) -> dict[str, int]:
     """Table III: per case, success (S) or failure (F) of ``reference`` (learning-only) then of ``method``."""
     ref = {e.case_seed: e.success for e in reference}
-    counts = dict.fromkeys(OUTCOME_CHANGES, 0)
-    for episode in method:
-        if episode.case_seed not in ref:
-            raise ValueError(f"case {episode.case_seed} missing from the reference episodes")
-        key = ("S" if ref[episode.case_seed] else "F") + "-" + ("S" if episode.success else "F")
-        counts[key] += 1
-    return counts
+    return count_outcome_changes(ref, ((e.case_seed, e.success) for e in method))
 
 
 def random_switching(
