@@ -11,7 +11,7 @@ presets:
     flow_overrides: {}    # on top of zoo/hyperparams/flow.yml
     orca: {}              # ORCAPolicy options of the ORCA method and the switching fallback ({}: CrowdNav's)
     random_switch_seeds: {circle_crossing: 100, default: 10}   # the paper averages 100 seeds (circle)
-    random_switch_match: [paper, local_ensemble]   # random switching at each of these settings' measured rates
+    random_switch_match: [paper, local_ensemble, clearance]   # random switching at each one's measured rate
     trajectory_examples: 4
     train_threads: 2      # torch threads of the AWAC and flow fits (their numbers depend on it)
     workers: auto         # local worker processes, one per core
@@ -23,6 +23,7 @@ presets:
     seeds: [0]
     n_timesteps: 200
     flow_overrides: {max_epochs: 3, hidden: 32}
+    rule_settings: [clearance]           # null or absent: every rule of flow.yml
     random_switch_seeds: {default: 2}
     random_switch_match: [paper, local_ensemble]
     trajectory_examples: 4
@@ -38,6 +39,7 @@ presets:
     dataset_overrides: {n_episodes: 8}   # on top of the recipes' dataset blocks
     flow_overrides: {max_epochs: 1, hidden: 16, patience: 1}
     flow_settings: [paper, local]        # null or absent: every setting of flow.yml
+    rule_settings: [clearance]
     random_switch_seeds: {default: 1}
     random_switch_match: [paper]
     trajectory_examples: 2

@@ -36,3 +36,9 @@ crowdsim/SquareCrossing-v0:
       administrator: none
       min_dwell: 1
       triggers: [{kind: clearance, horizon: 2.0, margin: 0.1}, {kind: obstacle, radius: 4.0}]
+    # the training-free one-step action shield (SNCP-PPO's baseline, no familiarity model, no obstacle rule):
+    # ORCA takes the step when the next 0.25 s of the proposed action would make contact
+    one_step:
+      administrator: none
+      min_dwell: 1
+      triggers: [{kind: clearance, horizon: 0.25, margin: 0.0}]
