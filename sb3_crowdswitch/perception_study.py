@@ -1,12 +1,13 @@
 """The perception axis of the reproduction: Table II (circle crossing) under each perception level.
 
 Every method of the reproduction -- ORCA (planning from the tracked pedestrians too), learning-only, the
-proposed method in each administrator setting, random switching at each named setting's rate measured
+proposed method in each administrator setting, the named rules of ``flow.yml`` (triggers on the tracked
+pedestrians, e.g. ``clearance``), random switching at each matched setting's or rule's rate measured
 under the same level -- runs on the circle-crossing test cases through
-:class:`crowdsim.perception.PerceivedCrowd`.  Beside them, administrators of the ``random_switch_match``
-settings are fitted a second time on *perceived* states: the same square-crossing episodes as the clean
-fit (the dataset's recorded actions replayed through the wrapper at ``fit_level``), and the two fits are
-compared under every level.  The trained AWAC model and the clean administrators are the reproduction's
+:class:`crowdsim.perception.PerceivedCrowd`.  Beside them, administrators of the fitted
+``random_switch_match`` settings are fitted a second time on *perceived* states: the same square-crossing
+episodes as the clean fit (the dataset's recorded actions replayed through the wrapper at ``fit_level``),
+and the two fits are compared under every level.  The trained AWAC model and the clean administrators are the reproduction's
 own stages (:func:`sb3_crowdswitch.reproduce.trained_model` and its flow stage, same cache), so pointing
 ``--reuse`` at a finished ``crowdswitch reproduce --out DIR`` reads them instead of training.
 
@@ -14,47 +15,51 @@ Run: ``python -m sb3_crowdswitch.perception_study --out DIR [--preset quick|pape
 writes ``DIR/perception.json``, ``DIR/perception.md`` and ``DIR/figures/perception_*.png``.  ``--awac FILE``
 and ``--flow SETTING=FILE`` take the model and administrators from files instead (e.g. another
 reproduction's cache entries, whatever its keys), ``--flow`` also limiting the settings evaluated;
-``--random-seeds N`` replaces the preset's number of random-switching seeds and ``--no-perceived-fit``
-skips the second administrators (the slowest stage at the paper preset).
+``--random-seeds N`` replaces the preset's number of random-switching seeds, ``--no-perceived-fit``
+skips the second administrators (the slowest stage at the paper preset) and ``--perceived-settings``
+fits only some of them.  Each (level, method) evaluation is cached in ``DIR/cache`` under a key of the
+level, the cases and what the policy is made of (model and administrator files by content), so a
+second invocation -- adding the perceived fit, say -- evaluates only what is new.  The key does not see
+code changes: delete the cache after changing the simulator or the perception.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import time
 from pathlib import Path
 from types import SimpleNamespace
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-import crowdsim  # noqa: E402
-from crowdsim import ORCAPolicy  # noqa: E402
-from crowdsim.env import CrowdNavEnv  # noqa: E402
-from crowdsim.perception import PerceivedCrowd, perceived_rollout, perception_config  # noqa: E402
-from crowdsim.render import plot_trajectory  # noqa: E402
-from crowdsim.rollout import Episode, case_seeds  # noqa: E402
-from sb3_crowdswitch.dataset_files import recorded_episodes  # noqa: E402
-from sb3_crowdswitch.evaluation import metrics  # noqa: E402
-from sb3_crowdswitch.flows import load_administrator, make_administrator  # noqa: E402
-from sb3_crowdswitch.model_view import SpaceFitted  # noqa: E402
-from sb3_crowdswitch.recipes import preset as load_preset  # noqa: E402
-from sb3_crowdswitch.reproduce import Cache, Stages, _fit_flows, _fmt, _jsonable, trained_model  # noqa: E402
-from sb3_crowdswitch.shield import RandomSwitch, SwitchingPolicy  # noqa: E402
-from sb3_crowdswitch.switch_settings import fitted_setting_hparams  # noqa: E402
-from sb3_crowdswitch.training import algo_recipe, recipe_dataset  # noqa: E402
+import crowdsim
+from crowdsim import ORCAPolicy
+from crowdsim.env import CrowdNavEnv
+from crowdsim.perception import PerceivedCrowd, perceived_rollout, perception_config
+from crowdsim.rollout import Episode, case_seeds
+from sb3_crowdswitch.dataset_files import recorded_episodes
+from sb3_crowdswitch.evaluation import metrics
+from sb3_crowdswitch.flows import load_administrator, make_administrator
+from sb3_crowdswitch.model_view import SpaceFitted
+from sb3_crowdswitch.perception_report import (
+    PERCEPTION_COLUMNS,
+    REAL_ROBOT_SWITCHING_RATE,
+    SCENARIO,
+    TABLE_COLUMNS,
+    figure_rates,
+    figure_tracks,
+    render_tables,
+)
+from sb3_crowdswitch.recipes import preset as load_preset
+from sb3_crowdswitch.reproduce import Cache, Stages, _fit_flows, _jsonable, trained_model
+from sb3_crowdswitch.shield import RandomSwitch, SwitchingPolicy
+from sb3_crowdswitch.switch_settings import fitted_setting_hparams, rule_settings, rule_shield
+from sb3_crowdswitch.training import algo_recipe, recipe_dataset
 
 LEVELS = ("none", "ideal", "paper", "harsh", "lidar")
-SCENARIO = "circle_crossing"
-#: the paper's real-robot fallback share (Section VI), beside its simulated 60.4 % (Table II)
-REAL_ROBOT_SWITCHING_RATE = 0.878
-PERCEPTION_COLUMNS = ("n_detections", "false_tracks", "missed")
-TABLE_COLUMNS = ("success", "collision", "timeout", "nav_time_mean", "switching_rate", *PERCEPTION_COLUMNS)
 
 
 class PerceivedEpisodes:
@@ -98,13 +103,14 @@ def perceived_dataset_states(
     return PerceivedEpisodes(episodes), deviation
 
 
-def _perceived_flows(settings, dataset, fit_level, cache, progress) -> dict:
-    """Administrators of the ``random_switch_match`` settings fitted on perceived square-crossing states."""
+def _perceived_flows(settings, names, dataset, fit_level, cache, progress) -> dict:
+    """Administrators of the settings ``names`` fitted on perceived square-crossing states:
+    ``{setting: (administrator, cache key)}``."""
     env_id = settings["train_env"]
     options = dict(crowdsim.ENV_SPECS[env_id])
     states = None
     flows = {}
-    for name in settings["random_switch_match"]:
+    for name in names:
         hparams = fitted_setting_hparams(name, settings.get("flow_overrides"), env_id)
         key = Cache.key("perceived-flow", hparams, dataset.spec.dataset_id, fit_level, crowdsim.__version__)
         path = cache.path(f"perceived-flow-{name}", key, ".pt")
@@ -120,7 +126,7 @@ def _perceived_flows(settings, dataset, fit_level, cache, progress) -> dict:
                 )
             admin = make_administrator(**hparams).fit(states, progress_bar=progress)
             admin.save(path)
-        flows[name] = admin
+        flows[name] = (admin, key)
         print(f"  flow {name} fitted on perceived states: threshold {admin.threshold:.3f}", flush=True)
     return flows
 
@@ -142,29 +148,76 @@ def _summary(episodes: list[Episode]) -> dict:
     return result
 
 
-def evaluate_level(level, settings, model, flows, perceived, seeds, options) -> tuple[dict, dict]:
-    """Every method under one perception level; returns (metrics by method, episodes by method)."""
-    methods = {"ORCA": ORCAPolicy(), "learning": SpaceFitted(model)}
-    for name, (admin, _) in flows.items():
-        methods[f"proposed ({name})"] = SwitchingPolicy(model, admin)
-    for name, admin in perceived.items():
-        methods[f"proposed ({name}, perceived fit)"] = SwitchingPolicy(model, admin)
+def file_digest(path) -> str:
+    """A file's content hash: what identifies a model or an administrator in the evaluation keys."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+
+
+def methods(settings, model, model_id, flows, perceived) -> dict[str, tuple]:
+    """``{method: (policy, identity)}`` of every fixed method; the identity enters the evaluation key.
+
+    :param flows: ``{setting: (administrator, identity)}`` fitted on clean states.
+    :param perceived: the same, fitted on perceived states.
+    """
+    chosen = {"ORCA": (ORCAPolicy(), "orca"), "learning": (SpaceFitted(model), model_id)}
+    for name, (admin, key) in flows.items():
+        chosen[f"proposed ({name})"] = (SwitchingPolicy(model, admin), (model_id, key))
+    for name, rule in rule_settings(settings["train_env"]).items():
+        needs = rule["administrator"]
+        if needs != "none" and needs not in flows:
+            continue  # a rule on top of a setting this run does not evaluate
+        admin, key = flows[needs] if needs != "none" else (None, None)
+        admin, triggers = rule_shield(rule, admin, name)
+        chosen[f"proposed ({name})"] = (
+            SwitchingPolicy(model, admin, triggers=triggers),
+            (model_id, rule, key),
+        )
+    for name, (admin, key) in perceived.items():
+        chosen[f"proposed ({name}, perceived fit)"] = (SwitchingPolicy(model, admin), (model_id, key))
+    return chosen
+
+
+def _cached(cache, level, name, identity, seeds, options, compute) -> tuple[dict, Episode]:
+    """One (level, method) evaluation: its summary and first episode, computed unless cached."""
+    config = perception_config(level)
+    key = Cache.key("perception-eval", level, config, identity, [int(s) for s in seeds], options)
+    start = time.perf_counter()
+
+    def evaluate():
+        episodes = compute()
+        return _summary(episodes), episodes[:1]
+
+    summary, first = cache.stored("perception-eval", key + "-" + crowdsim.__version__, evaluate)
+    _report(level, name, summary, time.perf_counter() - start)
+    return summary, first[0]
+
+
+def evaluate_level(level, settings, model, model_id, chosen, seeds, options, cache) -> tuple[dict, dict]:
+    """Every method under one perception level; returns (metrics by method, first episode by method).
+
+    :param chosen: :func:`methods`' ``{method: (policy, identity)}``.
+    """
     results, episodes = {}, {}
-    for name, policy in methods.items():
-        start = time.perf_counter()
-        episodes[name] = _evaluate(policy, seeds, options, level)
-        results[name] = _summary(episodes[name])
-        _report(level, name, results[name], time.perf_counter() - start)
+    for name, (policy, identity) in chosen.items():
+        results[name], episodes[name] = _cached(
+            cache, level, name, identity, seeds, options, lambda p=policy: _evaluate(p, seeds, options, level)
+        )
     n_seeds = settings["random_switch_seeds"].get(SCENARIO, settings["random_switch_seeds"]["default"])
-    for setting in settings["random_switch_match"]:
+    for setting in (s for s in settings["random_switch_match"] if f"proposed ({s})" in results):
         rate = results[f"proposed ({setting})"]["switching_rate"]
         start = time.perf_counter()
         per_seed = [
-            _summary(
-                _evaluate(
+            _cached(
+                cache,
+                level,
+                f"random {s} ({setting} rate)",
+                ("random", model_id, rate, s),
+                seeds,
+                options,
+                lambda s=s, rate=rate: _evaluate(
                     SwitchingPolicy(SpaceFitted(model), RandomSwitch(rate, seed=s)), seeds, options, level
-                )
-            )
+                ),
+            )[0]
             for s in range(n_seeds)
         ]
         name = f"random switching ({setting} rate)"
@@ -179,116 +232,6 @@ def _report(level: str, method: str, m: dict, seconds: float) -> None:
     print(f"  {level:>6s} {method:<34s} success {m['success']:.3f}{rate}  ({seconds:.1f} s)", flush=True)
 
 
-# ------------------------------------------------------------------------------------------------ figures
-def figure_rates(results: dict, path: Path) -> Path:
-    """Success and switching rate of each method against the perception level."""
-    levels = list(results)
-    methods = list(results[levels[0]])
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.4))
-    for method in methods:
-        success = [results[level][method]["success"] for level in levels]
-        axes[0].plot(levels, success, marker="o", label=method)
-        rate = [results[level][method]["switching_rate"] for level in levels]
-        if not np.isnan(rate).all():
-            axes[1].plot(levels, rate, marker="o", label=method)
-    axes[1].axhline(
-        REAL_ROBOT_SWITCHING_RATE, color="k", linestyle="--", lw=1, label="paper, real robot (87.8 %)"
-    )
-    axes[0].set_ylabel("success rate")
-    axes[1].set_ylabel("switching rate (share of steps on ORCA)")
-    for ax in axes:
-        ax.set_xlabel("perception level")
-        ax.set_ylim(-0.02, 1.02)
-        ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=7)
-    axes[1].legend(fontsize=7)
-    fig.suptitle(f"{SCENARIO} under perception")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
-
-
-def figure_tracks(episode: Episode, path: Path, title: str) -> Path:
-    """One trajectory: true pedestrians (lines), the tracked pedestrians the policy saw (crosses)."""
-    fig, ax = plt.subplots(figsize=(6, 6))
-    plot_trajectory(ax, episode.trajectory(), title=title, markers=episode.extras.get("active"))
-    tracks = episode.extras["tracks"].reshape(-1, 2)
-    tracks = tracks[np.isfinite(tracks).all(axis=1)]
-    ax.scatter(tracks[:, 0], tracks[:, 1], marker="x", s=10, c="0.35", lw=0.7, label="tracked pedestrians")
-    ax.legend(loc="upper right", fontsize=8)
-    ax.text(
-        0.02,
-        0.02,
-        f"{episode.outcome} {episode.time:.2f} s; per step {np.mean(episode.extras['false_tracks']):.1f} false "
-        f"tracks, {np.mean(episode.extras['missed']):.1f} missed",
-        transform=ax.transAxes,
-        fontsize=8,
-    )
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
-
-
-# ----------------------------------------------------------------------------------------------- tables
-def render_tables(results: dict, settings: dict, meta: dict) -> str:
-    n = settings["n_cases"]
-    lines = [
-        "# Table II under perception",
-        "",
-        f"{SCENARIO}, {n} test cases (seeds 1000 .. {999 + n}); preset `{meta['preset']}`. "
-        "Perception columns are per-step means: detections, confirmed tracks fed by clutter, true pedestrians "
-        "without a track.",
-        "",
-    ]
-    for level, per_method in results.items():
-        lines += [f"## level `{level}`", "", "| method | " + " | ".join(TABLE_COLUMNS) + " |"]
-        lines.append("|" + "---|" * (len(TABLE_COLUMNS) + 1))
-        for method, m in per_method.items():
-            lines.append(f"| {method} | " + " | ".join(_fmt(m.get(c)) for c in TABLE_COLUMNS) + " |")
-        lines.append("")
-    fitted = meta.get("perceived_fit", True)
-    lines += (
-        []
-        if not fitted
-        else [
-            "## Administrator fitted on clean vs perceived states",
-            "",
-            "| level | setting | success (clean fit) | success (perceived fit) | switching (clean fit) "
-            "| switching (perceived fit) |",
-            "|---|---|---|---|---|---|",
-        ]
-    )
-    for level, per_method in results.items() if fitted else ():
-        for setting in settings["random_switch_match"]:
-            clean, perceived = (
-                per_method[f"proposed ({setting})"],
-                per_method[f"proposed ({setting}, perceived fit)"],
-            )
-            lines.append(
-                f"| {level} | {setting} | {_fmt(clean['success'])} | {_fmt(perceived['success'])} | "
-                f"{_fmt(clean['switching_rate'])} | {_fmt(perceived['switching_rate'])} |"
-            )
-    paper_rate = settings["paper_results"][SCENARIO]["proposed"]["switching_rate"]
-    lines += [
-        "",
-        "## Switching rate against the paper",
-        "",
-        "| source | switching rate |",
-        "|---|---|",
-        f"| paper, simulation (Table II) | {paper_rate:.3f} |",
-        f"| paper, real robot (Section VI) | {REAL_ROBOT_SWITCHING_RATE:.3f} |",
-    ]
-    for level in ("none", "paper"):
-        if level in results:
-            for setting in settings["random_switch_match"]:
-                rate = results[level][f"proposed ({setting})"]["switching_rate"]
-                lines.append(f"| ours, proposed ({setting}), level `{level}` | {_fmt(rate)} |")
-    lines += ["", "## Stage timings (s)", ""] + [f"- {k}: {v:.1f}" for k, v in meta["timings_s"].items()]
-    return "\n".join(lines) + "\n"
-
-
 # ---------------------------------------------------------------------------------------------------- run
 def run(
     out,
@@ -301,6 +244,7 @@ def run(
     flow_files: dict | None = None,
     random_seeds: int | None = None,
     perceived_fit: bool = True,
+    perceived_settings=None,
 ) -> dict:
     """Run the study; returns ``perception.json``'s dict.
 
@@ -315,6 +259,8 @@ def run(
         matches).
     :param random_seeds: random-switching seeds per rate instead of the preset's.
     :param perceived_fit: whether to fit and evaluate the administrators on perceived states.
+    :param perceived_settings: the settings to fit on perceived states (default: the ``random_switch_match``
+        settings that have an administrator).
     """
     for level in (*levels, fit_level):  # before any training: a typo should not cost the stages' time
         perception_config(level)
@@ -330,7 +276,10 @@ def run(
     settings = load_preset(preset)
     if flow_files:
         settings["flow_settings"] = list(flow_files)
-        settings["random_switch_match"] = [s for s in settings["random_switch_match"] if s in flow_files]
+        rules = rule_settings(settings["train_env"])
+        settings["random_switch_match"] = [
+            s for s in settings["random_switch_match"] if s in flow_files or s in rules
+        ]
         if not settings["random_switch_match"]:
             raise ValueError(f"none of {sorted(flow_files)} is a random_switch_match setting of {preset!r}")
     if random_seeds is not None:
@@ -341,36 +290,43 @@ def run(
         from sb3_crowdswitch.model_files import load_model
 
         model = stages.run("train", lambda: load_model(awac_file, device="cpu"))
+        model_id = file_digest(awac_file)
     else:
-        model, _, _ = stages.run("train", lambda: trained_model(settings, cache, progress))
+        model, model_id, _ = stages.run("train", lambda: trained_model(settings, cache, progress))
     if flow_files:
         flows = stages.run(
-            "flow",
-            lambda: {s: (load_administrator(f), f"file {Path(f).name}") for s, f in flow_files.items()},
+            "flow", lambda: {s: (load_administrator(f), file_digest(f)) for s, f in flow_files.items()}
         )
     else:
         flows = stages.run("flow", lambda: _fit_flows(settings, cache, progress))
+    matched = [s for s in settings["random_switch_match"] if s in flows]  # rules fit nothing
+    refit = [] if not perceived_fit else list(matched if perceived_settings is None else perceived_settings)
+    if set(refit) - set(flows):
+        raise ValueError(f"perceived_settings {sorted(set(refit) - set(flows))} are not evaluated settings")
     perceived = {}
-    if perceived_fit:
+    if refit:
         awac_recipe = algo_recipe("awac", settings["train_env"])
         dataset = stages.run(
             "dataset", lambda: recipe_dataset(settings["train_env"], awac_recipe["dataset"], progress)
         )
         perceived = stages.run(
             "perceived flow",
-            lambda: _perceived_flows(settings, dataset, fit_level, Cache(out / "cache"), progress),
+            lambda: _perceived_flows(settings, refit, dataset, fit_level, Cache(out / "cache"), progress),
         )
     seeds = case_seeds(settings["n_cases"])
     options = settings["scenario_options"].get(SCENARIO, {"scenario": SCENARIO})
+    chosen = methods(settings, model, model_id, flows, perceived)
     results, example = {}, None
     for level in levels:
         results[level], episodes = stages.run(
             f"evaluate {level}",
-            lambda level=level: evaluate_level(level, settings, model, flows, perceived, seeds, options),
+            lambda level=level: evaluate_level(
+                level, settings, model, model_id, chosen, seeds, options, Cache(out / "cache")
+            ),
         )
         if level == fit_level or example is None:
             method = f"proposed ({settings['random_switch_match'][0]})"
-            example = (level, method, episodes[method][0])
+            example = (level, method, episodes[method])
     figures = out / "figures"
     figures.mkdir(exist_ok=True)
     level, method, episode = example
@@ -386,7 +342,8 @@ def run(
         "awac_file": str(awac_file) if awac_file is not None else None,
         "flow_files": {s: str(f) for s, f in (flow_files or {}).items()},
         "random_switch_seeds": settings["random_switch_seeds"],
-        "perceived_fit": bool(perceived_fit),
+        "perceived_fit": bool(refit),
+        "perceived_settings": refit,
         "figures": [str(p.relative_to(out)) for p in written],
         "timings_s": stages.timings,
         "real_robot_switching_rate": REAL_ROBOT_SWITCHING_RATE,
@@ -421,6 +378,9 @@ def main(argv=None) -> None:
     parser.add_argument(
         "--no-perceived-fit", action="store_true", help="skip the administrators fitted on perceived states"
     )
+    parser.add_argument(
+        "--perceived-settings", nargs="+", default=None, help="settings to fit on perceived states"
+    )
     args = parser.parse_args(argv)
     flow_files = {}
     for item in args.flow:
@@ -438,6 +398,7 @@ def main(argv=None) -> None:
         flow_files=flow_files or None,
         random_seeds=args.random_seeds,
         perceived_fit=not args.no_perceived_fit,
+        perceived_settings=args.perceived_settings,
     )
 
 

@@ -558,3 +558,35 @@ def test_obstacle_kernel_matches_pymunk_on_rounded_shapes():
         alphas, _ = _pymunk_alphas(space, origins, ends, pymunk.ShapeFilter())
         np.testing.assert_array_equal(np.where(np.isinf(alphas), np.inf, alphas * 8.0), ranges)
         assert ((hits == -1) | np.isinf(ranges)).all()
+
+
+def test_study_caches_each_evaluation_by_what_produced_it(tmp_path):
+    from sb3_crowdswitch.perception_study import _cached
+    from sb3_crowdswitch.reproduce import Cache
+
+    seeds, options, calls = [1000, 1001], {"scenario": "circle_crossing"}, []
+
+    def compute():
+        calls.append(1)
+        return perceived_rollout(ORCAPolicy(), seeds, env_kwargs=options, level="paper")
+
+    cache = Cache(tmp_path)
+    first, episode = _cached(cache, "paper", "ORCA", "orca", seeds, options, compute)
+    again, stored = _cached(cache, "paper", "ORCA", "orca", seeds, options, compute)
+    assert len(calls) == 1 and again == first and stored.case_seed == episode.case_seed == 1000
+    np.testing.assert_array_equal(stored.extras["tracks"], episode.extras["tracks"])
+    assert 0.0 <= first["success"] <= 1.0 and first["n_detections"] > 0
+    _cached(cache, "paper", "ORCA", "another policy", seeds, options, compute)
+    _cached(cache, "paper", "ORCA", "orca", seeds[:1], options, compute)
+    assert len(calls) == 3
+
+
+def test_study_evaluates_the_named_rules_on_the_tracked_crowd():
+    from sb3_crowdswitch.perception_study import methods
+    from sb3_crowdswitch.triggers import NeverSwitch
+
+    chosen = methods({"train_env": "crowdsim/SquareCrossing-v0"}, ORCAPolicy(), "model", {}, {})
+    policy, identity = chosen["proposed (clearance)"]
+    assert isinstance(policy.administrator, NeverSwitch)
+    assert policy.trigger_names and identity[0] == "model"
+    assert {"ORCA", "learning"} <= set(chosen)
