@@ -183,12 +183,16 @@ def test_traced_single_crowd_flow_is_bit_identical_to_the_eager_flow(adm):
 
     obs = crowd_states(30, max_humans=6, seed=17)
     obs["mask"][3] = 0.0  # an empty crowd in padded slots too
+    obs["mask"][4:8] = 1.0  # and crowds without padding (their trace masks nothing)
+    padded = set()
     for b in range(30):
         x, valid, _ = adm._node_features(obs["humans"][b : b + 1], obs["mask"][b : b + 1])
+        padded.add(bool(valid.all()))
         with torch.inference_mode():
             for _ in range(3):  # the trace's executor optimises on later runs: compare those too
                 assert torch.equal(adm._graph_terms(x, valid), eager(adm, x, valid))
-    assert adm._traces is not None and len(adm._traces._traces) == 1  # one shape, one trace
+    # one shape, one trace with padding and one without
+    assert padded == {False, True} and adm._traces is not None and len(adm._traces._traces) == 2
     # a new fit replaces the flow: its traces are rebuilt, not reused
     refit = copy.copy(adm)
     refit.flow = copy.deepcopy(adm.flow)
@@ -198,6 +202,18 @@ def test_traced_single_crowd_flow_is_bit_identical_to_the_eager_flow(adm):
     with torch.inference_mode():
         new, old = refit._graph_terms(x, valid), adm._graph_terms(x, valid)
         assert torch.equal(new, eager(refit, x, valid)) and not torch.equal(new, old)
+
+
+def test_crowds_without_padding_skip_the_masks_bit_identically(adm):
+    # valid None (every node valid) leaves out masking ops that change no value: the same terms, bit for bit
+    obs = crowd_states(40, max_humans=5, seed=19)
+    obs["mask"][:] = 1.0
+    x, valid, _ = adm._node_features(obs["humans"], obs["mask"])
+    with torch.inference_mode():
+        for rows in (slice(0, 1), slice(0, 40)):
+            masked = sums_and_peaks(*adm.flow.latent_terms(x[rows], valid[rows]), valid[rows])
+            assert torch.equal(sums_and_peaks(*adm.flow.latent_terms(x[rows], None), None), masked)
+            assert torch.equal(adm._graph_terms(x[rows], valid[rows]), masked)
 
 
 def test_non_finite_pedestrian_scores_nan(adm):

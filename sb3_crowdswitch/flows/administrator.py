@@ -250,15 +250,19 @@ class FlowAdministrator(Configured):
     def _graph_terms(self, x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
         """(2M, B): :func:`~sb3_crowdswitch.flows.scores.sums_and_peaks` of the node terms.
 
-        One crowd scored with the dense flow (a shield's step) goes through a trace per pedestrian count:
-        bit-identical to the eager flow at a fraction of its cost (see :mod:`sb3_crowdswitch.tracing`),
+        Dense crowds without padding skip the masking (``valid`` None: masking nothing changes no value). One
+        crowd scored with the dense flow (a shield's step) goes through a trace per pedestrian count and
+        padding: bit-identical to the eager flow at a fraction of its cost (see :mod:`sb3_crowdswitch.tracing`),
         rebuilt when the flow is.
         """
-        if x.shape[0] == 1 and self.network.backend == "dense" and torch.is_inference_mode_enabled():
+        if self.network.backend != "dense":
+            return sums_and_peaks(*self._node_terms(x, valid), valid)
+        nodes = None if bool(valid.all()) else valid
+        if x.shape[0] == 1 and torch.is_inference_mode_enabled():
             if self._traces is None or self._traces.module.flow is not self.flow:
                 self._traces = ShapeTraces(CrowdTerms(self.flow))
-            return self._traces(x, valid)
-        return sums_and_peaks(*self._node_terms(x, valid), valid)
+            return self._traces(x) if nodes is None else self._traces(x, nodes)  # a trace takes tensors only
+        return sums_and_peaks(*self.flow.latent_terms(x, nodes), nodes)
 
     @torch.inference_mode()
     def _graph_sums(self, x: torch.Tensor, valid: torch.Tensor, chunk: int = 4096) -> dict[str, np.ndarray]:

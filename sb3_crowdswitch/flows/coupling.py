@@ -14,13 +14,20 @@ from torch.nn import functional as F
 from torch_geometric.nn import GATv2Conv
 
 
-def attention_block(valid: torch.Tensor) -> torch.Tensor:
-    """(B, 1, n, 1) bool: True where node j of a dense crowd sends no messages (a padded row).
+def is_dense(graph: torch.Tensor | None) -> bool:
+    """Whether ``graph`` is a dense crowd's validity: a (B, n) bool mask, or None for crowds without padding
+    (every node valid: nothing to mask, which spares a shield's step the masking ops); else an ``edge_index``."""
+    return graph is None or graph.dtype == torch.bool
+
+
+def attention_block(valid: torch.Tensor | None) -> torch.Tensor | None:
+    """(B, 1, n, 1) bool: True where node j of a dense crowd sends no messages (a padded row); None without
+    padding (``valid`` None).
 
     An empty crowd lets its padding send, so every softmax stays finite (its outputs are unused). Idempotent:
     an already prepared mask passes through, so a flow computes it once for all its couplings.
     """
-    if valid.ndim == 4:
+    if valid is None or valid.ndim == 4:
         return valid
     senders = valid | ~valid.any(dim=1, keepdim=True)
     return ~senders[:, None, :, None]
@@ -41,7 +48,7 @@ def dense_gatv2(conv: GATv2Conv, x: torch.Tensor, valid: torch.Tensor) -> torch.
 
     :param x: (B, n, F) node features (padded rows may hold anything finite).
     :param valid: (B, n) bool validity, or :func:`attention_block` of it; padded nodes send no messages
-        (their own outputs are meaningless).
+        (their own outputs are meaningless); None when every node is valid.
     :return: (B, n, heads * out_channels).
     """
     batch, nodes, _ = x.shape
@@ -50,14 +57,18 @@ def dense_gatv2(conv: GATv2Conv, x: torch.Tensor, valid: torch.Tensor) -> torch.
     x_r = (
         x_l if conv.share_weights else _linear(conv.lin_r, x).view(batch, nodes, heads, channels)
     )  # targets i
-    pair = F.leaky_relu(x_r[:, :, None] + x_l[:, None], conv.negative_slope)  # (B, i, j, H, C)
+    sources = x_l.unsqueeze(1)  # (B, 1, j, H, C)
+    pair = F.leaky_relu(x_r.unsqueeze(2) + sources, conv.negative_slope)  # (B, i, j, H, C)
     # logits a^T LeakyReLU(W_r x_i + W_l x_j), then sum_j alpha_ij W_l x_j per head; each computed two
     # equivalent ways: broadcasting is fastest for a few crowds (einsum / matmul setup dominates), not for many
     small = pair.numel() < 65536
     logits = (pair * conv.att).sum(dim=-1) if small else torch.einsum("bijhc,hc->bijh", pair, conv.att[0])
-    alpha = torch.softmax(logits.masked_fill(attention_block(valid), float("-inf")), dim=2)  # (B, i, j, H)
+    blocked = attention_block(valid)
+    if blocked is not None:
+        logits = logits.masked_fill(blocked, float("-inf"))
+    alpha = torch.softmax(logits, dim=2)  # (B, i, j, H)
     if small:
-        out = (alpha[..., None] * x_l[:, None]).sum(dim=2)
+        out = (alpha.unsqueeze(-1) * sources).sum(dim=2)
     else:
         out = torch.matmul(alpha.permute(0, 3, 1, 2), x_l.transpose(1, 2)).transpose(1, 2)
     out = out.reshape(batch, nodes, heads * channels)
@@ -105,8 +116,9 @@ class GATv2Conditioner(nn.Module):
             h = conv(h if k == 0 else F.elu(h), edge_index)
         return self.mlp(h)
 
-    def forward_dense(self, x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-        """Dense path: ``x`` (B, n, in_dim) padded crowds, ``valid`` (B, n); same function as :meth:`forward`."""
+    def forward_dense(self, x: torch.Tensor, valid: torch.Tensor | None) -> torch.Tensor:
+        """Dense path: ``x`` (B, n, in_dim) padded crowds, ``valid`` (B, n) (None: no padding); same function
+        as :meth:`forward`."""
         h = x
         for k, conv in enumerate(self.convs):
             h = dense_gatv2(conv, h if k == 0 else F.elu(h), valid)
@@ -145,6 +157,7 @@ class GATv2AffineCoupling(nn.Module):
         self.register_buffer("trans_idx", (~mask).nonzero().flatten())
         self.scale_clamp = float(scale_clamp)
         k, m = len(self.cond_idx), len(self.trans_idx)
+        self._transformed = m
         if share_conditioner:
             self.st_net = GATv2Conditioner(k, 2 * m, hidden, heads, conv_layers)
         else:
@@ -152,31 +165,37 @@ class GATv2AffineCoupling(nn.Module):
             self.t_net = GATv2Conditioner(k, m, hidden, heads, conv_layers)
         self.share_conditioner = share_conditioner
 
-    def scale_shift(self, x_cond: torch.Tensor, graph: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def scale_shift(
+        self, x_cond: torch.Tensor, graph: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Bounded log-scale and shift for the transformed features.
 
         :param x_cond: conditioning features, (M, k) nodes (PyG path) or (B, n, k) padded crowds (dense path).
-        :param graph: ``edge_index`` (2, E) for the PyG path, or the (B, n) bool validity for the dense path.
+        :param graph: ``edge_index`` (2, E) for the PyG path, or the (B, n) bool validity for the dense path
+            (None: no padding).
         """
-        dense = graph.dtype == torch.bool
+        dense = is_dense(graph)
         nets = (self.st_net,) if self.share_conditioner else (self.s_net, self.t_net)
         outs = [net.forward_dense(x_cond, graph) if dense else net(x_cond, graph) for net in nets]
-        s, t = outs[0].chunk(2, dim=-1) if self.share_conditioner else outs
+        if self.share_conditioner:  # the two halves as views (what chunk(2) gives, in fewer ops)
+            m = self._transformed
+            s, t = outs[0].narrow(-1, 0, m), outs[0].narrow(-1, m, m)
+        else:
+            s, t = outs
         return self.scale_clamp * torch.tanh(s / self.scale_clamp), t
 
-    def forward(self, x: torch.Tensor, graph: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, x: torch.Tensor, graph: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
         """Data -> latent direction: ``(y, log_det)`` with ``log_det`` per node ((M,) or (B, n)).
 
-        :param x: (M, d) nodes with ``graph`` = ``edge_index``, or (B, n, d) with ``graph`` = validity mask.
+        :param x: (M, d) nodes with ``graph`` = ``edge_index``, or (B, n, d) with ``graph`` = validity mask
+            (None: no padding).
         """
-        s, t = self.scale_shift(x[..., self.cond_idx], graph)
-        y = x.clone()
-        y[..., self.trans_idx] = torch.addcmul(t, x[..., self.trans_idx], torch.exp(s))
-        return y, s.sum(dim=-1)
+        s, t = self.scale_shift(x.index_select(-1, self.cond_idx), graph)
+        moved = torch.addcmul(t, x.index_select(-1, self.trans_idx), torch.exp(s))
+        return x.index_copy(-1, self.trans_idx, moved), s.sum(dim=-1)
 
-    def inverse(self, y: torch.Tensor, graph: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def inverse(self, y: torch.Tensor, graph: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
         """Latent -> data direction: ``(x, log_det)`` of the inverse map, per node."""
-        s, t = self.scale_shift(y[..., self.cond_idx], graph)  # conditioning features are unchanged
-        x = y.clone()
-        x[..., self.trans_idx] = (y[..., self.trans_idx] - t) * torch.exp(-s)
-        return x, -s.sum(dim=-1)
+        s, t = self.scale_shift(y.index_select(-1, self.cond_idx), graph)  # conditioning features unchanged
+        moved = (y.index_select(-1, self.trans_idx) - t) * torch.exp(-s)
+        return y.index_copy(-1, self.trans_idx, moved), -s.sum(dim=-1)

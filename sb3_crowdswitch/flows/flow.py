@@ -9,7 +9,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from sb3_crowdswitch.flows.coupling import GATv2AffineCoupling, attention_block
+from sb3_crowdswitch.flows.coupling import GATv2AffineCoupling, attention_block, is_dense
 
 LOG_2PI = math.log(2.0 * math.pi)
 
@@ -59,27 +59,27 @@ class GraphFlow(nn.Module):
                 couplings.append(GATv2AffineCoupling(b, **coupling))
         self.couplings = nn.ModuleList(couplings)
 
-    def forward(self, x: torch.Tensor, graph: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, x: torch.Tensor, graph: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
         """Data -> latent: ``(z, log_det)`` with the log-determinant per node.
 
         Two equivalent layouts: PyG's, ``x`` (M, d) nodes with ``graph`` = ``edge_index`` (2, E) from
         :func:`~sb3_crowdswitch.flows.graph.crowd_graph`; or dense, ``x`` (B, n, d) padded crowds with ``graph``
         = (B, n) bool validity (fully connected; padded rows are carried along but influence nothing and get
-        ``log_det`` 0).
+        ``log_det`` 0), or None for dense crowds without padding.
         """
-        dense = graph.dtype == torch.bool
+        dense = is_dense(graph)
         links = attention_block(graph) if dense else graph  # the dense attention mask, once for all couplings
         log_det = x.new_zeros(x.shape[:-1])
         for coupling in self.couplings:
             x, ld = coupling(x, links)
             log_det = log_det + ld
-        if dense:
+        if dense and graph is not None:
             log_det = log_det * graph
         return x, log_det
 
-    def inverse(self, z: torch.Tensor, graph: torch.Tensor) -> torch.Tensor:
+    def inverse(self, z: torch.Tensor, graph: torch.Tensor | None) -> torch.Tensor:
         """Latent -> data (same layouts as :meth:`forward`)."""
-        links = attention_block(graph) if graph.dtype == torch.bool else graph
+        links = attention_block(graph) if is_dense(graph) else graph
         for coupling in reversed(self.couplings):
             z, _ = coupling.inverse(z, links)
         return z
@@ -89,16 +89,16 @@ class GraphFlow(nn.Module):
         """``-log N(z; 0, I)`` per node, (M,) -- the per-node term of eq. 10."""
         return 0.5 * (z.pow(2).sum(dim=-1) + z.shape[-1] * LOG_2PI)
 
-    def latent_terms(self, x: torch.Tensor, graph: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def latent_terms(self, x: torch.Tensor, graph: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-node ``-log p_Z(f(x))`` and the flow's log-determinant; padded nodes of the dense layout get 0
         for both."""
         z, log_det = self(x, graph)
         latent = self.prior_nll(z)
-        if graph.dtype == torch.bool:
+        if graph is not None and graph.dtype == torch.bool:
             latent = latent * graph
         return latent, log_det
 
-    def node_terms(self, x: torch.Tensor, graph: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def node_terms(self, x: torch.Tensor, graph: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-node ``-log p_Z(f(x))`` and ``-log p_X(x)`` (the latter sums to the graph's exact NLL);
         padded nodes of the dense layout get 0 for both."""
         latent, log_det = self.latent_terms(x, graph)

@@ -115,11 +115,11 @@ def calibration_keys() -> tuple[str, ...]:
     return (*SCORE_MODES, *(f"{name}_max" for name in SCORE_MODES), "count")
 
 
-def sums_and_peaks(latent: torch.Tensor, log_det: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+def sums_and_peaks(latent: torch.Tensor, log_det: torch.Tensor, valid: torch.Tensor | None) -> torch.Tensor:
     """(2M, B): per-crowd sums, then maxima (-inf without nodes), of the M registered modes' terms, from (B, n)
-    per-node ``latent`` and ``log_det`` (0 on padding) and the (B, n) bool ``valid``."""
+    per-node ``latent`` and ``log_det`` (0 on padding) and the (B, n) bool ``valid`` (None: no padding)."""
     terms = torch.stack([mode.term(latent, log_det) for mode in SCORE_MODES.values()])
-    peaks = terms.masked_fill(~valid, float("-inf")).amax(dim=2)
+    peaks = (terms if valid is None else terms.masked_fill(~valid, float("-inf"))).amax(dim=2)
     return torch.cat([terms.sum(dim=2), peaks])
 
 
@@ -154,12 +154,12 @@ def normalised(
 
 
 class CrowdTerms(torch.nn.Module):
-    """:func:`sums_and_peaks` of a dense flow's node terms as a module's
-    forward, for tracing."""
+    """:func:`sums_and_peaks` of a dense flow's node terms as a module's forward, for tracing (``valid`` None:
+    crowds without padding)."""
 
     def __init__(self, flow: GraphFlow) -> None:
         super().__init__()
         self.flow = flow
 
-    def forward(self, x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
         return sums_and_peaks(*self.flow.latent_terms(x, valid), valid)
