@@ -151,6 +151,35 @@ def test_switch_rows_are_independent_and_reset_per_row():
     np.testing.assert_array_equal(switch.update([-1.0, -1.0, -1.0]), [False, False, False])
 
 
+def test_plan_then_commit_is_update_and_peek_changes_nothing():
+    planned, updated = HysteresisSwitch(1.0, 0.0, min_dwell=2, batch_size=3), HysteresisSwitch(1.0, 0.0, 2, 3)
+    steps = [([2.0, 0.5, 2.0], None), ([0.5, np.nan, -1.0], [False, False, True]), ([-1.0] * 3, None)]
+    for scores, force in steps:
+        np.testing.assert_array_equal(planned.peek(scores, force), planned.peek(scores, force))
+        np.testing.assert_array_equal(
+            planned.commit(planned.plan(scores, force)), updated.update(scores, force)
+        )
+        for name in ("active", "held", "switches", "fallback_steps"):
+            np.testing.assert_array_equal(getattr(planned, name), getattr(updated, name))
+
+
+def test_shield_and_policy_share_their_switching_options():
+    admin = ScriptedAdmin([0.0], exit_threshold=0.2, min_dwell=3)
+    options = dict(fallback=ORCAPolicy(), threshold=0.4, exit_threshold=0.1, min_dwell=2, triggers=[])
+    shield = SwitchingShield(gym.make(ENV_ID), admin, **options)
+    policy = SwitchingPolicy(ORCAPolicy(), admin, **options)
+    for parts in (shield, policy):
+        assert (parts.threshold, parts.exit_threshold, parts.switch.min_dwell) == (0.4, 0.1, 2)
+        assert parts.fallback is options["fallback"] and parts.trigger_names == ()
+    # the administrator's hysteresis is the default; the options are keywords only
+    assert SwitchingPolicy(ORCAPolicy(), admin).switch.min_dwell == 3
+    assert SwitchingShield(gym.make(ENV_ID), admin).exit_threshold == 0.2
+    with pytest.raises(TypeError):
+        SwitchingPolicy(ORCAPolicy(), admin, ORCAPolicy())
+    with pytest.raises(TypeError, match="treshold"):
+        SwitchingShield(gym.make(ENV_ID), admin, treshold=0.3)
+
+
 def test_switch_validates_settings():
     with pytest.raises(ValueError, match="exit_threshold"):
         HysteresisSwitch(0.0, exit_threshold=1.0)

@@ -8,7 +8,8 @@ the observation with an :class:`Administrator` (:class:`~sb3_crowdswitch.FlowAdm
 about the proposed action, and execute the :class:`Fallback`'s action (default ``ORCAPolicy``) while it is active.
 
 Modules: :mod:`~sb3_crowdswitch.shield.protocols` (what is accepted), :mod:`~sb3_crowdswitch.shield.hysteresis`
-(the switch), :mod:`~sb3_crowdswitch.shield.decision` (the shared steps), :mod:`~sb3_crowdswitch.shield.wrapper`
+(the switch), :mod:`~sb3_crowdswitch.shield.switching` (the parts both are built from, out of their shared
+options), :mod:`~sb3_crowdswitch.shield.decision` (the shared steps), :mod:`~sb3_crowdswitch.shield.wrapper`
 (the gymnasium wrapper), :mod:`~sb3_crowdswitch.shield.policy` (the policy), :mod:`~sb3_crowdswitch.shield.direct`
 (SB3's ``predict`` without its per-call machinery), :mod:`~sb3_crowdswitch.shield.random_switch` (the baseline),
 :mod:`~sb3_crowdswitch.shield.log` (a run-long count of what a shield did).
@@ -21,6 +22,7 @@ from sb3_crowdswitch.shield.log import ShieldLog
 from sb3_crowdswitch.shield.policy import SwitchingPolicy
 from sb3_crowdswitch.shield.protocols import Administrator, Fallback, SwitchTrigger
 from sb3_crowdswitch.shield.random_switch import RandomSwitch
+from sb3_crowdswitch.shield.switching import Switching, SwitchOptions, SwitchSettings
 from sb3_crowdswitch.shield.wrapper import SwitchingShield
 
 __all__ = [
@@ -30,7 +32,10 @@ __all__ = [
     "HysteresisSwitch",
     "RandomSwitch",
     "ShieldLog",
+    "SwitchOptions",
+    "SwitchSettings",
     "SwitchTrigger",
+    "Switching",
     "SwitchingPolicy",
     "SwitchingShield",
     "Triggers",

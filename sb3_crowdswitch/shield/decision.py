@@ -27,15 +27,19 @@ def score_rows(
     batch = len(ok)
     scores = np.full(batch, np.nan)
     error = None
-    if ok.any():
-        subset = obs if ok.all() else {k: v[ok] for k, v in obs.items()}
+    every = bool(ok.all())
+    if every or ok.any():
+        subset = obs if every else {k: v[ok] for k, v in obs.items()}
         try:
-            values = np.asarray(administrator.score(subset), dtype=np.float64).reshape(-1)
+            values = np.array(administrator.score(subset), dtype=np.float64).reshape(-1)  # a copy of its own
             if len(values) != int(ok.sum()):
                 raise ValueError(
                     f"administrator returned {len(values)} scores for {int(ok.sum())} observations"
                 )
-            scores[ok] = values
+            if every:
+                scores = values
+            else:
+                scores[ok] = values
         except Exception as err:  # fail safe: any administrator failure hands control to the fallback
             error = f"{type(err).__name__}: {err}"
             warnings.warn(

@@ -34,8 +34,10 @@ class DirectSB3Policy:
         self.policy = model.policy
         self.device = model.policy.device  # a property that walks the parameters: read it once
         self.shapes = {key: sub.shape for key, sub in model.observation_space.spaces.items()}
+        self._layout = tuple((key, shape, (-1, *shape)) for key, shape in self.shapes.items())
         self.action_shape = model.action_space.shape
         self.low, self.high = model.action_space.low, model.action_space.high
+        self._span = self.high - self.low  # what SB3's unscale_action computes on every call
         self._traces = (
             ShapeTraces(_Deterministic(self.policy)) if isinstance(self.policy, AWACPolicy) else None
         )
@@ -46,19 +48,19 @@ class DirectSB3Policy:
         if policy.training:  # SB3's predict switches to evaluation mode on every call; once is enough
             policy.set_training_mode(False)
         tensors = {}
-        for key, shape in self.shapes.items():
+        for key, shape, flat in self._layout:
             value = np.asarray(view[key])
             if value.shape[value.ndim - len(shape) :] != shape:
                 raise ValueError(f"observation[{key!r}] has shape {value.shape}, the model expects {shape}")
-            tensors[key] = torch.as_tensor(value.reshape(-1, *shape), device=self.device)
+            tensors[key] = torch.as_tensor(value.reshape(flat), device=self.device)
         with torch.inference_mode():
             if single and deterministic and self._traces is not None:
                 actions = self._traces(tensors)
             else:
                 actions = policy._predict(tensors, deterministic=deterministic)
         actions = actions.cpu().numpy().reshape(-1, *self.action_shape)
-        if policy.squash_output:
-            actions = policy.unscale_action(actions)
+        if policy.squash_output:  # policy.unscale_action's arithmetic, with the span computed once
+            actions = self.low + (0.5 * (actions + 1.0) * self._span)
         else:
             actions = np.clip(actions, self.low, self.high)
         return actions[0] if single else actions

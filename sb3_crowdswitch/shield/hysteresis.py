@@ -85,7 +85,7 @@ class HysteresisSwitch:
 
     def peek(self, scores: np.ndarray, force: np.ndarray | None = None) -> np.ndarray:
         """The ``active`` (B,) mask :meth:`update` would return for these scores, without changing any state."""
-        return self._next(scores, force)[0]
+        return self.plan(scores, force)[0]
 
     def update(self, scores: np.ndarray, force: np.ndarray | None = None) -> np.ndarray:
         """Decide every row for this step; returns a copy of the new ``active`` (B,) mask.
@@ -93,7 +93,16 @@ class HysteresisSwitch:
         :param scores: (B,) administrator scores.
         :param force: (B,) bool, rows that must use the fallback whatever their score (fail safe).
         """
-        new_active, restart = self._next(scores, force)
+        return self.commit(self.plan(scores, force))
+
+    def plan(self, scores: np.ndarray, force: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """What :meth:`update` would decide, without changing any state: ``(active, restarted)`` (B,) masks, the
+        latter the rows whose dwell starts afresh; :meth:`commit` applies it (``update`` is the two at once)."""
+        return self._next(scores, force)
+
+    def commit(self, plan: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+        """Apply a :meth:`plan` made on the current state; returns a copy of the new ``active`` (B,) mask."""
+        new_active, restart = plan
         self.switches += new_active != self.active
         self.held = np.where(restart, 1, np.where(new_active, self.held + 1, 0))
         self.active = new_active

@@ -3,28 +3,21 @@
 from __future__ import annotations
 
 import warnings
-from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+from typing_extensions import Unpack
 
 from crowdsim.actions import ACTION_SHAPE, limit_norm
 from crowdsim.observation import as_batch
-from crowdsim.policies import ORCAPolicy
 from sb3_crowdswitch.model_view import SpaceFitted, fit_to_space
-from sb3_crowdswitch.shield.decision import (
-    Triggers,
-    checked_actions,
-    checked_fallback,
-    fallback_actions,
-    score_rows,
-)
+from sb3_crowdswitch.shield.decision import checked_actions, fallback_actions, score_rows
 from sb3_crowdswitch.shield.direct import direct_policy
-from sb3_crowdswitch.shield.hysteresis import HysteresisSwitch
-from sb3_crowdswitch.shield.protocols import Administrator, Fallback, SwitchTrigger
+from sb3_crowdswitch.shield.protocols import Administrator
+from sb3_crowdswitch.shield.switching import Switching, SwitchOptions
 
 
-class SwitchingPolicy:
+class SwitchingPolicy(Switching):
     """
     The shield's decision behind SB3's ``predict``: the model's action, or the fallback's where the
     administrator finds the observation unfamiliar (or a trigger fires). For deployment without an env and
@@ -41,45 +34,20 @@ class SwitchingPolicy:
 
     :param model: an SB3 model (or anything with SB3's ``predict``) trained on the crowd Dict observation.
     :param administrator: ``FlowAdministrator``, ``RandomSwitch`` or anything with ``score`` and ``threshold``.
-    :param fallback: a :class:`~sb3_crowdswitch.shield.Fallback` (default ``ORCAPolicy()``).
-    :param threshold: enter the fallback above this score (default: the administrator's).
-    :param exit_threshold: hysteresis exit threshold (default as :class:`SwitchingShield`).
-    :param min_dwell: minimum consecutive fallback steps (default: the administrator's, 1).
-    :param triggers: extra :class:`~sb3_crowdswitch.shield.SwitchTrigger` s, asked with the batched
-        observation and the proposed actions for the rows the learned policy would drive; any one that fires
-        hands its rows to the fallback (as fail-safe rows).
+    :param options: the switching options by keyword (:class:`~sb3_crowdswitch.shield.switching.Switching`:
+        ``fallback``, ``threshold``, ``exit_threshold``, ``min_dwell``, ``triggers``); the triggers are asked
+        with the batched observation and the proposed actions for the rows the learned policy would drive.
     """
 
-    def __init__(
-        self,
-        model: Any,
-        administrator: Administrator,
-        fallback: Fallback | None = None,
-        threshold: float | None = None,
-        exit_threshold: float | None = None,
-        min_dwell: int | None = None,
-        triggers: Sequence[SwitchTrigger] = (),
-    ) -> None:
+    def __init__(self, model: Any, administrator: Administrator, **options: Unpack[SwitchOptions]) -> None:
+        super().__init__(administrator, **options)
         self.model = model
-        self.administrator = administrator
-        self.fallback = ORCAPolicy() if fallback is None else checked_fallback(fallback)
-        self.switch = HysteresisSwitch.from_administrator(administrator, threshold, exit_threshold, min_dwell)
-        self.triggers = Triggers(triggers)
         self._direct = direct_policy(model.model if isinstance(model, SpaceFitted) else model)
         self._space = getattr(model, "observation_space", None)
         self.last_active = np.zeros(0, dtype=bool)
         self.last_scores = np.zeros(0)
         self.last_failsafe = np.zeros(0, dtype=bool)
         self.last_triggered = np.zeros((0, len(self.triggers)), dtype=bool)
-
-    @property
-    def threshold(self) -> float:
-        return self.switch.enter_threshold
-
-    @property
-    def trigger_names(self) -> tuple[str, ...]:
-        """Names of the triggers, the columns of ``last_triggered``."""
-        return self.triggers.names
 
     def start(self, case_seeds: Any) -> None:
         """A new batch of episodes is starting (``crowdsim.rollout`` calls this): reset every row."""
@@ -119,21 +87,28 @@ class SwitchingPolicy:
         scores, failsafe, _ = score_rows(self.administrator, obs)
         proposed = None
         triggered = np.zeros((batch, len(self.triggers)), dtype=bool)
-        planned = self.switch.peek(scores, failsafe)
-        if self._direct is None or not planned.all():
+        plan = self.switch.plan(scores, failsafe)
+        if self._direct is None or not plan[0].all():
             proposed, state, failed = self._propose(
                 observation, single, batch, state, episode_start, deterministic
             )
-            failsafe = failsafe | failed
             if proposed is not None and len(self.triggers):
-                triggered, _ = self.triggers.fire(obs, proposed, ~(planned | failsafe))
-        active = self.switch.update(scores, failsafe | triggered.any(axis=1))
+                triggered, _ = self.triggers.fire(obs, proposed, ~(plan[0] | failsafe | failed))
+            handed_over = failed | triggered.any(axis=1)
+            if handed_over.any():  # rows the plan did not force yet: plan again
+                failsafe = failsafe | failed
+                plan = self.switch.plan(scores, failsafe | handed_over)
+        active = self.switch.commit(plan)
         # nothing proposed: start from "stop" and let the fallback fill every row
-        actions = np.zeros((batch, *ACTION_SHAPE), dtype=np.float32) if proposed is None else proposed
-        if active.any():
-            subset = obs if active.all() else {k: v[active] for k, v in obs.items()}
-            fallback, _ = fallback_actions(self.fallback, subset)
-            actions[active] = limit_norm(fallback).astype(actions.dtype)
+        dtype = np.float32 if proposed is None else proposed.dtype
+        if active.all():
+            fallback, _ = fallback_actions(self.fallback, obs)
+            actions = limit_norm(fallback).astype(dtype)
+        else:
+            actions = np.zeros((batch, *ACTION_SHAPE), dtype=dtype) if proposed is None else proposed
+            if active.any():
+                fallback, _ = fallback_actions(self.fallback, {k: v[active] for k, v in obs.items()})
+                actions[active] = limit_norm(fallback).astype(dtype)
         self.last_active, self.last_scores, self.last_failsafe = active, scores, failsafe
         self.last_triggered = triggered
         return (actions[0] if single else actions), state

@@ -2,29 +2,22 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 from gymnasium.error import ResetNeeded
+from typing_extensions import Unpack
 
 from crowdsim.actions import ACTION_SHAPE, limit_norm
 from crowdsim.observation import as_batch
-from crowdsim.policies import ORCAPolicy
-from sb3_crowdswitch.shield.decision import (
-    Triggers,
-    checked_actions,
-    checked_fallback,
-    fallback_actions,
-    score_rows,
-)
-from sb3_crowdswitch.shield.hysteresis import HysteresisSwitch
-from sb3_crowdswitch.shield.protocols import Administrator, Fallback, SwitchTrigger
+from sb3_crowdswitch.shield.decision import checked_actions, fallback_actions, score_rows
+from sb3_crowdswitch.shield.protocols import Administrator
+from sb3_crowdswitch.shield.switching import Switching, SwitchOptions
 
 
-class SwitchingShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
+class SwitchingShield(gym.Wrapper, gym.utils.RecordConstructorArgs, Switching):
     """
     Post-posed shield around a crowd env: each step the agent's action is executed unless the administrator
     finds the current observation unfamiliar (or a trigger fires), in which case the fallback's (default
@@ -63,41 +56,16 @@ class SwitchingShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
     ``empty_score`` (a :class:`~sb3_crowdswitch.FlowAdministrator`'s default, ``-inf``, leaves the learned
     policy in control) and the fallback plans around no one.
 
-    The defaults of ``threshold``, ``exit_threshold`` and ``min_dwell`` are the administrator's (for a
-    ``FlowAdministrator.paper()``: the mean threshold and a memoryless switch); they are read when the
-    shield is built.
-
     :param env: a crowdsim env (Dict observation with ``humans`` and ``mask``).
     :param administrator: ``FlowAdministrator``, ``RandomSwitch`` or anything with ``score`` and ``threshold``.
-    :param fallback: a :class:`~sb3_crowdswitch.shield.Fallback` (default ``ORCAPolicy()``).
-    :param threshold: enter the fallback above this score (default: the administrator's).
-    :param exit_threshold: leave the fallback at or below this score (hysteresis; default: the administrator's
-        when ``threshold`` is not given, else ``threshold``).
-    :param min_dwell: minimum consecutive fallback steps once it takes over (default: the administrator's, 1).
-    :param triggers: extra :class:`~sb3_crowdswitch.shield.SwitchTrigger` s, asked with the observation and
-        the proposed action whenever the learned policy would drive; any one that fires hands the step to
-        the fallback.
+    :param options: the switching options by keyword (:class:`~sb3_crowdswitch.shield.switching.Switching`:
+        ``fallback``, ``threshold``, ``exit_threshold``, ``min_dwell``, ``triggers``; their defaults are the
+        administrator's); the triggers are asked with the observation and the proposed action whenever the
+        learned policy would drive.
     """
 
-    def __init__(
-        self,
-        env: gym.Env,
-        administrator: Administrator,
-        fallback: Fallback | None = None,
-        threshold: float | None = None,
-        exit_threshold: float | None = None,
-        min_dwell: int | None = None,
-        triggers: Sequence[SwitchTrigger] = (),
-    ) -> None:
-        gym.utils.RecordConstructorArgs.__init__(
-            self,
-            administrator=administrator,
-            fallback=fallback,
-            threshold=threshold,
-            exit_threshold=exit_threshold,
-            min_dwell=min_dwell,
-            triggers=triggers,
-        )
+    def __init__(self, env: gym.Env, administrator: Administrator, **options: Unpack[SwitchOptions]) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self, administrator=administrator, **options)
         gym.Wrapper.__init__(self, env)
         space = env.observation_space
         if not isinstance(space, spaces.Dict) or not {"humans", "mask"} <= set(space.spaces):
@@ -109,23 +77,12 @@ class SwitchingShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
             raise ValueError(
                 f"SwitchingShield needs the crowd env's Box{ACTION_SHAPE} action, got {env.action_space}"
             )
-        self.administrator = administrator
-        self.fallback = ORCAPolicy() if fallback is None else checked_fallback(fallback)
-        self.switch = HysteresisSwitch.from_administrator(administrator, threshold, exit_threshold, min_dwell)
-        self.triggers = Triggers(triggers)
+        Switching.__init__(self, administrator, **options)
         self.last_observation: dict[str, np.ndarray] | None = None
         self._batched: dict[str, np.ndarray] | None = None  # last_observation with a batch axis, if valid
         self._score = float("nan")
         self._failsafe = False
         self._error: str | None = None
-
-    @property
-    def threshold(self) -> float:
-        return self.switch.enter_threshold
-
-    @property
-    def exit_threshold(self) -> float:
-        return self.switch.exit_threshold
 
     def _decide(self, observation: dict[str, np.ndarray]) -> None:
         self.last_observation, self._batched = observation, None
