@@ -27,8 +27,8 @@ from sb3_crowdswitch.flows.data import (
     CrowdInput,
     crowd_arrays,
     dataset_states,
-    finite_states,
     graph_nodes,
+    network_input,
     node_features,
     obstacle_distances,
 )
@@ -50,8 +50,10 @@ from sb3_crowdswitch.flows.scores import (
     SCORE_MODES,
     CrowdTerms,
     NodeStats,
+    combined,
     crowd_sums,
-    empty_sums,
+    empty_terms,
+    mode_sums,
     normalised,
     sums_and_peaks,
 )
@@ -229,13 +231,15 @@ class FlowAdministrator(Configured):
     def _standardised(
         self, feats: np.ndarray, valid: np.ndarray
     ) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
-        ok = finite_states(feats, valid)
-        # padded and broken rows are zeroed so nothing non-finite reaches the network (broken states score NaN)
-        feats = np.where((valid & ok[:, None])[..., None], feats, 0.0).astype(np.float32)
-        x, nodes = torch.from_numpy(feats), torch.from_numpy(valid)
+        kept, ok = network_input(feats, valid)
+        return *self._network_tensors(kept, valid), ok
+
+    def _network_tensors(self, kept: np.ndarray, valid: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        """Standardised features and validity on the device, from :func:`network_input`'s float32 features."""
+        x, nodes = torch.from_numpy(kept), torch.from_numpy(valid)
         if self.device.type != "cpu":
             x, nodes = x.to(self.device), nodes.to(self.device)
-        return (x - self._mean_t) / self._std_t, nodes, ok
+        return (x - self._mean_t) / self._std_t, nodes
 
     def _node_terms(self, x: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, n) ``-log p_Z`` and flow log-determinant per node (0 on padding), on the chosen backend."""
@@ -265,14 +269,14 @@ class FlowAdministrator(Configured):
         return sums_and_peaks(*self.flow.latent_terms(x, nodes), nodes)
 
     @torch.inference_mode()
-    def _graph_sums(self, x: torch.Tensor, valid: torch.Tensor, chunk: int = 4096) -> dict[str, np.ndarray]:
-        """Per-graph sums and maxima of every score mode's node terms, and the node counts.
+    def _crowd_terms(self, x: torch.Tensor, valid: torch.Tensor, chunk: int = 4096) -> np.ndarray:
+        """(2M, B) float64 :meth:`_graph_terms` of every crowd, in chunks of ``chunk`` crowds.
 
         No pedestrian rows at all (an empty crowd, ``human_num=0``) or no state (an empty batch) needs no
         flow: every sum is 0 and every maximum -inf, which the normalisation turns into ``empty_score``.
         """
         if x.shape[0] == 0 or x.shape[1] == 0:
-            return empty_sums(len(x))
+            return empty_terms(len(x))
         if x.shape[0] <= chunk:  # one call (always, when scoring online)
             terms = self._graph_terms(x, valid)
         else:
@@ -280,8 +284,12 @@ class FlowAdministrator(Configured):
                 [self._graph_terms(x[k : k + chunk], valid[k : k + chunk]) for k in range(0, len(x), chunk)],
                 dim=1,
             )
+        return terms.cpu().numpy().astype(np.float64)
+
+    def _graph_sums(self, x: torch.Tensor, valid: torch.Tensor) -> dict[str, np.ndarray]:
+        """Per-graph sums and maxima of every score mode's node terms, and the node counts."""
         counts = valid.cpu().numpy().sum(axis=1).astype(np.float64)  # numpy's sum costs less per call
-        return crowd_sums(terms.cpu().numpy().astype(np.float64), counts, self._log_std)
+        return crowd_sums(self._crowd_terms(x, valid), counts, self._log_std)
 
     def state_sums(self, data) -> dict[str, np.ndarray]:
         """Per-crowd sums and maxima of every score mode's node terms, and the node counts, of the finite
@@ -318,20 +326,28 @@ class FlowAdministrator(Configured):
         administrator with these network and decision options, so an ensemble reads it once for all members."""
         humans, mask, single = crowd_arrays(observation)
         network = self.network
-        feats = node_features(humans, network.features)
         nodes = graph_nodes(humans, mask, network.sensing_radius)
-        gap = (
-            obstacle_distances(observation, len(humans)) if self.decision.obstacle_score > -math.inf else None
-        )
-        return CrowdInput(feats, nodes, single, gap)
+        features, finite = network_input(node_features(humans, network.features), nodes)
+        # an observation without obstacle entries has no obstacle to score (obstacle_distances: inf)
+        obstacles = not (isinstance(observation, dict) and "obstacles" not in observation)
+        gap = None
+        if obstacles and self.decision.obstacle_score > -math.inf:
+            gap = obstacle_distances(observation, len(humans))
+        return CrowdInput(features, nodes, finite, single, gap)
 
     def score_input(self, crowd: CrowdInput):
         """:meth:`score` of observations already :meth:`read` (by this or an identically configured
         administrator)."""
-        x, valid, ok = self._standardised(crowd.features, crowd.nodes)
-        scores = self.scores_of(self._graph_sums(x, valid))
+        x, valid = self._network_tensors(crowd.features, crowd.nodes)
+        counts = crowd.nodes.sum(axis=1).astype(np.float64)
+        decision = self.decision
+        mode = decision.score_mode
+        total, peak = mode_sums(self._crowd_terms(x, valid), counts, self._log_std, mode)
+        scores = combined(
+            total, peak, counts, decision.normalize, self.node_stats_[mode], decision.empty_score
+        )
         # a finite state so far out that the flow overflows (positions of 1e30 m) is as unfamiliar as it gets
-        scores = np.where(ok, np.where(np.isnan(scores), np.inf, scores), np.nan)
+        scores = np.where(crowd.finite, np.where(np.isnan(scores), np.inf, scores), np.nan)
         gap = crowd.obstacle_gap
         if gap is not None:
             radius = self.network.sensing_radius

@@ -22,12 +22,14 @@ MIN_DIST = 1e-2
 
 
 class CrowdInput(NamedTuple):
-    """Crowd observations read for scoring: node features, nodes and obstacle distances of each state."""
+    """Crowd observations read for scoring: the flow's input, nodes and obstacle distances of each state."""
 
-    #: (B, n, d) float64 node features (:func:`node_features`)
+    #: (B, n, d) float32 node features as the flow takes them (:func:`network_input`)
     features: np.ndarray
     #: (B, n) bool nodes (:func:`graph_nodes`)
     nodes: np.ndarray
+    #: (B,) states whose node features are finite (:func:`finite_states`; the others score NaN)
+    finite: np.ndarray
     #: one observation (a scalar score) rather than a batch
     single: bool
     #: (B,) :func:`obstacle_distances`, or None where obstacles do not change the score
@@ -57,6 +59,18 @@ def node_features(humans: np.ndarray, kind: str) -> np.ndarray:
 def finite_states(features: np.ndarray, nodes: np.ndarray) -> np.ndarray:
     """(B,) states whose node features are finite on every node (padded rows are not looked at)."""
     return (np.isfinite(features).all(axis=2) | ~nodes).all(axis=1)
+
+
+def network_input(features: np.ndarray, nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The flow's float32 input and the (B,) :func:`finite_states`: features zeroed on padded nodes and in
+    states with a non-finite feature, so nothing non-finite reaches the network (those states score NaN)."""
+    if np.isfinite(features).all():  # the usual case: no state to zero
+        finite, keep = np.ones(len(features), dtype=bool), nodes
+    else:
+        finite = finite_states(features, nodes)
+        keep = nodes & finite[:, None]
+    kept = features if keep.all() else np.where(keep[..., None], features, 0.0)
+    return kept.astype(np.float32), finite
 
 
 def graph_nodes(humans: np.ndarray, mask: np.ndarray, sensing_radius: float | None) -> np.ndarray:

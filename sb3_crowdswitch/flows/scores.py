@@ -126,30 +126,52 @@ def sums_and_peaks(latent: torch.Tensor, log_det: torch.Tensor, valid: torch.Ten
 def crowd_sums(terms: np.ndarray, counts: np.ndarray, log_std: float) -> dict[str, np.ndarray]:
     """:func:`sums_and_peaks`' (2M, B) float64 output as the named per-crowd arrays of
     :func:`calibration_keys`, with the standardisation's per-pedestrian log-determinant ``log_std`` added to
-    the modes in observation units."""
-    modes = list(SCORE_MODES.values())
+    the modes in observation units (:func:`mode_sums` of every mode)."""
     sums, peaks = {}, {}
-    for k, mode in enumerate(modes):
-        total, peak = terms[k], terms[len(modes) + k]
-        if mode.observation_units:
-            total, peak = total + counts * log_std, peak + log_std
-        sums[mode.name], peaks[f"{mode.name}_max"] = total, peak
+    for name in SCORE_MODES:
+        sums[name], peaks[f"{name}_max"] = mode_sums(terms, counts, log_std, name)
     return {**sums, **peaks, "count": counts}
 
 
-def empty_sums(batch: int) -> dict[str, np.ndarray]:
-    """The per-crowd arrays of ``batch`` crowds without pedestrians: sums 0, maxima -inf, counts 0."""
-    zeros = np.zeros(batch)
-    return {key: zeros - np.inf if key.endswith("_max") else zeros for key in calibration_keys()}
+def mode_sums(
+    terms: np.ndarray, counts: np.ndarray, log_std: float, name: str
+) -> tuple[np.ndarray, np.ndarray]:
+    """One score mode's per-crowd sums and maxima, (B,) each, from :func:`sums_and_peaks`' (2M, B) float64
+    output (in observation units where the mode is)."""
+    k = list(SCORE_MODES).index(name)
+    total, peak = terms[k], terms[len(SCORE_MODES) + k]
+    if SCORE_MODES[name].observation_units:
+        total, peak = total + counts * log_std, peak + log_std
+    return total, peak
+
+
+def empty_terms(batch: int) -> np.ndarray:
+    """:func:`sums_and_peaks`' output for ``batch`` crowds without pedestrians: sums 0, maxima -inf."""
+    terms = np.zeros((2 * len(SCORE_MODES), batch))
+    terms[len(SCORE_MODES) :] = -np.inf
+    return terms
 
 
 def normalised(
     sums: dict[str, np.ndarray], score_mode: str, normalize: str, stats: NodeStats, empty_score: float
 ) -> np.ndarray:
     """Scores of crowds from their per-crowd arrays; ``empty_score`` where a crowd has no pedestrian."""
-    count = sums["count"]
+    total, peak = sums[score_mode], sums[f"{score_mode}_max"]
+    return combined(total, peak, sums["count"], normalize, stats, empty_score)
+
+
+def combined(
+    total: np.ndarray,
+    peak: np.ndarray,
+    count: np.ndarray,
+    normalize: str,
+    stats: NodeStats,
+    empty_score: float,
+) -> np.ndarray:
+    """Scores of crowds from one mode's per-crowd sums and maxima and the pedestrian counts, by the named
+    normalisation; ``empty_score`` where a crowd has no pedestrian."""
     with np.errstate(divide="ignore", invalid="ignore"):
-        out = NORMALIZATIONS[normalize](sums[score_mode], sums[f"{score_mode}_max"], count, stats)
+        out = NORMALIZATIONS[normalize](total, peak, count, stats)
     return np.where(count > 0, out, empty_score)
 
 
