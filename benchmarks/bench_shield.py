@@ -19,14 +19,22 @@ Times are the calling thread's CPU time (``time.thread_time_ns``), so that other
 decide the ratios (wall-clock times on a loaded 2-core machine moved them by more than the differences measured);
 ``--wall`` times wall-clock instead.
 
+``--baseline DIR`` first runs the same benchmark in a child process that imports ``sb3_crowdswitch`` from ``DIR``
+(an export of an older commit: ``git archive <commit> sb3_crowdswitch | tar -x -C DIR``; ``crowdsim`` and this
+script stay the current ones), then this tree's, and prints each part's p50 for both and their ratio, so old and new
+are timed back to back on the same machine with the same models.
+
 Usage: ``python benchmarks/bench_shield.py [--threads 1] [--repeats 2000] [--batch 512] [--humans 5 12] [--wall]
-[--blocks]``
+[--blocks] [--baseline DIR]``
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import subprocess
+import sys
 import tempfile
 import time
 
@@ -96,6 +104,25 @@ def fitted_administrators() -> tuple[FlowAdministrator, FlowEnsemble]:
     return FlowAdministrator(max_epochs=2).fit(dataset), FlowEnsemble(3, max_epochs=2).fit(dataset)
 
 
+def baseline_p50s(directory: str) -> dict[str, dict[str, float]]:
+    """Each part's p50 (ms) per pedestrian count, from this benchmark run on ``sb3_crowdswitch`` from
+    ``directory`` (in a child process, with the same arguments)."""
+    args = [a for a in sys.argv[1:]]
+    k = args.index("--baseline")
+    del args[k : k + 2]
+    env = dict(
+        os.environ, PYTHONPATH=os.pathsep.join([os.path.abspath(directory), os.environ.get("PYTHONPATH", "")])
+    )
+    out = subprocess.run(
+        [sys.executable, os.path.abspath(__file__), *args, "--p50-json"],
+        env=env,
+        check=True,
+        capture_output=True,
+        text=True,
+    ).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=1)
@@ -108,7 +135,12 @@ def main() -> None:
     parser.add_argument(
         "--blocks", action="store_true", help="time each part in a block of its own (warm caches) instead"
     )
+    parser.add_argument(
+        "--baseline", metavar="DIR", help="also time sb3_crowdswitch from DIR (run first) and compare"
+    )
+    parser.add_argument("--p50-json", action="store_true", help=argparse.SUPPRESS)  # the baseline's child
     args = parser.parse_args()
+    old = baseline_p50s(args.baseline) if args.baseline else None
     torch.set_num_threads(args.threads)
     global CLOCK
     CLOCK = time.perf_counter_ns if args.wall else time.thread_time_ns
@@ -116,14 +148,20 @@ def main() -> None:
     admin, ensemble = fitted_administrators()
     clock = "wall-clock" if args.wall else "thread CPU"
     order = "each part in its own block" if args.blocks else "parts round-robin"
-    print(
+    say = (lambda *a, **k: None) if args.p50_json else print
+    say(
         f"torch {torch.__version__}, {args.threads} thread(s), {clock} time, {order}; {admin!r}; {ensemble!r}"
     )
-    print(f"flow: depth {admin.depth}, hidden {admin.hidden}, heads {admin.heads}, features {admin.features}")
+    say(f"flow: depth {admin.depth}, hidden {admin.hidden}, heads {admin.heads}, features {admin.features}")
+    if old is not None:
+        say(f"baseline: sb3_crowdswitch from {args.baseline}, timed first in a child process")
     orca = ORCAPolicy()
     header = f"{'pedestrians':>11}  {'part':<40} {'p50 ms':>8} {'p99 ms':>8} {'p50 / predict':>14}"
-    print(header)
-    print("-" * len(header))
+    if old is not None:
+        header += f" {'old p50':>8} {'old / predict':>14} {'new / old':>10}"
+    say(header)
+    say("-" * len(header))
+    p50s: dict[str, dict[str, float]] = {}
     for human_num in args.humans:
         inputs = observations(human_num, 400)
         env = gym.make(ENV_ID, human_num=human_num)
@@ -141,16 +179,29 @@ def main() -> None:
                 model, adm, threshold=-np.inf
             ).predict
             parts[f"decision {name}, learned drives"] = SwitchingPolicy(model, adm, threshold=np.inf).predict
-        bare = None
         if args.blocks:
             times = {name: timings(fn, inputs, args.repeats) for name, fn in parts.items()}
         else:
             times = round_robin(parts, inputs, args.repeats)
+        p50s[str(human_num)] = {name: float(np.percentile(ms, 50)) for name, ms in times.items()}
+        bare = p50s[str(human_num)]["policy (AWAC model.predict)"]
         for name, ms in times.items():
-            p50 = np.percentile(ms, 50)
-            bare = p50 if bare is None else bare
-            ratio = f"{p50 / bare:13.2f}x" if name.startswith("decision") else ""
-            print(f"{human_num:>11}  {name:<40} {p50:8.3f} {np.percentile(ms, 99):8.3f} {ratio}")
+            p50 = p50s[str(human_num)][name]
+            decision = name.startswith("decision")
+            line = f"{human_num:>11}  {name:<40} {p50:8.3f} {np.percentile(ms, 99):8.3f} "
+            line += f"{p50 / bare:13.2f}x" if decision else " " * 14
+            if old is not None:
+                before = old[str(human_num)][name]
+                ratio = (
+                    f"{before / old[str(human_num)]['policy (AWAC model.predict)']:13.2f}x"
+                    if decision
+                    else ""
+                )
+                line += f" {before:8.3f} {ratio:>14} {p50 / before:9.2f}x"
+            say(line.rstrip())
+    if args.p50_json:
+        print(json.dumps(p50s))
+        return
 
     print(f"\nbatched decisions, batch {args.batch} (fallback drives every row: score + ORCA)")
     for human_num in args.humans:
