@@ -176,6 +176,7 @@ class FlowAdministrator(Configured):
         self.exit_threshold = float("nan")
         self.fit_info_: dict[str, Any] = {}
         self._traces: ShapeTraces | None = None  # see _graph_terms
+        self._traced_flow: GraphFlow | None = None  # the flow of the traces
         self._setup_tensors()
 
     @classmethod
@@ -263,8 +264,8 @@ class FlowAdministrator(Configured):
             return sums_and_peaks(*self._node_terms(x, valid), valid)
         nodes = None if bool(valid.all()) else valid
         if x.shape[0] == 1 and torch.is_inference_mode_enabled():
-            if self._traces is None or self._traces.module.flow is not self.flow:
-                self._traces = ShapeTraces(CrowdTerms(self.flow))
+            if self._traces is None or self._traced_flow is not self.flow:
+                self._traces, self._traced_flow = ShapeTraces(CrowdTerms(self.flow)), self.flow
             return self._traces(x) if nodes is None else self._traces(x, nodes)  # a trace takes tensors only
         return sums_and_peaks(*self.flow.latent_terms(x, nodes), nodes)
 

@@ -44,16 +44,22 @@ def node_features(humans: np.ndarray, kind: str) -> np.ndarray:
     tangential). The velocity rotation has unit Jacobian; log-polar positions weigh space by distance ratios, so
     "all pedestrians within a few metres" is a small volume -- unlikely unless the training crowds did that.
     """
-    rows = humans[..., :4].astype(np.float64)  # one cast for all four
-    px, py, vx, vy = rows[..., 0], rows[..., 1], rows[..., 2], rows[..., 3]
+    rows = humans[..., :4].astype(np.float64)  # one cast for all four (a new array)
     if kind == "cartesian":
-        return np.stack([px, py, vx, vy], axis=-1)
+        return rows
     if kind != "logpolar":
         raise ValueError(f"unknown features {kind!r}; known: {sorted(FEATURE_MAPS)}")
+    px, py = rows[..., 0], rows[..., 1]
+    out = np.empty(rows.shape)
+    # a few whole-array operations (one crowd is a handful of numbers: the calls are the cost)
     with np.errstate(invalid="ignore"):  # non-finite inputs give non-finite features, flagged by the caller
         dist = np.maximum(np.hypot(px, py), MIN_DIST)
-        cos, sin = px / dist, py / dist
-        return np.stack([np.log(dist), np.arctan2(py, px), vx * cos + vy * sin, vy * cos - vx * sin], axis=-1)
+        unit = rows[..., :2] / dist[..., None]  # cos, sin
+        turned = rows[..., 2:, None] * unit[..., None, :]  # [[vx cos, vx sin], [vy cos, vy sin]]
+        out[..., 0], out[..., 1] = np.log(dist), np.arctan2(py, px)
+        np.add(turned[..., 0, 0], turned[..., 1, 1], out=out[..., 2])  # vx cos + vy sin
+        np.subtract(turned[..., 1, 0], turned[..., 0, 1], out=out[..., 3])  # vy cos - vx sin
+    return out
 
 
 def finite_states(features: np.ndarray, nodes: np.ndarray) -> np.ndarray:
