@@ -30,7 +30,7 @@ def figure_rates(results: dict, path: Path) -> Path:
     # one colour per method in both panels (tab20 has room for every method); random switching dashed and
     # the administrators fitted on perceived states dotted, so that the pairs read side by side
     colours = plt.get_cmap("tab20").colors
-    fig, axes = plt.subplots(1, 2, figsize=(13, 5))
+    fig, axes = plt.subplots(1, 2, figsize=(13, 6))
     for i, method in enumerate(methods):
         style = dict(
             marker="o",
@@ -53,10 +53,13 @@ def figure_rates(results: dict, path: Path) -> Path:
         ax.set_xlabel("perception level")
         ax.set_ylim(-0.02, 1.02)
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=7)
-    axes[1].legend(fontsize=7)
+    # one legend below both panels (the same colours in each), so that no line hides behind it
+    handles, labels = axes[0].get_legend_handles_labels()
+    extra = axes[1].get_legend_handles_labels()
+    handles, labels = handles + extra[0][-1:], labels + extra[1][-1:]
+    fig.legend(handles, labels, loc="lower center", ncol=4, fontsize=8, frameon=False)
     fig.suptitle(f"{SCENARIO} under perception")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.02 + 0.03 * ((len(labels) + 3) // 4), 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
