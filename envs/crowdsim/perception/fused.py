@@ -34,37 +34,50 @@ def _crowd(positions, velocities, goals, radii, track_radius, rows, mask):
 
 
 @njit(cache=True)
-def _detect_and_track(world, table, out, params, sites, uniform):
-    """A parametric frame (:func:`parametric_frame`) of a single-world batch's arrays ``world`` (positions,
-    velocities, goals, radii), then the tracker's whole step (``table``: its arrays, count and next id) with
-    the crowd rows (``out``: the tracks' radius, the rows and mask to fill): see
-    :func:`_track_unless_competing`."""
-    crowd = _crowd(*world, *out)
+def _detect_and_track(episode, table, n, next_id, rows, mask, uniform):
+    """A parametric frame (:func:`parametric_frame`) of a single-world batch, then the tracker's whole
+    step with the crowd rows: see :func:`_track_unless_competing`.
+
+    :param episode: what stays for the episode: the batch's arrays (positions, velocities, goals, radii),
+        the tracks' radius, the detector's ``params`` and its clutter ``sites``.
+    :param table: the tracker's arrays (state, books, constants, costs, pairs); ``n`` its tracks and
+        ``next_id`` its next id.
+    :param rows: the crowd rows to fill (zeros), ``mask`` their mask.
+    :param uniform: the frame's draws (:func:`parametric_draws`).
+    """
+    world, track_radius, params, sites = episode
+    crowd = _crowd(*world, track_radius, rows, mask)
     robot, heading = crowd[0], crowd[4]
     z, labels = parametric_frame(world[0][0, 1:], robot[0], robot[1], heading, params, sites, uniform)
-    return _track_unless_competing(z, labels, *table, *crowd)
+    return _track_unless_competing(z, labels, table, n, next_id, crowd)
 
 
 @njit(cache=True)
-def _scan_and_track(world, table, out, scene, params, noise, uniform):
-    """A LiDAR scan (:func:`lidar_frame`; ``scene``: the world's radii, its obstacles' four arrays, the
-    rays' start distance, first angle and spacing, their unit vectors), then as
-    :func:`_detect_and_track`."""
+def _scan_and_track(episode, table, n, next_id, rows, mask):
+    """A LiDAR scan (:func:`lidar_frame`), then as :func:`_detect_and_track`.
+
+    :param episode: the batch's arrays, the tracks' radius, the scene (the world's radii, its obstacles'
+        four arrays, the rays' start distance, first angle and spacing, their unit vectors), the
+        detector's ``params`` and the scan's draws (range noise, misses: views the caller refills each
+        step).
+    """
+    world, track_radius, scene, params, noise, uniform = episode
     radii, segments, vertices, normals, polygons, layout, unit = scene
-    crowd = _crowd(*world, *out)
+    crowd = _crowd(*world, track_radius, rows, mask)
     robot, heading = crowd[0], crowd[4]
     rays = (layout[0], heading, unit, layout[1], layout[2])
     obstacles = (segments, vertices, normals, polygons)
     z, labels = lidar_frame(world[0][0], radii, *obstacles, robot[0], robot[1], *rays, params, noise, uniform)
-    return _track_unless_competing(z, labels, *table, *crowd)
+    return _track_unless_competing(z, labels, table, n, next_id, crowd)
 
 
 @njit(cache=True)
-def _track_unless_competing(z, labels, state, books, n, constants, costs, pairs, next_id, *crowd):
+def _track_unless_competing(z, labels, table, n, next_id, crowd):
     """(status, then :func:`_update_and_rows`'s results): the frame tracked and the rows written, the
     Hungarian solver called from the kernel when detections compete (status ``_COMPETING``); status
     ``_RESERVE`` (tracker untouched; the detections and their sources as the packed arrays, zero counts;
     the rows untouched) when the tracker needs room first, for the caller to finish."""
+    state, books, constants, costs, pairs = table
     status = _gate_frame(z, state, books, n, constants, costs, pairs)
     if status == _RESERVE:
         return status, n, next_id, z.copy().reshape(-1), labels.copy(), z.shape[0], 0, 0

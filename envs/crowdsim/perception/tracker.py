@@ -113,9 +113,9 @@ class MultiObjectTracker:
         """Forget every track (a new episode)."""
         self._n = 0
         self._next_id = 0
-        self._grow(16)
         self._costs = np.empty((16, 16))
         self._pairs = np.empty((16, 2), dtype=np.int64)
+        self._grow(16)
 
     def __len__(self) -> int:
         """Tracks held, tentative ones included."""
@@ -128,6 +128,11 @@ class MultiObjectTracker:
         if self._n:
             state[: self._n], books[: self._n] = self._state[: self._n], self._books[: self._n]
         self._state, self._books = state, books
+        self._refresh_table()
+
+    def _refresh_table(self) -> None:
+        # the arrays the fused kernels take, as one tuple kept beside them: a step passes it as it is
+        self._table = (self._state, self._books, self._constants, self._costs, self._pairs)
 
     def step(self, detections: np.ndarray, sources: np.ndarray | None = None) -> Tracks:
         """Advance one frame with this frame's detections (K, 2); returns the confirmed tracks.
@@ -158,6 +163,7 @@ class MultiObjectTracker:
         if n > self._costs.shape[0] or k > self._costs.shape[1]:
             self._costs = np.empty((max(n, self._costs.shape[0]) * 2, max(k, self._costs.shape[1]) * 2))
             self._pairs = np.empty((len(self._costs), 2), dtype=np.int64)
+            self._refresh_table()
 
     def _gate(self, z: np.ndarray) -> int:
         """Predict and gate (see :func:`_predict_and_gate`); needs :meth:`_reserve` for ``len(z)``."""

@@ -86,6 +86,8 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
         self._episodes = 0
         self._geometry: tuple | None = None  # (world, the LiDAR's fixed arguments for it): read once
         self._fused = False  # whether this episode's steps run as _fused_observation (set at reset)
+        self._episode: tuple = ()  # the fused kernel's arguments that stay for the episode (set at reset)
+        self._n_humans = 0
         self._parametric = isinstance(self.config.detector, ParametricDetector)
         self._truth = False  # whether this episode's truth is read from the batch's arrays (set at reset)
         self._track_radius = float(self.config.track_radius)
@@ -121,6 +123,8 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
         if self.config.detector is not None:
             state = self.env.unwrapped.state()
             self._sites = self.config.detector.start(self._rng, state["robot_position"], _heading(state))
+            if self._fused:
+                self._episode = self._episode_arguments()
             for _ in range(self.config.warmup):  # the world stands still: the same frame, perceived again
                 self.observation(obs)
         return self.observation(obs), {**info, "perception": self.last}
@@ -178,61 +182,67 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
             self._geometry = (world, (*scene[1:6], np.array([scene[8], first, step]), unit))
         return self._geometry[1]
 
+    def _episode_arguments(self) -> tuple:
+        """The fused kernel's arguments that stay for the episode, as one tuple: the batch's arrays
+        (updated in place by every step), the tracks' radius, then the scene (LiDAR: see
+        :meth:`_episode_scene`), the detector's settings and the draws' views (LiDAR), or the settings
+        and the clutter sites (parametric)."""
+        sim, detector = self._base.sim, self.config.detector
+        world = (sim.positions, sim.velocities, sim.goals, sim.radii)
+        self._n_humans = sim.positions.shape[1] - 1
+        if self._parametric:
+            return world, self._track_radius, detector._params, self._sites
+        scene = self._episode_scene(sim.worlds[0])
+        return (world, self._track_radius, scene, detector._params, *self._scan_views)
+
     def _fused_observation(self, observation: dict) -> dict[str, np.ndarray]:
         """:meth:`perceive`, :func:`_info` and :meth:`crowd_observation` in one kernel call (the Hungarian
         solver called back from it when detections compete), or finished here when the tracker needs room
         first: the same numbers, without the per-step Python of the parts."""
-        sim, tracker, detector = self._base.sim, self.tracker, self.config.detector
-        world = (sim.positions, sim.velocities, sim.goals, sim.radii)
-        table = (
-            tracker._state,
-            tracker._books,
-            tracker._n,
-            tracker._constants,
-            tracker._costs,
-            tracker._pairs,
-        )
+        tracker = self.tracker
         # the observation's crowd rows, filled by the kernel (fresh arrays: an observation is kept)
         rows = np.zeros((self.max_humans, HUMAN_DIM), dtype=np.float32)
         mask = np.zeros(self.max_humans, dtype=np.float32)
-        table = (*table, tracker._next_id)
-        out = (self._track_radius, rows, mask)
         if self._parametric:
-            draws = parametric_draws(
-                self._rng, sim.positions.shape[1] - 1, len(self._sites), self._draw_settings
+            draws = parametric_draws(self._rng, self._n_humans, len(self._sites), self._draw_settings)
+            done = _detect_and_track(
+                self._episode, tracker._table, tracker._n, tracker._next_id, rows, mask, draws
             )
-            status, *done = _detect_and_track(world, table, out, detector._params, self._sites, draws)
         else:
-            scene = self._episode_scene(sim.worlds[0])
             if len(self._scan_draws):
                 self._rng.random(out=self._scan_draws)
-            noise, uniform = self._scan_views
-            status, *done = _scan_and_track(world, table, out, scene, detector._params, noise, uniform)
-        if status == _RESERVE:  # no room for the detections: grow the table, then gate and finish here
-            z, labels = done[2].reshape(-1, 2), done[3]  # the frame's detections, returned packed
-            tracker._reserve(len(z))
-            status = tracker._gate(z)
-            assigned_rows, assigned_cols = _NO_PAIRS, _NO_PAIRS
-            if status == _COMPETING:
-                assigned_rows, assigned_cols = linear_sum_assignment(tracker._costs[: tracker._n, : len(z)])
-            done = _assigned_update_and_rows(
-                status,
-                assigned_rows,
-                assigned_cols,
-                tracker._costs,
-                tracker._state,
-                tracker._books,
-                tracker._n,
-                z,
-                labels,
-                tracker._pairs,
-                tracker._constants,
-                tracker._next_id,
-                *_crowd(*world, self._track_radius, rows, mask),
-            )
-        tracker._n, tracker._next_id, floats, ints, k, missed, false_tracks = done
+            done = _scan_and_track(self._episode, tracker._table, tracker._n, tracker._next_id, rows, mask)
+        if done[0] == _RESERVE:  # no room for the detections: grow the table, then gate and finish here
+            done = (_RESERVE, *self._reserve_and_finish(done[3].reshape(-1, 2), done[4], rows, mask))
+        _, tracker._n, tracker._next_id, floats, ints, k, missed, false_tracks = done
         self.last = PerceptionInfo._packed(floats, ints, k, missed, false_tracks)
         return {**observation, "humans": rows, "mask": mask}
+
+    def _reserve_and_finish(self, z: np.ndarray, labels: np.ndarray, rows: np.ndarray, mask: np.ndarray):
+        """The fused step's tracking and rows after the kernel found no room for the detections ``z``
+        (their sources ``labels``): the table grown, then the gate, assignment and update here."""
+        tracker = self.tracker
+        tracker._reserve(len(z))
+        status = tracker._gate(z)
+        assigned_rows, assigned_cols = _NO_PAIRS, _NO_PAIRS
+        if status == _COMPETING:
+            assigned_rows, assigned_cols = linear_sum_assignment(tracker._costs[: tracker._n, : len(z)])
+        world = self._episode[0]
+        return _assigned_update_and_rows(
+            status,
+            assigned_rows,
+            assigned_cols,
+            tracker._costs,
+            tracker._state,
+            tracker._books,
+            tracker._n,
+            z,
+            labels,
+            tracker._pairs,
+            tracker._constants,
+            tracker._next_id,
+            *_crowd(*world, self._track_radius, rows, mask),
+        )
 
     # -- perception ---------------------------------------------------------------------------------------
     def perceive(self, state: dict) -> tuple[Detections, Tracks]:
