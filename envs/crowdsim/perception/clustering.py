@@ -31,8 +31,13 @@ def _people(
     # runs as [start, end) of the returns
     bounds = np.empty(m + 1, dtype=np.int64)
     n_runs = 0
+    near, far = _square_bounds(gap)
     for j in range(m):
-        if j == 0 or index[j] - index[j - 1] > 1 or math.hypot(px[j] - px[j - 1], py[j] - py[j - 1]) > gap:
+        if (
+            j == 0
+            or index[j] - index[j - 1] > 1
+            or _farther(px[j] - px[j - 1], py[j] - py[j - 1], gap, near, far)
+        ):
             bounds[n_runs] = j
             n_runs += 1
     bounds[n_runs] = m
@@ -96,3 +101,32 @@ def _people(
         sources[found] = best_agent - 1 if people * 2 > size else -1
         found += 1
     return positions[:found], sources[:found]
+
+
+#: relative margin of :func:`_square_bounds`, far above the rounding of a squared distance and of hypot
+_SQUARE_MARGIN = 1e-9
+
+
+@njit(cache=True)
+def _square_bounds(gap):
+    """Squared distances below ``near`` are surely within ``gap`` and above ``far`` surely beyond it, as
+    ``math.hypot`` would judge them (NaN bounds, deciding nothing, for a gap whose square could underflow
+    or overflow)."""
+    if not 1e-100 < gap < 1e100:
+        return np.nan, np.nan
+    square = gap * gap
+    return square * (1.0 - _SQUARE_MARGIN), square * (1.0 + _SQUARE_MARGIN)
+
+
+@njit(cache=True)
+def _farther(dx, dy, gap, near, far) -> bool:
+    """``math.hypot(dx, dy) > gap`` (the bounds of :func:`_square_bounds`): decided from the squared
+    distance where that is clear by far (hypot and the sum of squares both err by a few units in the
+    last place; a square that underflows belongs to a distance far below the gap, one that overflows to
+    a distance far beyond it), by hypot itself near the gap or for NaN."""
+    square = dx * dx + dy * dy
+    if square < near:
+        return False
+    if square > far:
+        return True
+    return math.hypot(dx, dy) > gap
