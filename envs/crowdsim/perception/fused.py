@@ -20,6 +20,7 @@ from crowdsim.perception.tracker import _COMPETING, _gated_pairs, _predict_and_g
 #: the fused kernel's status when the tracker needs room for the frame's detections first
 _RESERVE = -3
 _NO_PAIRS = np.zeros(0, dtype=np.int64)
+_NO_MOTION = np.zeros((0, 4))
 
 
 @njit(cache=True)
@@ -75,12 +76,12 @@ def _scan_and_track(episode, table, n, next_id, rows, mask):
 def _track_unless_competing(z, labels, table, n, next_id, crowd):
     """(status, then :func:`_update_and_rows`'s results): the frame tracked and the rows written, the
     Hungarian solver called from the kernel when detections compete (status ``_COMPETING``); status
-    ``_RESERVE`` (tracker untouched; the detections and their sources as the packed arrays, zero counts;
-    the rows untouched) when the tracker needs room first, for the caller to finish."""
+    ``_RESERVE`` (tracker untouched; the detections and their sources packed as :func:`_pack` packs them,
+    zero counts; the rows untouched) when the tracker needs room first, for the caller to finish."""
     state, books, constants, costs, pairs = table
     status = _gate_frame(z, state, books, n, constants, costs, pairs)
     if status == _RESERVE:
-        return status, n, next_id, z.copy().reshape(-1), labels.copy(), z.shape[0], 0, 0
+        return status, n, next_id, _pack(z, labels, _NO_MOTION, _NO_PAIRS, _NO_PAIRS), z.shape[0], 0, 0
     count = _hungarian_pairs(costs, n, z.shape[0], pairs) if status == _COMPETING else status
     done = _update_and_rows(state, books, n, z, labels, pairs, count, constants, next_id, *crowd)
     return (status,) + done
@@ -148,14 +149,24 @@ def _update_and_rows(
         robot, robot_velocity, robot_radius, goal, angle, motion[:, :2], motion[:, 2:], radii, rows, mask
     )
     missed, false_tracks = _track_counts(books_out[2], n_humans)
-    # PerceptionInfo's arrays packed into two (see PerceptionInfo._packed): one boxed array costs more
-    # than the copies that split them when they are read
+    packed = _pack(z, labels, motion, books_out[0], books_out[2])
+    return kept, next_id, packed, z.shape[0], missed, false_tracks
+
+
+@njit(cache=True)
+def _pack(z, labels, motion, ids, sources):
+    """:class:`PerceptionInfo`'s arrays packed into one int64 array (see ``PerceptionInfo._packed``): the K
+    detections then the C confirmed tracks' [px, py, vx, vy] as float64 bits, then the detections' sources,
+    the tracks' ids and their sources: one boxed array costs more than the copies that split it when it is
+    read."""
     k, c = z.shape[0], motion.shape[0]
-    floats, ints = np.empty(2 * k + 4 * c), np.empty(k + 2 * c, dtype=np.int64)
+    packed = np.empty(3 * k + 6 * c, dtype=np.int64)
+    floats = packed[: 2 * k + 4 * c].view(np.float64)
     floats[: 2 * k] = z.reshape(-1)
     floats[2 * k :] = motion.reshape(-1)
-    ints[:k], ints[k : k + c], ints[k + c :] = labels, books_out[0], books_out[2]
-    return kept, next_id, floats, ints, k, missed, false_tracks
+    ints = packed[2 * k + 4 * c :]
+    ints[:k], ints[k : k + c], ints[k + c :] = labels, ids, sources
+    return packed
 
 
 @njit(cache=True)
@@ -163,30 +174,36 @@ def _crowd_rows(robot, robot_velocity, robot_radius, goal, angle, positions, vel
     """Fill ``humans`` and ``mask`` with the crowd's rows, the nearest ``len(humans)`` first if there are more
     (stable order by centre distance), through the env's own row builder."""
     rows = humans.shape[0]
-    order = np.arange(positions.shape[0])
+    count = min(positions.shape[0], rows)
+    # the agents' positions, velocities and radii side by side in one scratch array (robot first), and the
+    # goal frame's cos, sin with the unused v_pref in another: two allocations where six would do
+    agents = np.empty((1, 1 + count, 5))
+    agents[0, 0, 0:2], agents[0, 0, 2:4], agents[0, 0, 4] = robot, robot_velocity, robot_radius
     if positions.shape[0] > rows:
         distance = np.empty(positions.shape[0])
         for i in range(positions.shape[0]):
             distance[i] = math.hypot(positions[i, 0] - robot[0], positions[i, 1] - robot[1])
         order = np.argsort(distance, kind="mergesort")[:rows]
-    count = order.shape[0]
-    all_positions, all_velocities = np.empty((1, 1 + count, 2)), np.empty((1, 1 + count, 2))
-    all_radii = np.empty((1, 1 + count))
-    all_positions[0, 0], all_velocities[0, 0], all_radii[0, 0] = robot, robot_velocity, robot_radius
-    for row in range(count):
-        all_positions[0, 1 + row] = positions[order[row]]
-        all_velocities[0, 1 + row] = velocities[order[row]]
-        all_radii[0, 1 + row] = radii[order[row]]
-    cos, sin = np.full(1, math.cos(angle)), np.full(1, math.sin(angle))
+        for row in range(count):
+            agents[0, 1 + row, 0:2] = positions[order[row]]
+            agents[0, 1 + row, 2:4] = velocities[order[row]]
+            agents[0, 1 + row, 4] = radii[order[row]]
+    else:
+        for row in range(count):
+            agents[0, 1 + row, 0:2] = positions[row]
+            agents[0, 1 + row, 2:4] = velocities[row]
+            agents[0, 1 + row, 4] = radii[row]
+    frame = np.zeros(3)  # cos, sin, v_pref (0: the robot row is not kept)
+    frame[0], frame[1] = math.cos(angle), math.sin(angle)
     robot_row = np.empty((1, 6), dtype=np.float32)  # the env's robot row stands: only the crowd is perceived
     fill_crowd_rows(
-        all_positions,
-        all_velocities,
-        all_radii,
+        agents[:, :, 0:2],
+        agents[:, :, 2:4],
+        agents[:, :, 4],
         goal.reshape(1, 2),
-        np.zeros(1),
-        cos,
-        sin,
+        frame[2:3],
+        frame[0:1],
+        frame[1:2],
         robot_row,
         humans.reshape(1, rows, humans.shape[1]),
         mask.reshape(1, rows),

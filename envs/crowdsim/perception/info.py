@@ -37,15 +37,15 @@ class PerceptionInfo:
     __hash__ = None
 
     @classmethod
-    def _packed(cls, floats, ints, k, missed, false_tracks) -> PerceptionInfo:
-        """An instance whose arrays are unpacked from the fused kernel's two on first read (see
-        :func:`_update_and_rows`: ``floats`` the K detections then the confirmed tracks' [px, py, vx, vy],
-        ``ints`` the detections' sources then the tracks' ids then their sources): a step pays for two
-        arrays, not six, and reading any field gives every field as fresh arrays, as a built instance
-        holds them.  Made without the frozen dataclass's ``__init__`` (a ``object.__setattr__`` per field,
-        a noticeable share of a perceived step)."""
+    def _packed(cls, packed, k, missed, false_tracks) -> PerceptionInfo:
+        """An instance whose arrays are unpacked on first read from the fused kernel's one int64 array
+        (see :func:`~crowdsim.perception.fused._pack`: the K detections then the confirmed tracks' [px, py,
+        vx, vy] as float64 bits, then the detections' sources, the tracks' ids and their sources): a step
+        pays for one array, not six, and reading any field gives every field as fresh arrays, as a built
+        instance holds them.  Made without the frozen dataclass's ``__init__`` (a ``object.__setattr__``
+        per field, a noticeable share of a perceived step)."""
         info = object.__new__(cls)
-        info.__dict__.update(_arrays=(floats, ints, k), missed=missed, false_tracks=false_tracks)
+        info.__dict__.update(_arrays=(packed, k), missed=missed, false_tracks=false_tracks)
         return info
 
     @classmethod
@@ -70,8 +70,9 @@ class PerceptionInfo:
         arrays = self.__dict__.get("_arrays") if name in _ARRAY_FIELDS else None
         if arrays is None:
             raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
-        floats, ints, k = arrays
-        c = (len(ints) - k) // 2
+        packed, k = arrays
+        c = (len(packed) - 3 * k) // 6
+        floats, ints = packed[: 2 * k + 4 * c].view(np.float64), packed[2 * k + 4 * c :]
         motion = floats[2 * k :].reshape(c, 4)
         self.__dict__.update(
             detections=floats[: 2 * k].reshape(k, 2).copy(),

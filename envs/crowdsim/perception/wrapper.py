@@ -213,9 +213,11 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
                 self._rng.random(out=self._scan_draws)
             done = _scan_and_track(self._episode, tracker._table, tracker._n, tracker._next_id, rows, mask)
         if done[0] == _RESERVE:  # no room for the detections: grow the table, then gate and finish here
-            done = (_RESERVE, *self._reserve_and_finish(done[3].reshape(-1, 2), done[4], rows, mask))
-        _, tracker._n, tracker._next_id, floats, ints, k, missed, false_tracks = done
-        self.last = PerceptionInfo._packed(floats, ints, k, missed, false_tracks)
+            k = done[4]
+            z, labels = done[3][: 2 * k].view(np.float64).reshape(k, 2), done[3][2 * k :]
+            done = (_RESERVE, *self._reserve_and_finish(z, labels, rows, mask))
+        _, tracker._n, tracker._next_id, packed, k, missed, false_tracks = done
+        self.last = PerceptionInfo._packed(packed, k, missed, false_tracks)
         return {**observation, "humans": rows, "mask": mask}
 
     def _reserve_and_finish(self, z: np.ndarray, labels: np.ndarray, rows: np.ndarray, mask: np.ndarray):
