@@ -590,3 +590,63 @@ def test_study_evaluates_the_named_rules_on_the_tracked_crowd():
     assert isinstance(policy.administrator, NeverSwitch)
     assert policy.trigger_names and identity[0] == "model"
     assert {"ORCA", "learning"} <= set(chosen)
+
+
+def test_the_gap_test_from_squares_is_hypots():
+    from crowdsim.perception.clustering import _farther, _square_bounds
+
+    rng = np.random.default_rng(3)
+    angle = rng.random(4000) * 2 * np.pi
+    for gap in (0.25, 1e-3, 3.0, 1e-101, 1e101, 5e-324):
+        near, far = _square_bounds(gap)
+        # distances within a few units in the last place of the gap, and spread far around it
+        for radius in (gap * (1 + (rng.random(4000) - 0.5) * 1e-14), gap * 10 ** (rng.random(4000) * 8 - 4)):
+            for dx, dy in zip(radius * np.cos(angle), radius * np.sin(angle), strict=True):
+                assert _farther(dx, dy, gap, near, far) == (np.hypot(dx, dy) > gap)
+        for dx, dy in ((0.0, 0.0), (np.inf, 0.0), (np.nan, 1.0), (5e-324, 0.0), (1e200, 1e200)):
+            assert _farther(dx, dy, gap, near, far) == (np.hypot(dx, dy) > gap)
+
+
+def _lidar_run(env, steps: int, perceive_every: int) -> list[np.ndarray]:
+    """Crowd rows and tracks of ``steps`` steps, with a ``perceive`` call outside them every few steps."""
+    seen = []
+    env.reset(seed=1003)
+    for t in range(steps):
+        if t % perceive_every == 2:
+            _, tracks = env.perceive(env.unwrapped.state())
+            seen.append(tracks.positions)
+        obs, *_, info = env.step(np.array([0.6, 0.1]))
+        seen += [obs["humans"], info["perception"].detections, info["perception"].track_velocities]
+    return seen
+
+
+@pytest.mark.parametrize("params", [{}, {"miss_prob": 0.2, "n_rays": 181}])
+def test_lidar_block_draws_equal_scan_by_scan_draws(monkeypatch, params):
+    import crowdsim.perception.wrapper as wrapper
+
+    blocked = PerceivedCrowd(gym.make("crowdsim/CircleCrossing-v0"), level="lidar", seed=2, **params)
+    assert blocked._scan_frames > 1
+    monkeypatch.setattr(wrapper, "_SCAN_BLOCK", 1)  # one scan per draw: the generator never runs ahead
+    single = PerceivedCrowd(gym.make("crowdsim/CircleCrossing-v0"), level="lidar", seed=2, **params)
+    assert single._scan_frames == 1
+    # perceive() draws outside the fused steps, mid block: the generator is wound back first
+    for ours, theirs in zip(_lidar_run(blocked, 14, 5), _lidar_run(single, 14, 5), strict=True):
+        assert ours.tobytes() == theirs.tobytes()
+    blocked._rewind_scan_draws()
+    single._rewind_scan_draws()
+    assert blocked._rng.bit_generator.state == single._rng.bit_generator.state
+
+
+def test_a_copied_lidar_wrapper_goes_on_as_the_original():
+    import copy
+
+    env = PerceivedCrowd(gym.make("crowdsim/CircleCrossing-v0"), level="lidar")
+    env.reset(seed=1004)
+    for _ in range(3):  # mid block: the copy must read its own block
+        env.step(np.array([0.5, 0.1]))
+    twin = copy.deepcopy(env)
+    for _ in range(8):
+        ours, *_, info = env.step(np.array([0.5, 0.1]))
+        theirs, *_, twin_info = twin.step(np.array([0.5, 0.1]))
+        np.testing.assert_array_equal(ours["humans"], theirs["humans"])
+        assert info["perception"] == twin_info["perception"]

@@ -24,7 +24,9 @@ def _people(
     index = np.empty(n_rays, dtype=np.int64)
     px, py = np.empty(n_rays), np.empty(n_rays)
     m = 0
+    n_agents = 1  # the votes' size: one past the highest agent hit, read in the same pass
     for k in range(n_rays):
+        n_agents = max(n_agents, hits[k] + 1)
         if math.isfinite(ranges[k]):
             index[m], px[m], py[m] = k, x0 + ranges[k] * cos[k], y0 + ranges[k] * sin[k]
             m += 1
@@ -58,9 +60,6 @@ def _people(
     for run in range(first_run, last_run):
         clusters[count] = (bounds[run], bounds[run + 1], 0, 0)
         count += 1
-    n_agents = 1
-    for k in range(n_rays):
-        n_agents = max(n_agents, hits[k] + 1)
     votes = np.zeros(n_agents, dtype=np.int64)
     positions = np.empty((count, 2))
     sources = np.empty(count, dtype=np.int64)

@@ -54,15 +54,20 @@ def _detect_and_track(episode, table, n, next_id, rows, mask, uniform):
 
 
 @njit(cache=True)
-def _scan_and_track(episode, table, n, next_id, rows, mask):
+def _scan_and_track(episode, table, n, next_id, rows, mask, frame):
     """A LiDAR scan (:func:`lidar_frame`), then as :func:`_detect_and_track`.
 
     :param episode: the batch's arrays, the tracks' radius, the scene (the world's radii, its obstacles'
         four arrays, the rays' start distance, first angle and spacing, their unit vectors), the
-        detector's ``params`` and the scan's draws (range noise, misses: views the caller refills each
-        step).
+        detector's ``params`` and the scans' draws: a block of frames (range noise then misses, as
+        :func:`~crowdsim.perception.lidar.lidar_draws` draws them) that the caller refills, the noise's
+        count and a frame's.
+    :param frame: the block's frame of this scan.
     """
-    world, track_radius, scene, params, noise, uniform = episode
+    world, track_radius, scene, params, draws = episode
+    block, n_noise, width = draws
+    start = frame * width
+    noise, uniform = block[start : start + n_noise], block[start + n_noise : start + width]
     radii, segments, vertices, normals, polygons, layout, unit = scene
     crowd = _crowd(*world, track_radius, rows, mask)
     robot, heading = crowd[0], crowd[4]

@@ -45,7 +45,8 @@ class PerceptionInfo:
         instance holds them.  Made without the frozen dataclass's ``__init__`` (a ``object.__setattr__``
         per field, a noticeable share of a perceived step)."""
         info = object.__new__(cls)
-        info.__dict__.update(_arrays=(packed, k), missed=missed, false_tracks=false_tracks)
+        fields = info.__dict__
+        fields["_arrays"], fields["missed"], fields["false_tracks"] = (packed, k), missed, false_tracks
         return info
 
     @classmethod

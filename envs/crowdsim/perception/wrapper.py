@@ -13,7 +13,6 @@ from scipy.optimize import linear_sum_assignment
 from crowdsim.batch import CrowdBatch
 from crowdsim.observation import HUMAN_DIM
 from crowdsim.perception.detector import (
-    _NO_DRAWS,
     Detections,
     LidarDetector,
     ParametricDetector,
@@ -36,6 +35,9 @@ from crowdsim.perception.tracker import (
     MultiObjectTracker,
     Tracks,
 )
+
+#: about how many of a LiDAR's uniforms are drawn at once (whole scans: at least one)
+_SCAN_BLOCK = 2048
 
 
 class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
@@ -96,18 +98,20 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
         self._draw_settings: tuple = ()
         if isinstance(detector, ParametricDetector):
             self._draw_settings = tuple(float(value) for value in detector._params[:3])
-        # a scan's uniforms (lidar_draws: the rays' then the clusters') are drawn by one call into one
-        # buffer, read through two fixed views (the kernels only read them): the same numbers in the same
-        # order as lidar_draws' two calls
-        self._scan_draws = np.empty(0)
-        self._scan_views = (_NO_DRAWS, _NO_DRAWS)
+        # the scans' uniforms (lidar_draws: the rays' then the clusters', the same numbers in the same order
+        # as its two calls) are drawn for several scans at once by one call into one block, which the kernel
+        # reads frame by frame (numpy's call costs about as much as 300 of its numbers): the generator runs
+        # ahead of the scans by the block's unread frames, wound back (PCG64.advance) before anything
+        # else draws from it
+        self._scan_width = self._scan_noise = 0
+        self._scan_frames = self._scan_frame = 0  # frames in the block, the next one to read
         if isinstance(detector, LidarDetector):
             n_rays = int(detector.n_rays)
-            n_noise = n_rays + n_rays % 2 if detector.range_std > 0 else 0
+            self._scan_noise = n_rays + n_rays % 2 if detector.range_std > 0 else 0
             n_uniform = n_rays // int(detector.min_points) if detector.miss_prob > 0 else 0
-            self._scan_draws = np.empty(n_noise + n_uniform)
-            noise, uniform = self._scan_draws[:n_noise], self._scan_draws[n_noise:]
-            self._scan_views = (noise if n_noise else _NO_DRAWS, uniform if n_uniform else _NO_DRAWS)
+            self._scan_width = self._scan_noise + n_uniform
+            self._scan_frames = self._scan_frame = max(1, _SCAN_BLOCK // max(self._scan_width, 1))
+        self._scan_block = np.empty(self._scan_frames * self._scan_width)
 
     # -- gymnasium ----------------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -117,6 +121,7 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
         key = [self.seed, 0, int(case_seed)] if case_seed is not None else [self.seed, 1, self._episodes]
         self._episodes += 1
         self._rng = np.random.default_rng(key)
+        self._scan_frame = self._scan_frames  # the new generator has drawn no block
         self.tracker.reset()
         self._fused = self._fuses()
         self._truth = self.config.detector is None and _single_world(self._base)
@@ -193,7 +198,8 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
         if self._parametric:
             return world, self._track_radius, detector._params, self._sites
         scene = self._episode_scene(sim.worlds[0])
-        return (world, self._track_radius, scene, detector._params, *self._scan_views)
+        draws = (self._scan_block, self._scan_noise, self._scan_width)
+        return (world, self._track_radius, scene, detector._params, draws)
 
     def _fused_observation(self, observation: dict) -> dict[str, np.ndarray]:
         """:meth:`perceive`, :func:`_info` and :meth:`crowd_observation` in one kernel call (the Hungarian
@@ -209,9 +215,15 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
                 self._episode, tracker._table, tracker._n, tracker._next_id, rows, mask, draws
             )
         else:
-            if len(self._scan_draws):
-                self._rng.random(out=self._scan_draws)
-            done = _scan_and_track(self._episode, tracker._table, tracker._n, tracker._next_id, rows, mask)
+            frame = self._scan_frame
+            if frame == self._scan_frames:  # the block is read: draw the next frames' numbers
+                if self._scan_width:
+                    self._rng.random(out=self._scan_block)
+                frame = 0
+            self._scan_frame = frame + 1
+            done = _scan_and_track(
+                self._episode, tracker._table, tracker._n, tracker._next_id, rows, mask, frame
+            )
         if done[0] == _RESERVE:  # no room for the detections: grow the table, then gate and finish here
             k = done[4]
             z, labels = done[3][: 2 * k].view(np.float64).reshape(k, 2), done[3][2 * k :]
@@ -251,11 +263,20 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
         """Detect and track one frame of the world ``state`` (``env.unwrapped.state()``)."""
         if self.config.detector is None:
             return _truth_tracks(state)
+        self._rewind_scan_draws()
         world = self.env.unwrapped.world if hasattr(self.env.unwrapped, "world") else None
         detections = self.config.detector.detect(
             self._rng, state["robot_position"], _heading(state), state["human_positions"], self._sites, world
         )
         return detections, self.tracker.step(detections.positions, detections.sources)
+
+    def _rewind_scan_draws(self) -> None:
+        """Wind the generator back over the block's unread frames (see ``__init__``): it stands where
+        scan-by-scan draws would have left it, for a draw made outside the fused steps."""
+        unread = (self._scan_frames - self._scan_frame) * self._scan_width
+        if unread:
+            self._rng.bit_generator.advance(-unread)
+        self._scan_frame = self._scan_frames
 
     def crowd_observation(self, observation: dict, state: dict, tracks: Tracks) -> dict[str, np.ndarray]:
         """``observation`` with its ``humans`` and ``mask`` built from ``tracks`` (nearest first if too many)."""
