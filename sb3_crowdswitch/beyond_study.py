@@ -74,16 +74,40 @@ def run_record(episodes: Sequence[Episode], seconds: float, **extra: Any) -> dic
     return {**extra, **record}
 
 
-def choose(rows: Sequence[dict], target_success: float) -> dict[str, Any]:
-    """The validation choice: the fastest setting whose mean success reaches the target, else the best."""
+def _by_setting(rows: Sequence[dict]) -> dict[tuple, list[dict]]:
     settings: dict[tuple, list[dict]] = {}
     for row in rows:
         if row["rule"] == "trigger":
             settings.setdefault((row["horizon"], row["margin"], row["hold"]), []).append(row)
+    return settings
+
+
+def choose(
+    rows: Sequence[dict],
+    target_success: float,
+    guard_rows: Sequence[dict] = (),
+    guard_success: float | None = None,
+) -> dict[str, Any]:
+    """The validation choice: the fastest setting whose mean success reaches the target (and, with a guard,
+    whose mean success in the guard scenario reaches ``guard_success``), else the most successful.
+
+    :param guard_rows: the trigger settings' runs in the guard scenario (validation cases too).
+    :param guard_success: the least mean success a setting may have there (None: no guard).
+    """
+    settings = _by_setting(rows)
     if not settings:
         raise ValueError("no trigger settings were validated")
     summaries = {key: mean_std(runs) for key, runs in settings.items()}
-    reaching = [k for k, s in summaries.items() if s["success"]["mean"] >= target_success]
+    guarded = {key: mean_std(runs)["success"]["mean"] for key, runs in _by_setting(guard_rows).items()}
+    if guard_success is not None:
+        missing = sorted(set(summaries) - set(guarded))
+        if missing:
+            raise ValueError(f"settings {missing} have no run in the guard scenario")
+    reaching = [
+        k
+        for k, s in summaries.items()
+        if s["success"]["mean"] >= target_success and (guard_success is None or guarded[k] >= guard_success)
+    ]
     if reaching:
         key = min(
             reaching, key=lambda k: (summaries[k]["nav_time_mean"]["mean"], -summaries[k]["success"]["mean"])
@@ -98,6 +122,7 @@ def choose(rows: Sequence[dict], target_success: float) -> dict[str, Any]:
         "margin": margin,
         "hold": hold,
         "reached_target": bool(reaching),
+        **({"guard_success": guarded[key]} if key in guarded else {}),
         **summaries[key],
     }
 
@@ -167,11 +192,16 @@ def validate(
     grid: Sequence[tuple[float, float, int]],
     cases: int,
     target_success: float,
+    guard: tuple[str, dict[int, str], float] | None = None,
 ) -> dict:
     """Learning-only and every trigger setting of ``grid`` on the validation cases; writes ``validation.json``.
 
     The choice is made among every setting validated in ``out`` for all the models (earlier grids included),
     so a grid may be extended by a later call.
+
+    :param guard: ``(scenario, {AWAC seed: administrator file}, tolerance)``: every setting also runs on that
+        scenario's validation cases, and may be chosen only where its mean success there is at most
+        ``tolerance`` below the administrator's (the issue's "no scenario loses more than 0.5 points").
     """
     runs, seeds = Runs(out), [VALIDATION_OFFSET + i for i in range(cases)]
     env = _scenario_options("circle_crossing")
@@ -192,6 +222,7 @@ def validate(
         for record in rows:
             if record["rule"] == "trigger" and record["awac"] == a:
                 record["outcome_changes"] = outcome_changes(learning, record)
+    guard_rows, guard_success, guard_doc = _guard_runs(runs, _models(awac), grid, seeds, guard)
     complete = Counter((r["horizon"], r["margin"], r["hold"]) for r in rows if r["rule"] == "trigger")
     rows = [
         r
@@ -201,12 +232,56 @@ def validate(
     document = {
         "cases": f"{seeds[0]}..{seeds[-1]}",
         "target_success": target_success,
-        "choice": choose(rows, target_success),
+        "choice": choose(rows, target_success, guard_rows, guard_success),
         "learning": mean_std([r for r in rows if r["rule"] == "learning"]),
         "rows": [{k: v for k, v in r.items() if k not in ("cases", "successes")} for r in rows],
+        **guard_doc,
     }
     (out / "validation.json").write_text(json.dumps(document, indent=2))
     return document
+
+
+def _guard_runs(
+    runs: Runs,
+    models: list[tuple[int, Any]],
+    grid: Sequence[tuple[float, float, int]],
+    seeds: Sequence[int],
+    guard: tuple[str, dict[int, str], float] | None,
+) -> tuple[list[dict], float | None, dict]:
+    """The guard scenario's runs: its administrator's per model, every setting of ``grid`` (and earlier
+    ones of ``out``), the least success a setting may have, and what ``validation.json`` records of it."""
+    if guard is None:
+        return [], None, {}
+    scenario, flows, tolerance = guard
+    if set(flows) != {a for a, _ in models}:
+        raise ValueError(f"--guard-flows must name one administrator per AWAC seed {[a for a, _ in models]}")
+    env, rows, references = _scenario_options(scenario), [], []
+    for a, model in models:
+        references.append(
+            runs.get(
+                f"val {scenario} admin a{a}", _admin_run, model, flows[a], seeds, env, rule="admin", awac=a
+            )
+        )
+        for setting in grid:
+            extra = {
+                "rule": "trigger",
+                "horizon": setting[0],
+                "margin": setting[1],
+                "hold": setting[2],
+                "awac": a,
+            }
+            name = f"val {scenario} {rule_label(*setting)} a{a}"
+            rows.append(runs.get(name, _trigger_run, model, setting, seeds, env, **extra))
+        known = {(r["horizon"], r["margin"], r["hold"]) for r in rows if r["awac"] == a}
+        for record in runs.matching(f"val {scenario} trigger * a{a}"):
+            if (record["horizon"], record["margin"], record["hold"]) not in known and record[
+                "cases"
+            ] == seeds:
+                rows.append(record)
+    reference = mean_std(references)["success"]["mean"]
+    doc = {"guard": {"scenario": scenario, "administrator_success": reference, "tolerance": tolerance}}
+    doc["guard"]["rows"] = [{k: v for k, v in r.items() if k not in ("cases", "successes")} for r in rows]
+    return rows, reference - tolerance, doc
 
 
 def _trigger_run(
@@ -357,6 +432,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     val.add_argument("--margins", type=float, nargs="+", default=[0.05])
     val.add_argument("--holds", type=int, nargs="+", default=[1])
     val.add_argument("--target-success", type=float, default=0.99)
+    val.add_argument("--guard-scenario", default=None, help="also run every setting here (validation cases)")
+    val.add_argument("--guard-flows", nargs="*", default=[], help="SEED=PATH: the guard's administrators")
+    val.add_argument("--guard-tolerance", type=float, default=0.005, help="success it may lose to them")
     tst = sub.add_parser("test", parents=[common])
     tst.add_argument("--paper-flows", nargs="*", default=[], help="paper-setting administrator files")
     tst.add_argument("--dataset-id", default=None, help="Minari dataset of the kNN detector (None: no kNN)")
@@ -372,7 +450,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     if args.phase == "validate":
         grid = list(itertools.product(args.horizons, args.margins, args.holds))
-        doc = validate(args.out, awac_files(args.awac), grid, args.cases, args.target_success)
+        guard = None
+        if args.guard_scenario is not None:
+            guard = (args.guard_scenario, awac_files(args.guard_flows), args.guard_tolerance)
+        doc = validate(args.out, awac_files(args.awac), grid, args.cases, args.target_success, guard)
         print(json.dumps(doc["choice"], indent=2))
     elif args.phase == "test":
         doc = test(

@@ -5,7 +5,7 @@ built by :func:`sb3_crowdswitch.flows.make_administrator`) and ``rules`` (settin
 made of :mod:`~sb3_crowdswitch.triggers` on top of an administrator that never switches, or on top of a
 fitted setting). A rule reads::
 
-    clearance: {administrator: none, min_dwell: 1, triggers: [{kind: clearance, horizon: 2.0, margin: 0.1}]}
+    clearance: {administrator: none, min_dwell: 1, triggers: [{kind: clearance, horizon: 3.0, margin: 0.2}]}
 
 ``administrator`` is ``none`` (:class:`~sb3_crowdswitch.triggers.NeverSwitch`: the triggers alone decide) or
 the name of a fitted setting whose administrator the caller passes; ``min_dwell`` (``none`` only) is how long

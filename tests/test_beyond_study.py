@@ -57,6 +57,12 @@ def test_records_table_iii_and_the_validation_choice(tmp_path):
     chosen = choose(rows, 0.99)
     assert (chosen["horizon"], chosen["reached_target"]) == (1.0, True)  # the fastest one that reaches 99 %
     assert choose(rows, 0.999)["horizon"] == 1.5  # none reaches: the most successful
+    # a guard scenario: the 1.0 s horizon loses too much there, so the next fastest that holds is chosen
+    guard = [{**r, "success": 0.95 if r["horizon"] == 1.0 else 0.99} for r in rows]
+    guarded = choose(rows, 0.99, guard, 0.98)
+    assert (guarded["horizon"], guarded["guard_success"]) == (1.5, pytest.approx(0.99))
+    with pytest.raises(ValueError, match="no run in the guard scenario"):
+        choose(rows, 0.99, guard[:2], 0.98)
     assert awac_files(["a.safetensors", "b.safetensors"]) == {0: "a.safetensors", 1: "b.safetensors"}
     assert awac_files(["0=a", "2=b"]) == {0: "a", 2: "b"}
     with pytest.raises(ValueError, match="distinct seeds"):
@@ -88,7 +94,7 @@ def test_the_clearance_setting_is_the_studied_rule(monkeypatch):
     params = graph.tasks[graph.evals[0, "circle_crossing", "proposed (clearance)"]].params
     monkeypatch.setattr(tasks, "load_model", lambda cache, key: LinearPolicy())
     swept = run_method(tasks._policy(params, cache=None), SEEDS[:2], ENV)
-    studied = run_method(trigger_rule(LinearPolicy(), 2.0, 0.1, hold=1, obstacle_radius=4.0), SEEDS[:2], ENV)
+    studied = run_method(trigger_rule(LinearPolicy(), 3.0, 0.2, hold=1, obstacle_radius=4.0), SEEDS[:2], ENV)
     for a, b in zip(swept, studied, strict=True):
         np.testing.assert_array_equal(a.extras["active"], b.extras["active"])
         np.testing.assert_array_equal(a.robot, b.robot)

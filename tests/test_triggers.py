@@ -118,8 +118,8 @@ def test_clearance_setting_builds_from_the_recipe():
     administrator, (clearance, obstacle) = switch_setting("clearance")
     assert isinstance(administrator, NeverSwitch) and administrator.min_dwell == 1
     assert (clearance.horizon, clearance.margin, clearance.sensing_radius, obstacle.radius) == (
-        2.0,
-        0.1,
+        3.0,
+        0.2,
         None,
         4.0,
     )

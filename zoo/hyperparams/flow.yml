@@ -29,13 +29,13 @@ crowdsim/SquareCrossing-v0:
     # alarms, chosen on validation cases (docs/shield.md, "FlowEnsemble")
     local_ensemble: {setting: local, members: 3, false_alarm: 0.08}
   rules:
-    # ORCA takes the step when the proposed action, held for 2 s against constant-velocity pedestrians, leaves
-    # < 0.1 m clearance, or when a static edge is within 4 m; chosen on validation cases 5000-5499
-    # (docs/results.md, "Beyond Table II")
+    # ORCA takes the step when the proposed action, held for 3 s against constant-velocity pedestrians, leaves
+    # < 0.2 m clearance, or when a static edge is within 4 m; chosen on validation cases 5000-5499 of circle
+    # crossing with dense circle crossing as a guard (docs/results.md, "Beyond Table II")
     clearance:
       administrator: none
       min_dwell: 1
-      triggers: [{kind: clearance, horizon: 2.0, margin: 0.1}, {kind: obstacle, radius: 4.0}]
+      triggers: [{kind: clearance, horizon: 3.0, margin: 0.2}, {kind: obstacle, radius: 4.0}]
     # the training-free one-step action shield (SNCP-PPO's baseline, no familiarity model, no obstacle rule):
     # ORCA takes the step when the next 0.25 s of the proposed action would make contact
     one_step:
