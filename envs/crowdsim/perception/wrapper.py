@@ -190,8 +190,8 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
     def _episode_arguments(self) -> tuple:
         """The fused kernel's arguments that stay for the episode, as one tuple: the batch's arrays
         (updated in place by every step), the tracks' radius, then the scene (LiDAR: see
-        :meth:`_episode_scene`), the detector's settings and the draws' views (LiDAR), or the settings
-        and the clutter sites (parametric)."""
+        :meth:`_episode_scene`), the detector's settings and the draw block with the noise's count and a
+        scan's (LiDAR), or the settings and the clutter sites (parametric)."""
         sim, detector = self._base.sim, self.config.detector
         world = (sim.positions, sim.velocities, sim.goals, sim.radii)
         self._n_humans = sim.positions.shape[1] - 1
@@ -215,6 +215,8 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
                 self._episode, tracker._table, tracker._n, tracker._next_id, rows, mask, draws
             )
         else:
+            if self._geometry[0] is not self._base.sim.worlds[0]:  # the inner env was reset past us
+                self._episode = self._episode_arguments()
             frame = self._scan_frame
             if frame == self._scan_frames:  # the block is read: draw the next frames' numbers
                 if self._scan_width:
