@@ -11,7 +11,7 @@ import numpy as np
 from sb3_crowdswitch.evaluation import OUTCOME_CHANGES
 from sb3_crowdswitch.sweep.aggregate import mean_std as finite_mean_std
 
-__all__ = ["frontier_figure", "mean_std", "render"]
+__all__ = ["by_setting", "frontier_figure", "mean_std", "render"]
 
 
 def mean_std(records: Sequence[dict]) -> dict[str, Any]:
@@ -80,33 +80,45 @@ def render(document: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def by_setting(rows: Sequence[dict]) -> dict[tuple, list[dict]]:
+    """The trigger runs of ``rows`` by setting ``(horizon, margin, hold)``."""
+    settings: dict[tuple, list[dict]] = {}
+    for row in rows:
+        if row["rule"] == "trigger":
+            settings.setdefault((row["horizon"], row["margin"], row["hold"]), []).append(row)
+    return settings
+
+
+def _scatter_settings(ax: Any, settings: dict[tuple, list[dict]], y_of: Any, x_of: Any) -> None:
+    """One point per setting, coloured by horizon and labelled by margin (and hold when not 1)."""
+    import matplotlib.pyplot as plt
+
+    colours = plt.get_cmap("viridis")
+    horizons = sorted({key[0] for key in settings})
+    for key in sorted(settings):
+        x, y = x_of(key), y_of(key)
+        first = key == min(k for k in settings if k[0] == key[0])
+        colour = colours(horizons.index(key[0]) / max(1, len(horizons) - 1))
+        ax.scatter(x, y, color=colour, label=f"horizon {key[0]:g} s" if first else None)
+        label = f"{key[1]:g}" + (f" d{key[2]}" if key[2] != 1 else "")
+        ax.annotate(label, (x, y), fontsize=7, xytext=(3, -9), textcoords="offset points")
+
+
 def frontier_figure(validation: dict, path: Path) -> Path:
-    """Success against navigation time of every validated setting (mean over the models), learning-only too."""
+    """Success against navigation time of every validated setting (mean over the models), learning-only too;
+    with a guard scenario, a second panel: the guard's success against the same navigation time."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    settings: dict[tuple, list[dict]] = {}
-    for row in validation["rows"]:
-        if row["rule"] == "trigger":
-            settings.setdefault((row["horizon"], row["margin"], row["hold"]), []).append(row)
-    fig, ax = plt.subplots(figsize=(6.4, 4.4))
-    colours = plt.get_cmap("viridis")
-    horizons = sorted({key[0] for key in settings})
-    for key, runs in sorted(settings.items()):
-        ms = mean_std(runs)
-        x, y = ms["nav_time_mean"]["mean"], ms["success"]["mean"]
-        first = key == min(k for k in settings if k[0] == key[0])
-        colour = colours(horizons.index(key[0]) / max(1, len(horizons) - 1))
-        ax.scatter(x, y, color=colour, label=f"horizon {key[0]:g} s" if first else None)
-        ax.annotate(
-            f"{key[1]:g}" + (f" d{key[2]}" if key[2] != 1 else ""),
-            (x, y),
-            fontsize=7,
-            xytext=(3, -9),
-            textcoords="offset points",
-        )
+    settings = by_setting(validation["rows"])
+    summaries = {key: mean_std(runs) for key, runs in settings.items()}
+    guard = validation.get("guard")
+    fig, axes = plt.subplots(1, 2 if guard else 1, figsize=(12.0 if guard else 6.4, 4.4), squeeze=False)
+    ax = axes[0][0]
+    time_of = lambda key: summaries[key]["nav_time_mean"]["mean"]  # noqa: E731
+    _scatter_settings(ax, settings, lambda key: summaries[key]["success"]["mean"], time_of)
     learn = validation["learning"]
     ax.scatter(
         learn["nav_time_mean"]["mean"], learn["success"]["mean"], color="tab:red", label="learning only"
@@ -114,8 +126,21 @@ def frontier_figure(validation: dict, path: Path) -> Path:
     ax.axhline(validation["target_success"], color="gray", ls="--", lw=0.8)
     ax.set_xlabel("mean navigation time (s)")
     ax.set_ylabel("success rate")
-    ax.set_title(f"trigger settings on validation cases {validation['cases']}")
+    ax.set_title(f"circle crossing, validation cases {validation['cases']}")
     ax.legend(loc="center right", fontsize=8, title="labels: margin (m)", title_fontsize=8)
+    if guard:
+        guarded = {key: mean_std(runs)["success"]["mean"] for key, runs in by_setting(guard["rows"]).items()}
+        shown = {key: runs for key, runs in settings.items() if key in guarded}
+        ax = axes[0][1]
+        _scatter_settings(ax, shown, guarded.__getitem__, time_of)
+        ax.axhline(guard["administrator_success"], color="tab:red", lw=0.8, label="administrator")
+        ax.axhline(
+            guard["administrator_success"] - guard["tolerance"], color="gray", ls="--", lw=0.8, label="guard"
+        )
+        ax.set_xlabel("mean navigation time in circle crossing (s)")
+        ax.set_ylabel(f"success rate in {guard['scenario']}")
+        ax.set_title(f"guard: {guard['scenario']}, same cases")
+        ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=130)

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from crowdsim.rollout import Episode, rollout
-from sb3_crowdswitch.beyond_report import frontier_figure, mean_std, render
+from sb3_crowdswitch.beyond_report import by_setting, frontier_figure, mean_std, render
 from sb3_crowdswitch.evaluation import count_outcome_changes, metrics, run_method
 from sb3_crowdswitch.triggers import ClearanceTrigger, NeverSwitch, ObstacleTrigger
 
@@ -74,14 +74,6 @@ def run_record(episodes: Sequence[Episode], seconds: float, **extra: Any) -> dic
     return {**extra, **record}
 
 
-def _by_setting(rows: Sequence[dict]) -> dict[tuple, list[dict]]:
-    settings: dict[tuple, list[dict]] = {}
-    for row in rows:
-        if row["rule"] == "trigger":
-            settings.setdefault((row["horizon"], row["margin"], row["hold"]), []).append(row)
-    return settings
-
-
 def choose(
     rows: Sequence[dict],
     target_success: float,
@@ -94,11 +86,11 @@ def choose(
     :param guard_rows: the trigger settings' runs in the guard scenario (validation cases too).
     :param guard_success: the least mean success a setting may have there (None: no guard).
     """
-    settings = _by_setting(rows)
+    settings = by_setting(rows)
     if not settings:
         raise ValueError("no trigger settings were validated")
     summaries = {key: mean_std(runs) for key, runs in settings.items()}
-    guarded = {key: mean_std(runs)["success"]["mean"] for key, runs in _by_setting(guard_rows).items()}
+    guarded = {key: mean_std(runs)["success"]["mean"] for key, runs in by_setting(guard_rows).items()}
     if guard_success is not None:
         missing = sorted(set(summaries) - set(guarded))
         if missing:
