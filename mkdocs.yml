@@ -46,6 +46,9 @@ hooks:
   - docs/_hooks/sphinx_roles.py
   - docs/_hooks/generated_tables.py
 
+# result files the pages link to (a sweep's tables.md), not pages of their own
+not_in_nav: |
+  data/*.md
 nav:
   - Home: index.md
   - Getting started:
