@@ -33,15 +33,13 @@ from sb3_crowdswitch.flows.data import (
     obstacle_distances,
 )
 from sb3_crowdswitch.flows.files import (
-    calibration_sums,
     check_architecture,
     check_state_dict,
     damaged,
-    finite_number,
-    float_vector,
-    node_stats_entry,
+    fitted_state_blob,
     read_blob,
     require,
+    restore_fitted_state,
     write_blob,
 )
 from sb3_crowdswitch.flows.flow import GraphFlow
@@ -447,16 +445,7 @@ class FlowAdministrator(Configured):
             "version": FILE_VERSION,
             "hparams": self.get_hparams(),
             "state_dict": {k: v.cpu() for k, v in self.flow.state_dict().items()},
-            "mean": self.mean_.tolist(),
-            "std": self.std_.tolist(),
-            "node_stats": {k: list(v) for k, v in self.node_stats_.items()},
-            "calibration": {
-                split: {k: torch.from_numpy(np.asarray(v, dtype=np.float64)) for k, v in sums.items()}
-                for split, sums in self.calibration_.items()
-            },
-            "threshold": self.threshold,
-            "exit_threshold": self.exit_threshold,
-            "fit_info": {k: v for k, v in self.fit_info_.items() if isinstance(v, (int, float, str))},
+            **fitted_state_blob(self),
         }
 
     @classmethod
@@ -491,26 +480,7 @@ class FlowAdministrator(Configured):
             adm = cls(config, device=device)
             check_state_dict(blob["state_dict"], adm.flow.state_dict(), "state_dict")
             adm.flow.load_state_dict(blob["state_dict"])
-            width = len(adm.feature_names)
-            adm.mean_ = float_vector(blob["mean"], "mean", width)
-            adm.std_ = float_vector(blob["std"], "std", width)
-            require(bool((adm.std_ > 0).all()), f"std must be positive, got {adm.std_.tolist()}")
-            adm.node_stats_ = node_stats_entry(blob["node_stats"])
-            calibration = blob["calibration"]
-            require(
-                isinstance(calibration, dict) and set(calibration) == {"train", "val"},
-                "calibration must hold the 'train' and 'val' splits",
-            )
-            adm.calibration_ = {
-                split: calibration_sums(sums, f"calibration[{split!r}]")
-                for split, sums in calibration.items()
-            }
-            adm.threshold = finite_number(blob["threshold"], "threshold")
-            adm.exit_threshold = finite_number(blob["exit_threshold"], "exit_threshold")
-            require(adm.exit_threshold <= adm.threshold, "exit_threshold must be <= threshold")
-            fit_info = blob.get("fit_info", {})
-            require(isinstance(fit_info, dict), "fit_info must be a dict")
-            adm.fit_info_ = dict(fit_info)
+            restore_fitted_state(adm, blob)
         except (KeyError, TypeError, RuntimeError, ValueError) as err:
             raise damaged(source, "FlowAdministrator", err) from err
         adm._setup_tensors()

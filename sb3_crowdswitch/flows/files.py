@@ -214,3 +214,47 @@ def check_architecture(network: NetworkConfig, state_dict: Any) -> None:
     convs = {key.split(".")[4] for key in state_dict if key.startswith("couplings.0.") and ".convs." in key}
     layers = network.conv_layers
     require(len(convs) == layers, f"state_dict holds {len(convs)} GATv2 layers for conv_layers={layers!r}")
+
+
+def fitted_state_blob(administrator: Any) -> dict[str, Any]:
+    """What a fitted administrator's file holds beside its options and weights: the feature normalisation,
+    the node statistics, the calibration sums, the thresholds and the fit's summary."""
+    return {
+        "mean": administrator.mean_.tolist(),
+        "std": administrator.std_.tolist(),
+        "node_stats": {k: list(v) for k, v in administrator.node_stats_.items()},
+        "calibration": {
+            split: {k: torch.from_numpy(np.asarray(v, dtype=np.float64)) for k, v in sums.items()}
+            for split, sums in administrator.calibration_.items()
+        },
+        "threshold": administrator.threshold,
+        "exit_threshold": administrator.exit_threshold,
+        "fit_info": {k: v for k, v in administrator.fit_info_.items() if isinstance(v, (int, float, str))},
+    }
+
+
+def restore_fitted_state(administrator: Any, blob: Mapping[str, Any]) -> None:
+    """Check :func:`fitted_state_blob`'s entries of ``blob`` and set them on ``administrator`` (built from
+    the file's options, its weights loaded).
+
+    :raises KeyError, TypeError, ValueError: a missing or malformed entry (the caller names the file).
+    """
+    width = len(administrator.feature_names)
+    administrator.mean_ = float_vector(blob["mean"], "mean", width)
+    administrator.std_ = float_vector(blob["std"], "std", width)
+    require(bool((administrator.std_ > 0).all()), f"std must be positive, got {administrator.std_.tolist()}")
+    administrator.node_stats_ = node_stats_entry(blob["node_stats"])
+    calibration = blob["calibration"]
+    require(
+        isinstance(calibration, dict) and set(calibration) == {"train", "val"},
+        "calibration must hold the 'train' and 'val' splits",
+    )
+    administrator.calibration_ = {
+        split: calibration_sums(sums, f"calibration[{split!r}]") for split, sums in calibration.items()
+    }
+    administrator.threshold = finite_number(blob["threshold"], "threshold")
+    administrator.exit_threshold = finite_number(blob["exit_threshold"], "exit_threshold")
+    require(administrator.exit_threshold <= administrator.threshold, "exit_threshold must be <= threshold")
+    fit_info = blob.get("fit_info", {})
+    require(isinstance(fit_info, dict), "fit_info must be a dict")
+    administrator.fit_info_ = dict(fit_info)
