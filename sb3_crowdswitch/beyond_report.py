@@ -11,7 +11,7 @@ import numpy as np
 from sb3_crowdswitch.evaluation import OUTCOME_CHANGES
 from sb3_crowdswitch.sweep.aggregate import mean_std as finite_mean_std
 
-__all__ = ["by_setting", "frontier_figure", "mean_std", "render"]
+__all__ = ["by_setting", "frontier_figure", "mean_std", "mean_success", "render"]
 
 
 def mean_std(records: Sequence[dict]) -> dict[str, Any]:
@@ -89,6 +89,11 @@ def by_setting(rows: Sequence[dict]) -> dict[tuple, list[dict]]:
     return settings
 
 
+def mean_success(rows: Sequence[dict]) -> dict[tuple, float]:
+    """Each trigger setting's mean success over its runs in ``rows``."""
+    return {key: mean_std(runs)["success"]["mean"] for key, runs in by_setting(rows).items()}
+
+
 def _scatter_settings(ax: Any, settings: dict[tuple, list[dict]], y_of: Any, x_of: Any) -> None:
     """One point per setting, coloured by horizon and labelled by margin (and hold when not 1)."""
     import matplotlib.pyplot as plt
@@ -129,7 +134,7 @@ def frontier_figure(validation: dict, path: Path) -> Path:
     ax.set_title(f"circle crossing, validation cases {validation['cases']}")
     ax.legend(loc="center right", fontsize=8, title="labels: margin (m)", title_fontsize=8)
     if guard:
-        guarded = {key: mean_std(runs)["success"]["mean"] for key, runs in by_setting(guard["rows"]).items()}
+        guarded = mean_success(guard["rows"])
         shown = {key: runs for key, runs in settings.items() if key in guarded}
         ax = axes[0][1]
         _scatter_settings(ax, shown, guarded.__getitem__, time_of)

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from crowdsim.rollout import Episode, rollout
-from sb3_crowdswitch.beyond_report import by_setting, frontier_figure, mean_std, render
+from sb3_crowdswitch.beyond_report import by_setting, frontier_figure, mean_std, mean_success, render
 from sb3_crowdswitch.evaluation import count_outcome_changes, metrics, run_method
 from sb3_crowdswitch.triggers import ClearanceTrigger, NeverSwitch, ObstacleTrigger
 
@@ -90,7 +90,7 @@ def choose(
     if not settings:
         raise ValueError("no trigger settings were validated")
     summaries = {key: mean_std(runs) for key, runs in settings.items()}
-    guarded = {key: mean_std(runs)["success"]["mean"] for key, runs in by_setting(guard_rows).items()}
+    guarded = mean_success(guard_rows)
     if guard_success is not None:
         missing = sorted(set(summaries) - set(guarded))
         if missing:
@@ -197,24 +197,16 @@ def validate(
     """
     runs, seeds = Runs(out), [VALIDATION_OFFSET + i for i in range(cases)]
     env = _scenario_options("circle_crossing")
-    rows = []
-    for a, model in _models(awac):
+    rows, models = [], _models(awac)
+    for a, model in models:
         learning = runs.get(
             f"val circle learning a{a}", run_method, model, seeds, env, rule="learning", awac=a
         )
-        rows.append(learning)
-        for horizon, margin, hold in grid:
-            name = f"val circle {rule_label(horizon, margin, hold)} a{a}"
-            extra = {"rule": "trigger", "horizon": horizon, "margin": margin, "hold": hold, "awac": a}
-            record = runs.get(name, _trigger_run, model, (horizon, margin, hold), seeds, env, **extra)
-            rows.append(record)
-        for record in runs.matching(f"val circle trigger * a{a}"):
-            if (record["horizon"], record["margin"], record["hold"]) not in grid and record["cases"] == seeds:
-                rows.append(record)
-        for record in rows:
-            if record["rule"] == "trigger" and record["awac"] == a:
-                record["outcome_changes"] = outcome_changes(learning, record)
-    guard_rows, guard_success, guard_doc = _guard_runs(runs, _models(awac), grid, seeds, guard)
+        triggered = _setting_runs(runs, "circle", a, model, grid, seeds, env)
+        for record in triggered:
+            record["outcome_changes"] = outcome_changes(learning, record)
+        rows += [learning, *triggered]
+    guard_rows, guard_success, guard_doc = _guard_runs(runs, models, grid, seeds, guard)
     complete = Counter((r["horizon"], r["margin"], r["hold"]) for r in rows if r["rule"] == "trigger")
     rows = [
         r
@@ -226,11 +218,38 @@ def validate(
         "target_success": target_success,
         "choice": choose(rows, target_success, guard_rows, guard_success),
         "learning": mean_std([r for r in rows if r["rule"] == "learning"]),
-        "rows": [{k: v for k, v in r.items() if k not in ("cases", "successes")} for r in rows],
+        "rows": _without_cases(rows),
         **guard_doc,
     }
     (out / "validation.json").write_text(json.dumps(document, indent=2))
     return document
+
+
+def _setting_runs(
+    runs: Runs,
+    label: str,
+    a: int,
+    model: Any,
+    grid: Sequence[tuple[float, float, int]],
+    seeds: Sequence[int],
+    env: dict,
+) -> list[dict]:
+    """AWAC seed ``a``'s runs of every trigger setting of ``grid`` in one scenario (``label`` names its runs),
+    then of the settings earlier calls validated there on the same cases."""
+    rows = []
+    for horizon, margin, hold in grid:
+        extra = {"rule": "trigger", "horizon": horizon, "margin": margin, "hold": hold, "awac": a}
+        name = f"val {label} {rule_label(horizon, margin, hold)} a{a}"
+        rows.append(runs.get(name, _trigger_run, model, (horizon, margin, hold), seeds, env, **extra))
+    for record in runs.matching(f"val {label} trigger * a{a}"):
+        if (record["horizon"], record["margin"], record["hold"]) not in grid and record["cases"] == seeds:
+            rows.append(record)
+    return rows
+
+
+def _without_cases(rows: Sequence[dict]) -> list[dict]:
+    """The records as ``validation.json`` keeps them: without the per-case lists."""
+    return [{k: v for k, v in r.items() if k not in ("cases", "successes")} for r in rows]
 
 
 def _guard_runs(
@@ -254,25 +273,10 @@ def _guard_runs(
                 f"val {scenario} admin a{a}", _admin_run, model, flows[a], seeds, env, rule="admin", awac=a
             )
         )
-        for setting in grid:
-            extra = {
-                "rule": "trigger",
-                "horizon": setting[0],
-                "margin": setting[1],
-                "hold": setting[2],
-                "awac": a,
-            }
-            name = f"val {scenario} {rule_label(*setting)} a{a}"
-            rows.append(runs.get(name, _trigger_run, model, setting, seeds, env, **extra))
-        known = {(r["horizon"], r["margin"], r["hold"]) for r in rows if r["awac"] == a}
-        for record in runs.matching(f"val {scenario} trigger * a{a}"):
-            if (record["horizon"], record["margin"], record["hold"]) not in known and record[
-                "cases"
-            ] == seeds:
-                rows.append(record)
+        rows += _setting_runs(runs, scenario, a, model, grid, seeds, env)
     reference = mean_std(references)["success"]["mean"]
     doc = {"guard": {"scenario": scenario, "administrator_success": reference, "tolerance": tolerance}}
-    doc["guard"]["rows"] = [{k: v for k, v in r.items() if k not in ("cases", "successes")} for r in rows]
+    doc["guard"]["rows"] = _without_cases(rows)
     return rows, reference - tolerance, doc
 
 
