@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import hashlib
 import json
 import multiprocessing
 import os
@@ -51,7 +50,7 @@ from sb3_crowdswitch.recipes import load_recipe
 from sb3_crowdswitch.reproduce import Stages, trained_model
 from sb3_crowdswitch.shield import SwitchingPolicy
 from sb3_crowdswitch.sweep import Graph, Preset, Storage, Task, build_graph, code_version, run_task
-from sb3_crowdswitch.sweep.storage import Cache, jsonable, load_entry, read_json
+from sb3_crowdswitch.sweep.storage import Cache, file_sha256, jsonable, load_entry, read_json
 from sb3_crowdswitch.sweep.tasks import package_version
 
 STUDY_RECIPE = "experiments/online_agents.yml"
@@ -123,7 +122,7 @@ def study_plan(preset: str, storage: Storage, algos: Sequence[str] | None = None
 
 def file_key(path: str | os.PathLike) -> str:
     """The cache key of a model or administrator file given by path: a digest of its bytes."""
-    return Cache.key("file", hashlib.sha256(Path(path).read_bytes()).hexdigest())
+    return Cache.key("file", file_sha256(path))
 
 
 def flow_sources(graph: Graph, storage: Storage, files: dict[str, str] | None = None) -> dict:

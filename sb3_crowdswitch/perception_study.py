@@ -26,7 +26,6 @@ code changes: delete the cache after changing the simulator or the perception.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import os
 import time
@@ -56,6 +55,7 @@ from sb3_crowdswitch.perception_report import (
 from sb3_crowdswitch.recipes import preset as load_preset
 from sb3_crowdswitch.reproduce import Cache, Stages, _fit_flows, _jsonable, trained_model
 from sb3_crowdswitch.shield import RandomSwitch, SwitchingPolicy
+from sb3_crowdswitch.sweep.storage import file_sha256
 from sb3_crowdswitch.switch_settings import fitted_setting_hparams, rule_settings, rule_shield
 from sb3_crowdswitch.training import algo_recipe, recipe_dataset
 
@@ -150,7 +150,7 @@ def _summary(episodes: list[Episode]) -> dict:
 
 def file_digest(path) -> str:
     """A file's content hash: what identifies a model or an administrator in the evaluation keys."""
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+    return file_sha256(path)[:16]
 
 
 def methods(settings, model, model_id, flows, perceived) -> dict[str, tuple]:

@@ -98,18 +98,6 @@ class HysteresisSwitch:
     def plan(self, scores: np.ndarray, force: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """What :meth:`update` would decide, without changing any state: ``(active, restarted)`` (B,) masks, the
         latter the rows whose dwell starts afresh; :meth:`commit` applies it (``update`` is the two at once)."""
-        return self._next(scores, force)
-
-    def commit(self, plan: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
-        """Apply a :meth:`plan` made on the current state; returns a copy of the new ``active`` (B,) mask."""
-        new_active, restart = plan
-        self.switches += new_active != self.active
-        self.held = np.where(restart, 1, np.where(new_active, self.held + 1, 0))
-        self.active = new_active
-        self.fallback_steps += new_active
-        return new_active.copy()
-
-    def _next(self, scores: np.ndarray, force: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         scores = np.asarray(scores, dtype=np.float64).reshape(len(self.active))
         forced = np.isnan(scores)
         if force is not None:
@@ -119,6 +107,15 @@ class HysteresisSwitch:
         leave = self.active & (self.held >= self.min_dwell) & (scores <= self.exit_threshold)
         new_active = (self.active & ~leave) | enter | forced
         return new_active, enter | forced  # a forced row starts a fresh dwell
+
+    def commit(self, plan: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+        """Apply a :meth:`plan` made on the current state; returns a copy of the new ``active`` (B,) mask."""
+        new_active, restart = plan
+        self.switches += new_active != self.active
+        self.held = np.where(restart, 1, np.where(new_active, self.held + 1, 0))
+        self.active = new_active
+        self.fallback_steps += new_active
+        return new_active.copy()
 
     def force(self, rows: np.ndarray) -> None:
         """Put ``rows`` on the fallback now (e.g. the agent proposed a non-finite action)."""

@@ -129,6 +129,11 @@ def load_entry(path: Path) -> tuple[Any, list[Episode]]:
     return entry["document"], episodes
 
 
+def file_sha256(path: str | Path) -> str:
+    """The SHA-256 hex digest of a file's bytes: what names a model or administrator file in a cache key."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
 def read_json(path: Path) -> Any:
     """A JSON cache file; a damaged one is a ValueError naming it."""
     try:
