@@ -108,3 +108,41 @@ def test_orca_policy_stops_on_impossible_rows_and_takes_empty_batches():
     for fallback in (ORCAPolicy(), LinearPolicy()):
         actions, _ = fallback.predict(empty)
         assert actions.shape == (0, 2)
+
+
+def test_orca_policy_plans_each_row_among_its_own_valid_walls():
+    from crowdsim import orca
+    from crowdsim.observation import HumanColumn as H
+    from crowdsim.observation import RobotColumn as R
+    from crowdsim.policies import ORCA_RADIUS_PADDING
+
+    batch = stack_observations(_observations(3, "pillar_crossing"))
+    batch["obstacle_mask"][1, ::2] = 0.0  # row 1 sees every other edge
+    batch["obstacle_mask"][2] = 0.0  # row 2 sees none
+    policy = ORCAPolicy()
+    actions, _ = policy.predict(batch)
+    for row in range(3):
+        alone = {key: value[row] for key, value in batch.items()}
+        np.testing.assert_array_equal(policy.predict(alone)[0], actions[row])
+    free = {key: batch[key][2] for key in ("robot", "humans", "mask")}
+    np.testing.assert_array_equal(policy.predict(free)[0], actions[2])
+    # row 1 against the public solver with those walls in the robot's own frame (equal up to rounding)
+    robot, humans = batch["robot"][1].astype(float), batch["humans"][1].astype(float)
+    walls = batch["obstacles"][1].reshape(-1, 2, 2)[batch["obstacle_mask"][1] > 0.5].astype(float)
+    positions = np.vstack([[0.0, 0.0], humans[:, [H.PX, H.PY]]])
+    velocities = np.vstack([robot[[R.VX, R.VY]], humans[:, [H.VX, H.VY]]])
+    pref = np.zeros_like(positions)
+    pref[0, 0] = min(robot[R.GOAL_DISTANCE], 1.0)
+    radii = np.r_[robot[R.RADIUS], humans[:, H.RADIUS]] + ORCA_RADIUS_PADDING
+    speeds = np.r_[robot[R.V_PREF], np.ones(len(humans))]
+    expected = orca.solve(positions, velocities, radii, pref, speeds, dt=0.25, time_horizon=5.0,
+                          neighbor_dist=10.0, max_neighbors=10, obstacles=orca.Obstacles.from_segments(walls),
+                          update=np.r_[True, np.zeros(len(humans), bool)])[0]  # fmt: skip
+    np.testing.assert_allclose(actions[1], expected / robot[R.V_PREF], atol=1e-6)
+
+
+def test_orca_policy_refuses_a_zero_length_wall():
+    obs = _observations(1, "pillar_crossing")[0]
+    obs["obstacles"][3, 2:] = obs["obstacles"][3, :2]
+    with pytest.raises(ValueError, match="obstacle edge 3 of observation row 0 has zero length"):
+        ORCAPolicy().predict(obs)

@@ -6,14 +6,13 @@ real robot's observations (or as the shield's fallback).
 
 from __future__ import annotations
 
-import functools
-
 import numpy as np
 from numba import njit
 
 from crowdsim import orca
 from crowdsim.observation import HumanColumn, RobotColumn, as_batch, finite_rows
 from crowdsim.orca.agent import agent_velocity, work_buffers
+from crowdsim.orca.obstacle_tree import ring_and_tree
 
 #: CrowdNav's ORCA padding of every radius (``crowd_sim/envs/policy/orca.py``), for robot and humans alike
 ORCA_RADIUS_PADDING = 0.01
@@ -96,11 +95,11 @@ class ORCAPolicy:
     def _plan(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         """Robot velocities of rows whose observation holds obstacle edges."""
         pad = ORCA_RADIUS_PADDING + self.safety_space
-        positions, velocities, radii, pref, max_speeds, mask, update = _robot_problem(
+        positions, velocities, radii, pref, max_speeds, mask, _ = _robot_problem(
             obs["robot"], obs["humans"], obs["mask"], pad, self.human_max_speed
         )
         args = (positions, velocities, radii, pref, max_speeds)
-        return self._plan_with_obstacles(obs, args, mask, update, self._orca_settings())
+        return self._plan_with_obstacles(obs, args, mask, self._orca_settings())
 
     def _orca_settings(self) -> dict:
         """The ORCA settings as :func:`crowdsim.orca.solve` and :func:`crowdsim.orca.kernel_settings` take them."""
@@ -112,39 +111,25 @@ class ORCAPolicy:
             time_horizon_obst=self.time_horizon_obst,
         )
 
-    def _plan_with_obstacles(self, obs, args, mask, update, kwargs) -> np.ndarray:
-        """Rows see the same static map from different robot frames. Each row is moved by a rigid motion of
-        its own (ORCA is invariant to it) into the map's canonical frame, where rows with the same map share
-        one :class:`~crowdsim.orca.Obstacles` (cached: the map is static); the velocities are rotated back.
-        Every row's result depends on that row alone, so it is the same in any batch."""
+    def _plan_with_obstacles(self, obs, args, mask, kwargs) -> np.ndarray:
+        """Rows see a static map from different robot frames. Each row is moved by a rigid motion of its own
+        (ORCA is invariant to it) into its map's canonical frame, so that its result depends on the map and
+        not on the frame it was observed in, and on that row alone (the same in any batch). One compiled call
+        builds every row's obstacle tree there and plans; the velocities are rotated back."""
         positions, velocities, radii, pref, max_speeds = args
-        edges = obs["obstacles"].reshape(len(positions), -1, 2, 2)
+        n_rows = len(positions)
+        edges = obs["obstacles"].reshape(n_rows, -1, 2, 2)
         valid = obs["obstacle_mask"] > 0.5
-        out = np.zeros((len(positions), 2))
-        maps: dict[bytes, list[int]] = {}
-        motions = []
-        for row in range(len(positions)):
-            rotation, offset, canonical = _canonical_frame(edges[row][valid[row]])
-            motions.append((rotation, offset))
-            maps.setdefault(canonical.tobytes(), []).append(row)
-        for key, rows in maps.items():
-            rotation = np.stack([motions[r][0] for r in rows])
-            offset = np.stack([motions[r][1] for r in rows])
-            moved_pos = np.einsum("bij,bnj->bni", rotation, positions[rows]) + offset[:, None]
-            moved = [np.einsum("bij,bnj->bni", rotation, a[rows]) for a in (velocities, pref)]
-            result = orca.solve(
-                moved_pos,
-                moved[0],
-                radii[rows],
-                moved[1],
-                max_speeds[rows],
-                mask=mask[rows],
-                update=update[rows],
-                obstacles=_canonical_obstacles(key),
-                **kwargs,
-            )[:, 0]
-            out[rows] = np.einsum("bji,bj->bi", rotation, result)  # back with the transpose
-        return out
+        rotation, offset, segments = _canonical_frames(edges, valid)
+        _check_segments(segments, valid)
+        moved_pos = np.einsum("bij,bnj->bni", rotation, positions) + offset[:, None]
+        moved_vel, moved_pref = (np.einsum("bij,bnj->bni", rotation, a) for a in (velocities, pref))
+        params, max_neighbors = orca.kernel_settings(**kwargs)
+        k_max = max(0, min(max_neighbors, positions.shape[1] - 1))
+        result = _robot_velocities_in_maps(
+            moved_pos, moved_vel, moved_pref, radii, max_speeds, mask, segments, valid, params, k_max
+        )
+        return np.einsum("bji,bj->bi", rotation, result)  # back with the transpose
 
 
 _NO_OBSTACLES = orca.obstacle_arrays(None)
@@ -153,24 +138,60 @@ _NO_OBSTACLES = orca.obstacle_arrays(None)
 _CANONICAL_DECIMALS = 9
 
 
-def _canonical_frame(row_edges: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The rigid motion ``x -> Q x + c`` that puts the first edge at the origin along +x, and the row's
-    edges (E, 2, 2) in that frame, rounded so that the same map from another frame gives the same array."""
-    if len(row_edges) == 0:
-        return np.eye(2), np.zeros(2), np.zeros((0, 2, 2))
-    start, end = row_edges[0]
-    angle = -np.arctan2(end[1] - start[1], end[0] - start[0])
+def _canonical_frames(edges: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per row, the rigid motion ``x -> Q x + c`` that puts its first valid edge at the origin along +x, and
+    the row's edges (B, E, 2, 2) in that frame, rounded so that the same map seen from another frame gives the
+    same walls (rows without edges: the identity)."""
+    rows = np.arange(len(edges))
+    has_edges = valid.any(axis=1)
+    first = edges[rows, np.argmax(valid, axis=1)]
+    start, end = first[:, 0], first[:, 1]
+    angle = -np.arctan2(end[:, 1] - start[:, 1], end[:, 0] - start[:, 0])
     cos, sin = np.cos(angle), np.sin(angle)
-    rotation = np.array([[cos, -sin], [sin, cos]])
-    offset = -rotation @ start
-    canonical = np.round(np.einsum("ij,ekj->eki", rotation, row_edges) + offset, _CANONICAL_DECIMALS)
-    return rotation, offset, canonical + 0.0  # + 0.0: no negative zeros in the key
+    rotation = np.stack([np.stack([cos, -sin], -1), np.stack([sin, cos], -1)], -2)
+    rotation[~has_edges] = np.eye(2)
+    offset = np.matmul(-rotation, start[..., None])[..., 0]
+    offset[~has_edges] = 0.0
+    canonical = np.round(
+        np.einsum("bij,bekj->beki", rotation, edges) + offset[:, None, None], _CANONICAL_DECIMALS
+    )
+    return rotation, offset, canonical + 0.0  # + 0.0: no negative zeros
 
 
-@functools.lru_cache(maxsize=32)
-def _canonical_obstacles(key: bytes) -> orca.Obstacles | None:
-    segments = np.frombuffer(key, dtype=np.float64).reshape(-1, 2, 2)
-    return orca.Obstacles.from_segments(segments) if len(segments) else None
+def _check_segments(segments: np.ndarray, valid: np.ndarray) -> None:
+    """:meth:`crowdsim.orca.Obstacles.from_segments`' check of the rows' valid canonical walls: none of zero
+    length (a rounded map can make one)."""
+    degenerate = valid & (segments[:, :, 0] == segments[:, :, 1]).all(axis=-1)
+    if degenerate.any():
+        row, edge = np.argwhere(degenerate)[0]
+        raise ValueError(f"obstacle edge {edge} of observation row {row} has zero length")
+
+
+@njit(cache=True)
+def _robot_velocities_in_maps(positions, velocities, pref, radii, max_speeds, present, segments, valid,
+                              params, k_max):  # fmt: skip
+    """The robot's (agent 0's) ORCA velocity in each row, among that row's valid walls ``segments[b]`` (two-
+    sided, in order, as :meth:`crowdsim.orca.Obstacles.from_segments` makes them)."""
+    out = np.zeros((positions.shape[0], 2))
+    for b in range(positions.shape[0]):
+        n_walls = 0
+        points = np.empty((2 * segments.shape[1], 2))
+        for e in range(segments.shape[1]):
+            if valid[b, e]:
+                points[2 * n_walls, 0], points[2 * n_walls, 1] = segments[b, e, 0, 0], segments[b, e, 0, 1]
+                points[2 * n_walls + 1, 0], points[2 * n_walls + 1, 1] = (
+                    segments[b, e, 1, 0],
+                    segments[b, e, 1, 1],
+                )
+                n_walls += 1
+        points = points[: 2 * n_walls]
+        obstacles = ring_and_tree(points, np.full(n_walls, 2, np.int64))
+        buffers = work_buffers(obstacles[0].shape[0], k_max)
+        vx, vy, _, _, _ = agent_velocity(
+            b, 0, positions, velocities, pref, radii, max_speeds, present, obstacles, params, buffers
+        )
+        out[b, 0], out[b, 1] = vx, vy
+    return out
 
 
 @njit(cache=True)

@@ -148,3 +148,20 @@ def build_tree(n: int, pts, nxt, prv, dirs, convex, left, right, pool_size: int)
         top += 2
         used += 2 * length
     return root, count
+
+
+@kernel
+def ring_and_tree(points: np.ndarray, sizes: np.ndarray):
+    """RVO2's obstacle arrays of the polygons ``points`` (``sizes`` vertices each, polygon after polygon):
+    :func:`vertex_ring` and :func:`build_tree`, retried with more room until the split vertices fit.
+    Returns ``(vertices, next, prev, unit_dirs, is_convex, tree_left, tree_right, root)`` trimmed to the
+    vertex count, split vertices included (``root`` -1 for no vertices)."""
+    n = points.shape[0]
+    capacity, pool = 2 * n + 8, 4 * n + 8
+    while True:  # rare maps need more than the first guess
+        pts, nxt, prv, dirs, convex = vertex_ring(points, sizes, capacity)
+        left, right = np.empty(capacity, np.int64), np.empty(capacity, np.int64)
+        root, v = build_tree(n, pts, nxt, prv, dirs, convex, left, right, pool)
+        if root != NEED_ROOM:
+            return pts[:v], nxt[:v], prv[:v], dirs[:v], convex[:v], left[:v], right[:v], root
+        capacity, pool = 2 * capacity, 2 * pool

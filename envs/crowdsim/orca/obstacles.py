@@ -7,7 +7,7 @@ from collections.abc import Iterable
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from crowdsim.orca.obstacle_tree import NEED_ROOM, build_tree, vertex_ring
+from crowdsim.orca.obstacle_tree import ring_and_tree
 
 __all__ = ["Obstacles"]
 
@@ -44,23 +44,15 @@ class Obstacles:
         self._polygons: tuple[FloatArray, ...] = tuple(polys)
         sizes = np.array([len(p) for p in polys], dtype=np.int64)
         points = np.concatenate(polys) if polys else np.zeros((0, 2))
-        n = len(points)
-        capacity, pool = 2 * n + 8, 4 * n + 8
-        while True:  # split vertices need room; rare maps need more than the first guess
-            pts, nxt, prv, dirs, convex = vertex_ring(points, sizes, capacity)
-            left, right = np.empty(capacity, np.int64), np.empty(capacity, np.int64)
-            root, v = build_tree(n, pts, nxt, prv, dirs, convex, left, right, pool)
-            if root != NEED_ROOM:
-                break
-            capacity, pool = 2 * capacity, 2 * pool
-        self.vertices: FloatArray = pts[:v]
-        self.next_vertex = nxt[:v]
-        self.prev_vertex = prv[:v]
-        self.unit_dirs: FloatArray = dirs[:v]
-        self.is_convex = convex[:v]
+        pts, nxt, prv, dirs, convex, left, right, root = ring_and_tree(points, sizes)
+        self.vertices: FloatArray = pts
+        self.next_vertex = nxt
+        self.prev_vertex = prv
+        self.unit_dirs: FloatArray = dirs
+        self.is_convex = convex
         self.tree_root = int(root)
-        self.tree_left = left[:v]
-        self.tree_right = right[:v]
+        self.tree_left = left
+        self.tree_right = right
         for arr in (self.vertices, self.next_vertex, self.prev_vertex, self.unit_dirs, self.is_convex):
             arr.setflags(write=False)
         for arr in (self.tree_left, self.tree_right):
