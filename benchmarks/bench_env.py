@@ -14,7 +14,10 @@ Rows (env-steps per second; ratio = against the reference loop):
   over the same 500 cases.
 
 Rates are per second of this process's CPU time (the machine may be shared), rows taking turns over
-``--rounds`` rounds, best kept. Run: ``python benchmarks/bench_env.py [--seconds 6] [--rounds 3] [--cases 500]``.
+``--rounds`` rounds, best kept; a second column gives them per second of wall-clock time, in which the vector
+env's large batches (``crowdsim.orca.agent.PARALLEL_MIN_AGENTS`` agents or more: B >= 342 here) gain from
+numba's threads (``--threads``; default all cores) and CPU time does not. The reference loop runs on one
+thread. Run: ``python benchmarks/bench_env.py [--seconds 6] [--rounds 3] [--cases 500] [--threads N]``.
 """
 
 from __future__ import annotations
@@ -22,6 +25,8 @@ from __future__ import annotations
 import argparse
 import math
 import time
+
+import numba
 
 from crowdsim import CrowdNavEnv, CrowdNavVectorEnv, ORCAPolicy
 from crowdsim.batch import CrowdBatch
@@ -169,13 +174,14 @@ def vector_env_stepper(num_envs: int):
     return step
 
 
-def cpu_rate(step, seconds: float) -> float:
-    """Env-steps per second of this process's CPU time (the machine may be shared; CPU time is ours)."""
+def rates(step, seconds: float) -> tuple[float, float]:
+    """Env-steps per second of this process's CPU time (the machine may be shared; CPU time is ours) and per
+    second of wall-clock time."""
     steps = 0
-    start = time.process_time()
+    start, wall = time.process_time(), time.perf_counter()
     while (spent := time.process_time() - start) < seconds:
         steps += step()
-    return steps / spent
+    return steps / spent, steps / (time.perf_counter() - wall)
 
 
 def main() -> None:
@@ -183,7 +189,10 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=6.0, help="timing budget per throughput row")
     ap.add_argument("--cases", type=int, default=500, help="cases of the evaluation rows")
     ap.add_argument("--rounds", type=int, default=3, help="rows take turns this many times; best rate kept")
+    ap.add_argument("--threads", type=int, default=None, help="numba threads of large batches (default: all)")
     args = ap.parse_args()
+    if args.threads is not None:
+        numba.set_num_threads(args.threads)
     rows = {
         "reference loop (CrowdNav logic on pyrvo)": reference_stepper(),
         "CrowdNavEnv + ORCAPolicy": single_env_stepper(),
@@ -191,18 +200,18 @@ def main() -> None:
     for num_envs in (1, 64, 512):
         rows[f"CrowdNavVectorEnv B={num_envs} + ORCAPolicy"] = vector_env_stepper(num_envs)
     for step in rows.values():
-        cpu_rate(step, 0.2)  # warm-up: loads the compiled kernels
+        rates(step, 0.2)  # warm-up: loads the compiled kernels
     # rows take turns, so a change in the machine's load reaches all of them
-    best = dict.fromkeys(rows, 0.0)
+    best = {label: [0.0, 0.0] for label in rows}
     for _ in range(args.rounds):
         for label, step in rows.items():
-            best[label] = max(best[label], cpu_rate(step, args.seconds / args.rounds))
-    ref = next(iter(best.values()))
-    print(
-        f"{'':44s} {'env-steps/s':>12s} {'ratio':>7s}   (per second of CPU time, best of {args.rounds} rounds)"
-    )
-    for label, rate in best.items():
-        print(f"{label:44s} {rate:12.0f} {rate / ref:7.2f}x")
+            for k, rate in enumerate(rates(step, args.seconds / args.rounds)):
+                best[label][k] = max(best[label][k], rate)
+    ref_cpu, ref_wall = next(iter(best.values()))
+    print(f"numba threads {numba.get_num_threads()}; best of {args.rounds} rounds")
+    print(f"{'':44s} {'steps/CPU-s':>12s} {'ratio':>7s} {'steps/wall-s':>13s} {'ratio':>7s}")
+    for label, (cpu, wall) in best.items():
+        print(f"{label:44s} {cpu:12.0f} {cpu / ref_cpu:6.2f}x {wall:13.0f} {wall / ref_wall:6.2f}x")
     cpu = time.process_time()
     ref_outcomes, ref_times = reference_evaluation(args.cases)
     ref_s = time.process_time() - cpu

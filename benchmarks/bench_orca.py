@@ -11,7 +11,10 @@ do_step and reads the velocities back (what a batched environment must do with R
 A second table repeats B = 512 with a square pillar (0.6 m wide) in the middle of the circle (obstacle
 lines, RVO2's obstacle kd-tree in pyrvo).
 
-Run: ``python benchmarks/bench_orca.py [--batches 1 64 512] [--seconds 1.0] [--malloc-warmup]``
+Times are wall-clock. Batches of ``crowdsim.orca.agent.PARALLEL_MIN_AGENTS`` agents or more (here B >= 342)
+run on numba's threads (all cores by default; ``--threads 1`` for the serial kernel); pyrvo runs on one.
+
+Run: ``python benchmarks/bench_orca.py [--batches 1 64 512] [--seconds 1.0] [--threads N] [--malloc-warmup]``
 
 ``--malloc-warmup`` allocates and frees one 4 MiB array first (glibc then keeps freed memory instead of
 returning it to the OS); off by default because it is not what a fresh process sees.
@@ -27,6 +30,7 @@ import numba
 import numpy as np
 
 from crowdsim import orca
+from crowdsim.orca.agent import PARALLEL_MIN_AGENTS
 
 N_AGENTS = 6
 RADIUS = 0.3 + 0.01  # CrowdNav's ORCA padding
@@ -143,7 +147,10 @@ def main() -> None:
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 64, 512])
     ap.add_argument("--seconds", type=float, default=1.0, help="timing budget per measurement")
     ap.add_argument("--malloc-warmup", action="store_true", help="allocate and free a 4 MiB array first")
+    ap.add_argument("--threads", type=int, default=None, help="numba threads of large batches (default: all)")
     args = ap.parse_args()
+    if args.threads is not None:
+        numba.set_num_threads(args.threads)
     if args.malloc_warmup:
         np.ones(1 << 19).sum()
     try:
@@ -152,7 +159,10 @@ def main() -> None:
         have_pyrvo = True
     except ImportError:
         have_pyrvo = False
-    print(f"crowdsim.orca benchmark  numba {numba.__version__}  python {platform.python_version()}")
+    print(
+        f"crowdsim.orca benchmark  numba {numba.__version__}  python {platform.python_version()}"
+        f"  numba threads {numba.get_num_threads()} (batches of >= {PARALLEL_MIN_AGENTS} agents)"
+    )
     print(f"{N_AGENTS} agents per scene (circle crossing, mid-episode), float64; pyrvo: {have_pyrvo}")
     print("ratio = orca / pyrvo agent-updates/s; max|dv|, >1e-4: agreement with pyrvo on the timed scenes")
     header = (

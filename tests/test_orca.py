@@ -259,6 +259,34 @@ def test_batch_equals_per_environment_calls_bit_identical():
                 )
 
 
+def test_threaded_batches_equal_the_serial_loop_bit_for_bit():
+    from crowdsim.orca.agent import PARALLEL_MIN_AGENTS, new_velocities
+    from crowdsim.orca.solver import _prepare
+
+    rng = np.random.default_rng(5)
+    obstacles = Obstacles([_square(0.0, 3.0, 0.5), np.array([[-3.0, -2.0], [3.0, -2.5]])])
+    n = 6
+    b = PARALLEL_MIN_AGENTS // n + 3  # above the threshold, not a multiple of the block counts
+    scenes = [_random_scene(rng, n, spread=3.0) for _ in range(b)]
+    stacked = {k: np.stack([s[k] for s in scenes]) for k in scenes[0]}
+    mask = rng.random((b, n)) < 0.8
+    for obs in (None, obstacles):
+        kw = {**KW, "time_horizon_obst": 2.0}
+        p = _prepare(stacked["positions"], stacked["velocities"], stacked["radii"], stacked["pref_velocities"],
+                     stacked["max_speeds"], kw["dt"], kw["time_horizon"], kw["neighbor_dist"], kw["max_neighbors"],
+                     mask, obs, kw["time_horizon_obst"], None, None)  # fmt: skip
+        results = []
+        for threads in (1, 2, 3, 7):  # more blocks than numba has threads still run, on fewer threads
+            out = np.full_like(p.pos, np.nan)
+            new_velocities(p.pos, p.vel, p.pref, p.rad, p.vmax, p.present, p.seen, p.update, p.obstacles,
+                           p.params, p.k_max, out, threads)  # fmt: skip
+            results.append(out)
+        assert np.isfinite(results[0]).all()
+        np.testing.assert_array_equal(results[0], _solve(stacked, mask=mask, obstacles=obs, **kw))
+        for threaded in results[1:]:
+            np.testing.assert_array_equal(results[0], threaded)
+
+
 # --------------------------------------------------------------------------------------------------------
 # mask / visible / update
 # --------------------------------------------------------------------------------------------------------

@@ -28,7 +28,7 @@ from numba import njit
 from crowdsim import orca
 from crowdsim.actions import check_actions, limit_norm_xy
 from crowdsim.observation import build_observation, goal_frame
-from crowdsim.orca.agent import new_velocities
+from crowdsim.orca.agent import new_velocities, threads_for
 from crowdsim.outcomes import COLLISION, OUTCOMES, RUNNING, SUCCESS, TIMEOUT, judge_step
 from crowdsim.policies import ORCA_RADIUS_PADDING
 from crowdsim.scenarios import DISCOMFORT_DIST, AgentSpec, Layout, Scenario
@@ -249,7 +249,7 @@ class CrowdBatch:
         _plan_step(
             actions, cos, sin, self.positions, self.velocities, self.goals, self.orca_radii, self.v_prefs,
             self.present, self.visible, self.humans_update, active, self._orca_obstacles, self._orca_params,
-            self._orca_k_max, out,
+            self._orca_k_max, threads_for(self.positions[:, :, 0].size), out,
         )  # fmt: skip
         return out
 
@@ -280,7 +280,7 @@ class CrowdBatch:
             judged = _free_step(
                 actions, cos, sin, self.positions, self.velocities, self.goals, self.orca_radii, self.v_prefs,
                 self.present, self.visible, self.humans_update, active, self._orca_obstacles, self._orca_params,
-                self._orca_k_max, self.radii, self.time, dt, cfg.time_limit - 1, cfg.discomfort_dist,
+                self._orca_k_max, threads_for(self.positions[:, :, 0].size), self.radii, self.time, dt, cfg.time_limit - 1, cfg.discomfort_dist,
                 cfg.discomfort_penalty_factor, cfg.reward == "crowdnav", cfg.success_reward, cfg.collision_penalty,
             )  # fmt: skip
             return StepResult(*judged, np.zeros(n_envs, dtype=np.int64))
@@ -325,7 +325,7 @@ class CrowdBatch:
 @njit(cache=True)
 def _plan_step(
     actions, cos, sin, positions, velocities, goals, orca_radii, v_prefs, present, visible, humans_update, active,
-    obstacles, params, k_max, out,
+    obstacles, params, k_max, threads, out,
 ) -> None:  # fmt: skip
     """The step's velocities: robot (agent 0) from its action, humans from ORCA towards their goals."""
     n_envs, n_agents = positions.shape[:2]
@@ -354,6 +354,7 @@ def _plan_step(
         params,
         k_max,
         out,
+        threads,
     )
     for b in range(n_envs):
         # the action, norm limited to 1, rotated to the world frame
@@ -365,7 +366,7 @@ def _plan_step(
 @njit(cache=True)
 def _free_step(
     actions, cos, sin, positions, velocities, goals, orca_radii, v_prefs, present, visible, humans_update, active,
-    obstacles, params, k_max, radii, time, dt, timeout_at, discomfort_dist, discomfort_factor, scale_by_dt,
+    obstacles, params, k_max, threads, radii, time, dt, timeout_at, discomfort_dist, discomfort_factor, scale_by_dt,
     success_reward, collision_penalty,
 ):  # fmt: skip
     """A step of a batch without static obstacles: velocities, judgement and the move, in one call; returns
@@ -373,7 +374,7 @@ def _free_step(
     new_vel = np.empty_like(positions)
     _plan_step(
         actions, cos, sin, positions, velocities, goals, orca_radii, v_prefs, present, visible, humans_update,
-        active, obstacles, params, k_max, new_vel,
+        active, obstacles, params, k_max, threads, new_vel,
     )  # fmt: skip
     rewards, terminated, truncated, outcome, hit_human, discomfort, min_dist, overlaps = _judged(
         positions, velocities, radii, goals, new_vel, time, active, np.zeros(positions.shape[0], dtype=np.bool_),

@@ -314,13 +314,16 @@ def run_task(task: Task, storage: Storage, progress: bool = False) -> dict[str, 
     """Compute ``task`` into ``storage`` unless its outputs are there; returns a small report.
 
     Torch runs on the task's own thread count (``params["threads"]``, one by default), so that a task computes
-    the same numbers whichever executor or machine runs it.
+    the same numbers whichever executor or machine runs it; numba's threads (the batched ORCA kernel) are
+    capped at that count too, so that workers side by side do not oversubscribe the cores they were given.
     """
     if task.done(storage):
         return {"key": task.key, "label": task.label, "computed": False, "seconds": 0.0}
+    import numba
     import torch
 
     torch.set_num_threads(task.threads)
+    numba.set_num_threads(max(1, min(task.threads, numba.config.NUMBA_NUM_THREADS)))
     cache = storage.open()
     start = time.perf_counter()
     _RUNNERS[task.stage](task.params, task.key, cache, progress)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 
 from crowdsim.orca.geometry import kernel
@@ -16,7 +17,14 @@ from crowdsim.orca.linear_programs import linear_program2, linear_program3
 from crowdsim.orca.lines import LINE_DTYPE, agent_line, covered, obstacle_line, store
 from crowdsim.orca.neighbors import agent_neighbors, obstacle_neighbors
 
-__all__ = ["agent_velocity", "new_velocities", "orca_lines_of", "work_buffers"]
+__all__ = [
+    "PARALLEL_MIN_AGENTS",
+    "agent_velocity",
+    "new_velocities",
+    "orca_lines_of",
+    "threads_for",
+    "work_buffers",
+]
 
 
 @kernel
@@ -99,6 +107,46 @@ def agent_velocity(
     return rx, ry, n, n_obst, fail
 
 
+#: batches of at least this many agents (B x N) are split over numba's threads when it has more than one
+PARALLEL_MIN_AGENTS = 2048
+
+
+def threads_for(n_agents: int) -> int:
+    """The ``threads`` argument of :func:`new_velocities` for a batch of ``n_agents`` agents: numba's thread
+    count for large batches (``numba.set_num_threads``), else 1 (asking numba costs a small batch's time)."""
+    return numba.get_num_threads() if n_agents >= PARALLEL_MIN_AGENTS else 1
+
+
+@kernel(inline="always")
+def _env_velocities(b, pos, vel, pref, rad, vmax, present, seen, update, obst, params, buffers, out) -> None:
+    """:func:`new_velocities` for environment b."""
+    for i in range(pos.shape[1]):
+        if not present[b, i]:
+            out[b, i, 0] = 0.0
+            out[b, i, 1] = 0.0
+        elif update[b, i]:
+            vx, vy, _, _, _ = agent_velocity(b, i, pos, vel, pref, rad, vmax, seen, obst, params, buffers)
+            out[b, i, 0] = vx
+            out[b, i, 1] = vy
+        else:
+            out[b, i, 0] = vel[b, i, 0]
+            out[b, i, 1] = vel[b, i, 1]
+
+
+@kernel(parallel=True)
+def _threaded_velocities(
+    pos, vel, pref, rad, vmax, present, seen, update, obst, params, k_max, threads, out
+) -> None:  # fmt: skip
+    """:func:`new_velocities` with the environments split in one contiguous block per thread (each with its
+    own work buffers); every agent's result is the one the serial loop computes."""
+    n_envs = pos.shape[0]
+    n_blocks = min(threads, n_envs)
+    for block in numba.prange(n_blocks):
+        buffers = work_buffers(obst[0].shape[0], k_max)
+        for b in range(block * n_envs // n_blocks, (block + 1) * n_envs // n_blocks):
+            _env_velocities(b, pos, vel, pref, rad, vmax, present, seen, update, obst, params, buffers, out)
+
+
 @kernel
 def new_velocities(
     pos: np.ndarray,
@@ -113,22 +161,20 @@ def new_velocities(
     params: tuple,
     k_max: int,
     out: np.ndarray,
+    threads: int = 1,
 ) -> None:
     """Fill ``out`` (B, N, 2): updated agents' ORCA velocities, other present agents' input velocities,
-    absent agents 0."""
+    absent agents 0. Batches of :data:`PARALLEL_MIN_AGENTS` agents or more are split over ``threads``
+    threads (callers pass :func:`threads_for`: a compiled function that asked numba itself could not be
+    cached), with the same results."""
+    if threads > 1 and pos.shape[0] * pos.shape[1] >= PARALLEL_MIN_AGENTS:
+        _threaded_velocities(
+            pos, vel, pref, rad, vmax, present, seen, update, obst, params, k_max, threads, out
+        )
+        return
     buffers = work_buffers(obst[0].shape[0], k_max)
     for b in range(pos.shape[0]):
-        for i in range(pos.shape[1]):
-            if not present[b, i]:
-                out[b, i, 0] = 0.0
-                out[b, i, 1] = 0.0
-            elif update[b, i]:
-                vx, vy, _, _, _ = agent_velocity(b, i, pos, vel, pref, rad, vmax, seen, obst, params, buffers)
-                out[b, i, 0] = vx
-                out[b, i, 1] = vy
-            else:
-                out[b, i, 0] = vel[b, i, 0]
-                out[b, i, 1] = vel[b, i, 1]
+        _env_velocities(b, pos, vel, pref, rad, vmax, present, seen, update, obst, params, buffers, out)
 
 
 @kernel

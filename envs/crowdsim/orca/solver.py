@@ -9,7 +9,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from crowdsim.orca.agent import new_velocities, orca_lines_of
+from crowdsim.orca.agent import new_velocities, orca_lines_of, threads_for
 from crowdsim.orca.geometry import kernel
 from crowdsim.orca.lines import LINE_DTYPE
 from crowdsim.orca.obstacles import Obstacles
@@ -247,7 +247,7 @@ def solve(
     )  # fmt: skip
     out = np.empty_like(p.pos)
     new_velocities(p.pos, p.vel, p.pref, p.rad, p.vmax, p.present, p.seen, p.update, p.obstacles, p.params,
-                   p.k_max, out)  # fmt: skip
+                   p.k_max, out, threads_for(out.shape[0] * out.shape[1]))  # fmt: skip
     return out[0] if p.unbatched else out
 
 
