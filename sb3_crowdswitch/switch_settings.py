@@ -26,8 +26,10 @@ from sb3_crowdswitch.triggers import NeverSwitch, SwitchTrigger, make_triggers
 __all__ = [
     "DEFAULT_ENV",
     "RULE_KEYS",
+    "fit_signature",
     "fitted_setting_hparams",
     "needs_administrator",
+    "reuse_fit",
     "rule_settings",
     "rule_shield",
     "switch_setting",
@@ -60,6 +62,41 @@ def fitted_setting_hparams(
     if name not in fitted:
         raise ValueError(f"zoo/{_RECIPE} [{env_id}] has no fitted setting {name!r}; known: {sorted(fitted)}")
     return {**entry.get("network", {}), **(overrides or {}), **fitted[name]}
+
+
+def fit_signature(hparams: Mapping[str, Any]) -> str | None:
+    """What fitting a single flow administrator with ``hparams`` depends on -- its network and training
+    options, not its decision options -- as a string (``None`` for an ensemble). Two settings with the same
+    signature fitted on the same data give the same flow: :func:`reuse_fit` makes one from the other."""
+    import dataclasses
+    import json
+
+    from sb3_crowdswitch.flows.administrator import administrator_config
+
+    if int(hparams.get("members", 1)) > 1:
+        return None
+    config = administrator_config(**{k: v for k, v in hparams.items() if k != "members"})
+    parts = {"network": dataclasses.asdict(config.network), "training": dataclasses.asdict(config.training)}
+    return json.dumps(parts, sort_keys=True)
+
+
+def reuse_fit(administrator: Any, hparams: Mapping[str, Any]) -> Any:
+    """The fitted ``administrator`` as the setting ``hparams`` describes (same :func:`fit_signature`): a copy
+    sharing its flow, with that setting's name and decision options and thresholds recomputed from the fit's
+    stored scores -- what fitting ``hparams`` from scratch gives.
+
+    :raises ValueError: ``hparams`` needs another fit (network or training options differ).
+    """
+    import dataclasses
+
+    from sb3_crowdswitch.flows.administrator import administrator_config
+
+    config = administrator_config(**{k: v for k, v in hparams.items() if k != "members"})
+    if (config.network, config.training) != (administrator.network, administrator.training):
+        raise ValueError(f"setting {config.setting!r} needs a fit of its own: its network or training differ")
+    copy = administrator.configure(**dataclasses.asdict(config.decision))
+    copy.config = config
+    return copy
 
 
 def _checked_rule(name: str, rule: Any, fitted: Mapping[str, Any]) -> dict[str, Any]:

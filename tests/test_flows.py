@@ -483,3 +483,27 @@ def test_calibrate_on_new_familiar_data(adm):
     scores = calibrated.score(fresh)
     assert np.mean(scores > calibrated.threshold) <= calibrated.false_alarm
     assert np.mean(scores > calibrated.exit_threshold) <= calibrated.exit_false_alarm
+
+
+def test_a_reused_fit_equals_fitting_that_setting_from_scratch():
+    from sb3_crowdswitch.switch_settings import fit_signature, reuse_fit
+
+    states = crowd_states(300, seed=4)
+    paper_hp, calibrated_hp = {**TINY, "setting": "paper"}, {**TINY, "setting": "calibrated"}
+    assert (
+        fit_signature(paper_hp) == fit_signature(calibrated_hp) != fit_signature({**TINY, "setting": "local"})
+    )
+    assert fit_signature({**calibrated_hp, "members": 3}) is None
+    paper = FlowAdministrator(**paper_hp).fit(states)
+    reused = reuse_fit(paper, calibrated_hp)
+    fresh = FlowAdministrator(**calibrated_hp).fit(states)
+    assert reused.setting == "calibrated" and paper.setting == "paper"
+    assert reused.get_hparams() == fresh.get_hparams()
+    assert (reused.threshold, reused.exit_threshold) == (fresh.threshold, fresh.exit_threshold)
+    assert reused.threshold != paper.threshold
+    obs = crowd_states(40, seed=9)
+    np.testing.assert_array_equal(reused.score(obs), fresh.score(obs))
+    for name, tensor in fresh.flow.state_dict().items():
+        assert torch.equal(reused.flow.state_dict()[name], tensor)
+    with pytest.raises(ValueError, match="needs a fit of its own"):
+        reuse_fit(paper, {**TINY, "setting": "local"})

@@ -71,6 +71,16 @@ def test_graph_dependencies_and_shared_rule_based_tasks(tiny):
     assert graph.evals[0, "circle_crossing", "learning"] != graph.evals[1, "circle_crossing", "learning"]
 
 
+def test_settings_with_the_same_fit_share_it(tiny):
+    graph = build_graph(dataclasses.replace(tiny, flow_settings=("paper", "calibrated", "local")))
+    paper, calibrated, local = (graph.tasks[graph.flows[0, s]] for s in ("paper", "calibrated", "local"))
+    # calibrated differs from paper only in its decision options: it re-thresholds paper's fit on one thread
+    assert calibrated.deps == (paper.key,) and calibrated.threads == 1
+    assert calibrated.params["source_file"] == paper.outputs[0]
+    assert "source" not in local.params and local.deps == paper.deps  # local fits another graph
+    assert graph.tasks[graph.flows[1, "calibrated"]].deps == (graph.flows[1, "paper"],)
+
+
 def _keys(preset: Preset) -> dict:
     graph = build_graph(preset)
     return {**graph.evals, **{("awac", s): k for s, k in graph.awac.items()}}

@@ -214,7 +214,7 @@ def build_graph(preset: Preset) -> Graph:
     from sb3_crowdswitch.flows.administrator import FILE_VERSION as FLOW_FILE_VERSION
     from sb3_crowdswitch.flows.ensemble import FILE_VERSION as ENSEMBLE_FILE_VERSION
     from sb3_crowdswitch.model_files import FORMAT_VERSION as MODEL_FILE_VERSION
-    from sb3_crowdswitch.switch_settings import fitted_setting_hparams
+    from sb3_crowdswitch.switch_settings import fit_signature, fitted_setting_hparams
 
     entry, settings, rules = flow_recipe(preset)
     hyper = awac_recipe(preset)
@@ -238,6 +238,7 @@ def build_graph(preset: Preset) -> Graph:
             "threads": preset.train_threads,
         }
         graph.awac[seed] = graph.add(_task("awac", f"awac seed {seed}", params, (awac_data,)))
+        fits: dict[str, str] = {}  # what a single flow's fit depends on -> the task that fits it
         for setting in settings:
             hparams = {**fitted_setting_hparams(setting, preset.flow_overrides, env_id), "seed": seed}
             versions = [FLOW_FILE_VERSION] + (
@@ -253,7 +254,17 @@ def build_graph(preset: Preset) -> Graph:
                 "threads": preset.train_threads,
             }
             label = f"flow {setting} seed {seed}"
-            graph.flows[seed, setting] = graph.add(_task("flow", label, params, (flow_data,)))
+            fit = fit_signature(hparams)
+            if fit in fits:  # the same network fitted on the same data: only the decision options differ
+                source = fits[fit]
+                params.update(source=source, source_file=graph.tasks[source].outputs[0], threads=1)
+                task = _task("flow", label + f" (the fit of {graph.tasks[source].params['setting']})", params,
+                             (source,))  # fmt: skip
+            else:
+                task = _task("flow", label, params, (flow_data,))
+                if fit is not None:
+                    fits[fit] = task.key
+            graph.flows[seed, setting] = graph.add(task)
     for scenario, options in preset.scenarios.items():
         _add_evaluations(graph, scenario, options)
     return graph
@@ -369,10 +380,14 @@ def _awac(params: dict, key: str, cache: Cache, progress: bool) -> None:
 def _flow(params: dict, key: str, cache: Cache, progress: bool) -> None:
     from sb3_crowdswitch.dataset_files import open_dataset
     from sb3_crowdswitch.flows import make_administrator
+    from sb3_crowdswitch.switch_settings import reuse_fit
 
-    dataset_id = read_json(cache.path("dataset", params["dataset"], ".json"))["dataset_id"]
-    dataset = open_dataset(dataset_id)[0]
-    admin = make_administrator(**params["hparams"]).fit(dataset, progress_bar=progress)
+    if "source" in params:  # another setting's fit, with this setting's decision options
+        admin = reuse_fit(load_flow(cache, params["source_file"]), params["hparams"])
+    else:
+        dataset_id = read_json(cache.path("dataset", params["dataset"], ".json"))["dataset_id"]
+        dataset = open_dataset(dataset_id)[0]
+        admin = make_administrator(**params["hparams"]).fit(dataset, progress_bar=progress)
     path = cache.path(f"flow-{params['setting']}", key, ".pt")
     tmp = path.with_name(path.name + ".tmp.pt")
     admin.save(tmp)
