@@ -215,16 +215,17 @@ def main() -> None:
     cpu = time.process_time()
     ref_outcomes, ref_times = reference_evaluation(args.cases)
     ref_s = time.process_time() - cpu
-    cpu = time.process_time()
+    cpu, wall = time.process_time(), time.perf_counter()
     episodes = rollout(ORCAPolicy(), case_seeds(args.cases), env_kwargs={"scenario": "circle_crossing"})
-    ours_s = time.process_time() - cpu
+    ours_s, ours_wall = time.process_time() - cpu, time.perf_counter() - wall
     same = sum(
         a == e.outcome and abs(t - e.time) < 1e-6
         for a, t, e in zip(ref_outcomes, ref_times, episodes, strict=True)
     )
     print(
-        f"{args.cases}-case ORCA evaluation, circle crossing (CPU time): reference {ref_s:.2f} s, rollout {ours_s:.2f} s,"
-        f" {ref_s / ours_s:.2f}x; same outcome and time in {same}/{args.cases} cases"
+        f"{args.cases}-case ORCA evaluation, circle crossing: reference {ref_s:.2f} s (CPU), rollout {ours_s:.2f} s"
+        f" CPU ({ref_s / ours_s:.2f}x), {ours_wall:.2f} s wall ({ref_s / ours_wall:.2f}x); same outcome and time in"
+        f" {same}/{args.cases} cases"
     )
 
 
