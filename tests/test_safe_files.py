@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import torch as th
 
+from crowdsim import ORCAPolicy
 from sb3_crowdswitch import AWAC
 from sb3_crowdswitch.cli import main as cli_main
 from sb3_crowdswitch.datasets import collect
@@ -177,3 +178,93 @@ def test_model_files_refuse_non_finite_weights_even_with_a_fresh_checksum(tmp_pa
     path = save_model(model, tmp_path / "nan")
     with pytest.raises(ValueError, match="NaN or inf"):
         load_model(path)
+
+
+def _episodes_of_mixed_fields() -> list:
+    from crowdsim.rollout import rollout
+
+    episodes = rollout(ORCAPolicy(), [1000, 1001, 1002], env_kwargs={"scenario": "pillar_crossing"})
+    episodes[0].extras = {
+        "active": np.zeros(len(episodes[0].rewards), bool),
+        "score": episodes[0].rewards * 2,
+    }
+    episodes[1].extras = {"score": episodes[1].rewards.astype(np.float32)}  # another dtype in one field
+    episodes[2].actions = np.ones((len(episodes[2].rewards), 2), np.float32)
+    return episodes
+
+
+def _assert_same_episodes(expected: list, actual: list) -> None:
+    assert len(expected) == len(actual)
+    for a, b in zip(expected, actual, strict=True):
+        assert (a.case_seed, a.outcome, a.time, a.dt) == (b.case_seed, b.outcome, b.time, b.dt)
+        for name in (
+            "robot",
+            "humans",
+            "robot_goal",
+            "human_goals",
+            "radii",
+            "rewards",
+            "separations",
+            "obstacles",
+        ):
+            x, y = getattr(a, name), getattr(b, name)
+            assert x.dtype == y.dtype and x.shape == y.shape and np.array_equal(x, y, equal_nan=True), name
+        assert a.extras.keys() == b.extras.keys()
+        for name, value in a.extras.items():
+            assert value.dtype == b.extras[name].dtype and np.array_equal(value, b.extras[name])
+        assert (a.actions is None) == (b.actions is None)
+        if a.actions is not None:
+            np.testing.assert_array_equal(a.actions, b.actions)
+
+
+def test_cache_entries_round_trip_in_both_layouts(tmp_path):
+    from sb3_crowdswitch.model_files import content_digest
+    from sb3_crowdswitch.sweep.storage import load_entry, save_entry
+
+    episodes = _episodes_of_mixed_fields()
+    save_entry(tmp_path / "new.npz", {"rate": 0.5}, episodes)
+    document, loaded = load_entry(tmp_path / "new.npz")
+    assert document == {"rate": 0.5}
+    _assert_same_episodes(episodes, loaded)
+    # the first layout (one array per episode and field), as earlier versions wrote it, still reads
+    arrays, index = {}, []
+    for i, e in enumerate(episodes):
+        for name in (
+            "robot",
+            "humans",
+            "robot_goal",
+            "human_goals",
+            "radii",
+            "rewards",
+            "separations",
+            "obstacles",
+        ):
+            arrays[f"{i}/{name}"] = getattr(e, name)
+        arrays.update({f"{i}/extras/{k}": v for k, v in e.extras.items()})
+        if e.actions is not None:
+            arrays[f"{i}/actions"] = e.actions
+        index.append({"case_seed": e.case_seed, "outcome": e.outcome, "time": e.time, "dt": e.dt,
+                      "extras": sorted(e.extras), "observations": None, "actions": e.actions is not None})  # fmt: skip
+    text = json.dumps({"document": {"rate": 0.5}, "episodes": index})
+    arrays["entry"] = np.array(text)
+    arrays["sha256"] = np.array(content_digest(text, arrays))
+    np.savez(tmp_path / "old.npz", **arrays)
+    document, loaded = load_entry(tmp_path / "old.npz")
+    assert document == {"rate": 0.5}
+    _assert_same_episodes(episodes, loaded)
+
+
+def test_a_packed_entry_whose_shapes_do_not_add_up_is_refused_by_name(tmp_path):
+    from sb3_crowdswitch.model_files import content_digest
+    from sb3_crowdswitch.sweep.storage import load_entry, save_entry
+
+    save_entry(tmp_path / "entry.npz", {}, _episodes_of_mixed_fields())
+    with np.load(tmp_path / "entry.npz") as data:
+        arrays = {name: data[name] for name in data.files}
+    shapes = next(name for name in arrays if name.startswith("robot|") and name.endswith("#shapes"))
+    arrays[shapes] = arrays[shapes] + 1  # every episode one step longer than its data
+    arrays.pop("sha256")
+    arrays["sha256"] = np.array(content_digest(str(arrays["entry"]), arrays))  # a consistent checksum
+    np.savez(tmp_path / "crafted.npz", **arrays)
+    with pytest.raises(ValueError, match="crafted.npz.*robot"):
+        load_entry(tmp_path / "crafted.npz")

@@ -63,31 +63,77 @@ class Cache:
         return self.stored(stage, key, lambda: ({}, compute()))[1]
 
 
+#: the layout of entries written now: each episode field packed into one array across episodes (see
+#: :func:`save_entry`); entries without a layout (one array per episode and field) are still read
+ENTRY_LAYOUT = 2
+
+
+def _episode_fields(episode: Episode) -> list[tuple[str, np.ndarray]]:
+    """The arrays of one episode by their field names (``extras/...`` and ``observations/...`` for dicts)."""
+    fields = [(name, np.asarray(getattr(episode, name))) for name in EPISODE_ARRAYS]
+    if episode.actions is not None:
+        fields.append(("actions", np.asarray(episode.actions)))
+    for group in ("extras", "observations"):
+        fields += [
+            (f"{group}/{name}", np.asarray(value)) for name, value in (getattr(episode, group) or {}).items()
+        ]
+    return fields
+
+
+def _pack(episodes: list[Episode]) -> tuple[dict[str, np.ndarray], list[str]]:
+    """Each field's arrays of every episode as one flat array per (field, dtype, ndim) group, with their
+    shapes and episode numbers beside it: a few dozen arrays whatever the number of episodes (a zip member
+    per episode and field made reading an entry cost ~0.1 ms per array)."""
+    groups: dict[str, list[tuple[int, np.ndarray]]] = {}
+    for i, episode in enumerate(episodes):
+        for name, value in _episode_fields(episode):
+            groups.setdefault(f"{name}|{value.dtype.str}|{value.ndim}", []).append((i, value))
+    arrays: dict[str, np.ndarray] = {}
+    for group, items in groups.items():
+        arrays[group] = np.concatenate([value.ravel() for _, value in items])
+        ndim = items[0][1].ndim
+        arrays[group + "#shapes"] = np.array([value.shape for _, value in items], np.int64).reshape(-1, ndim)
+        arrays[group + "#episodes"] = np.array([i for i, _ in items], np.int64)
+    return arrays, sorted(groups)
+
+
+def _unpack(arrays: dict[str, np.ndarray], groups: list[str], n_episodes: int) -> list[dict[str, np.ndarray]]:
+    """Per episode, its arrays by field name (the inverse of :func:`_pack`)."""
+    fields: list[dict[str, np.ndarray]] = [{} for _ in range(n_episodes)]
+    for group in groups:
+        name = group.split("|", 1)[0]
+        flat, shapes, owners = arrays[group], arrays[group + "#shapes"], arrays[group + "#episodes"]
+        ends = np.cumsum([int(np.prod(shape)) for shape in shapes], dtype=np.int64)
+        total = int(ends[-1]) if len(ends) else 0
+        if (
+            total != flat.size
+            or len(owners) != len(shapes)
+            or not ((owners >= 0) & (owners < n_episodes)).all()
+        ):
+            raise ValueError(f"packed field {group!r} does not match its shapes and episodes")
+        for owner, shape, end, start in zip(owners, shapes, ends, np.r_[0, ends[:-1]], strict=True):
+            fields[int(owner)][name] = flat[start:end].reshape(tuple(shape))
+    return fields
+
+
 def save_entry(path: Path, document: Any, episodes: list[Episode]) -> None:
     """A JSON document and episodes as one ``.npz`` of plain arrays (no object arrays, so no pickle), with a
     checksum of its content."""
-    arrays: dict[str, np.ndarray] = {}
-    index = []
-    for i, episode in enumerate(episodes):
-        for name in EPISODE_ARRAYS:
-            arrays[f"{i}/{name}"] = np.asarray(getattr(episode, name))
-        if episode.actions is not None:
-            arrays[f"{i}/actions"] = np.asarray(episode.actions)
-        for group in ("extras", "observations"):
-            for name, value in (getattr(episode, group) or {}).items():
-                arrays[f"{i}/{group}/{name}"] = np.asarray(value)
-        index.append(
-            {
-                "case_seed": int(episode.case_seed),
-                "outcome": str(episode.outcome),
-                "time": float(episode.time),
-                "dt": float(episode.dt),
-                "extras": sorted(episode.extras),
-                "observations": None if episode.observations is None else sorted(episode.observations),
-                "actions": episode.actions is not None,
-            }
-        )
-    text = json.dumps({"document": plain(document), "episodes": index})
+    arrays, groups = _pack(episodes)
+    index = [
+        {
+            "case_seed": int(episode.case_seed),
+            "outcome": str(episode.outcome),
+            "time": float(episode.time),
+            "dt": float(episode.dt),
+            "extras": sorted(episode.extras),
+            "observations": None if episode.observations is None else sorted(episode.observations),
+            "actions": episode.actions is not None,
+        }
+        for episode in episodes
+    ]
+    entry = {"layout": ENTRY_LAYOUT, "groups": groups, "document": plain(document), "episodes": index}
+    text = json.dumps(entry)
     arrays["entry"] = np.array(text)
     arrays["sha256"] = np.array(content_digest(text, arrays))
     tmp = path.with_name(path.name + ".tmp.npz")
@@ -96,7 +142,7 @@ def save_entry(path: Path, document: Any, episodes: list[Episode]) -> None:
 
 
 def load_entry(path: Path) -> tuple[Any, list[Episode]]:
-    """What :func:`save_entry` wrote; a damaged or foreign file is a ValueError naming it."""
+    """What :func:`save_entry` wrote (either layout); a damaged or foreign file is a ValueError naming it."""
     try:
         with np.load(path, allow_pickle=False) as data:
             arrays = {name: data[name] for name in data.files}
@@ -105,8 +151,17 @@ def load_entry(path: Path) -> tuple[Any, list[Episode]]:
         if content_digest(text, arrays) != checksum:
             raise ValueError("its checksum does not match its content")
         entry = json.loads(text)
+        metas = entry["episodes"]
+        if entry.get("layout") == ENTRY_LAYOUT:
+            fields = _unpack(arrays, entry["groups"], len(metas))
+        else:  # the first layout: one array per episode and field, named "<episode>/<field>"
+            fields = [{} for _ in metas]
+            for key, value in arrays.items():
+                if "/" in key:
+                    episode, name = key.split("/", 1)
+                    fields[int(episode)][name] = value
         episodes = []
-        for i, meta in enumerate(entry["episodes"]):
+        for meta, arrays_of in zip(metas, fields, strict=True):
             observations = meta["observations"]
             episodes.append(
                 Episode(
@@ -114,15 +169,15 @@ def load_entry(path: Path) -> tuple[Any, list[Episode]]:
                     outcome=str(meta["outcome"]),
                     time=float(meta["time"]),
                     dt=float(meta["dt"]),
-                    **{name: arrays[f"{i}/{name}"] for name in EPISODE_ARRAYS},
-                    extras={name: arrays[f"{i}/extras/{name}"] for name in meta["extras"]},
-                    actions=arrays[f"{i}/actions"] if meta["actions"] else None,
+                    **{name: arrays_of[name] for name in EPISODE_ARRAYS},
+                    extras={name: arrays_of[f"extras/{name}"] for name in meta["extras"]},
+                    actions=arrays_of["actions"] if meta["actions"] else None,
                     observations=None
                     if observations is None
-                    else {name: arrays[f"{i}/observations/{name}"] for name in observations},
+                    else {name: arrays_of[f"observations/{name}"] for name in observations},
                 )
             )
-    except (OSError, ValueError, KeyError, TypeError, zipfile.BadZipFile, EOFError) as error:
+    except (OSError, ValueError, KeyError, IndexError, TypeError, zipfile.BadZipFile, EOFError) as error:
         raise ValueError(
             f"cache file {str(path)!r} is damaged or foreign ({error}); delete it to recompute"
         ) from None
