@@ -19,6 +19,7 @@ from sb3_crowdswitch.cli import main as cli_main
 from sb3_crowdswitch.datasets import collect
 from sb3_crowdswitch.model_files import load_model, save_model
 from sb3_crowdswitch.reproduce import Cache
+from sb3_crowdswitch.sweep.storage import EPISODE_ARRAYS
 from sb3_crowdswitch.zoo import model_file_loader
 
 SQUARE, CIRCLE = "crowdsim/SquareCrossing-v0", "crowdsim/CircleCrossing-v0"
@@ -197,16 +198,7 @@ def _assert_same_episodes(expected: list, actual: list) -> None:
     assert len(expected) == len(actual)
     for a, b in zip(expected, actual, strict=True):
         assert (a.case_seed, a.outcome, a.time, a.dt) == (b.case_seed, b.outcome, b.time, b.dt)
-        for name in (
-            "robot",
-            "humans",
-            "robot_goal",
-            "human_goals",
-            "radii",
-            "rewards",
-            "separations",
-            "obstacles",
-        ):
+        for name in EPISODE_ARRAYS:
             x, y = getattr(a, name), getattr(b, name)
             assert x.dtype == y.dtype and x.shape == y.shape and np.array_equal(x, y, equal_nan=True), name
         assert a.extras.keys() == b.extras.keys()
@@ -229,16 +221,7 @@ def test_cache_entries_round_trip_in_both_layouts(tmp_path):
     # the first layout (one array per episode and field), as earlier versions wrote it, still reads
     arrays, index = {}, []
     for i, e in enumerate(episodes):
-        for name in (
-            "robot",
-            "humans",
-            "robot_goal",
-            "human_goals",
-            "radii",
-            "rewards",
-            "separations",
-            "obstacles",
-        ):
+        for name in EPISODE_ARRAYS:
             arrays[f"{i}/{name}"] = getattr(e, name)
         arrays.update({f"{i}/extras/{k}": v for k, v in e.extras.items()})
         if e.actions is not None:
