@@ -57,3 +57,27 @@ def test_fewer_rows_than_slots_are_padded_with_empty_rows():
     assert fit_to_space(batch, SPACE)["humans"].shape == (2, 5, 7)
     empty = {k: v[:0] for k, v in batch.items()}
     assert fit_to_space(empty, SPACE)["mask"].shape == (0, 5)
+
+
+def test_finite_rows_fast_path_equals_the_general_one():
+    from crowdsim.observation import finite_rows
+
+    rng = np.random.default_rng(3)
+    batch, n = 400, 5
+    obs = {
+        "robot": rng.standard_normal((batch, 6)),
+        "humans": rng.standard_normal((batch, n, 7)),
+        "mask": (rng.random((batch, n)) < 0.7).astype(np.float64),
+    }
+    for key, rate in (("robot", 0.02), ("humans", 0.01), ("mask", 0.01)):
+        value = obs[key]
+        value[rng.random(value.shape) < rate] = rng.choice([np.nan, np.inf, -np.inf])
+    fast = finite_rows(obs)  # float64, the three crowd keys: the fused kernel
+    general = finite_rows({k: v.astype(np.float32) for k, v in obs.items()})  # the per-key loop
+    assert 0 < fast.sum() < batch
+    np.testing.assert_array_equal(fast, general)
+    padded_nan = {k: v.copy() for k, v in obs.items()}
+    padded_nan["mask"][:] = 0.0
+    padded_nan["humans"][:] = np.nan  # padded slots are ignored, their content may be anything
+    robot_ok = np.isfinite(obs["robot"]).all(axis=1)
+    np.testing.assert_array_equal(finite_rows(padded_nan), robot_ok)

@@ -206,6 +206,11 @@ def finite_rows(obs: dict[str, np.ndarray]) -> np.ndarray:
     ok = np.ones(batch, dtype=bool)
     if batch == 0:
         return ok
+    if obs.keys() == _CROWD_KEYS and all(_is_float64(v) for v in obs.values()):
+        # the common case (a planner's cast observation without obstacles): one compiled call
+        _and_finite(obs["robot"], ok)
+        _and_finite_crowd(obs["humans"], obs["mask"], ok)
+        return ok
     masks = {"humans": "mask", "obstacles": "obstacle_mask"}
     for key, value in obs.items():
         value = np.asarray(value)
@@ -218,6 +223,27 @@ def finite_rows(obs: dict[str, np.ndarray]) -> np.ndarray:
         else:
             _and_finite(value, ok)
     return ok
+
+
+_CROWD_KEYS = {"robot", "humans", "mask"}
+
+
+def _is_float64(value) -> bool:
+    return isinstance(value, np.ndarray) and value.dtype == np.float64
+
+
+@njit(cache=True)
+def _and_finite_crowd(humans, mask, ok) -> None:
+    """:func:`finite_rows` of ``humans`` (B, n, d) under ``mask`` (B, n) and of ``mask`` itself."""
+    for b in range(humans.shape[0]):
+        for j in range(humans.shape[1]):
+            if not math.isfinite(mask[b, j]):
+                ok[b] = False
+            if mask[b, j] <= 0.5:  # padded slot (NaN masks fall through: not <= 0.5)
+                continue
+            for k in range(humans.shape[2]):
+                if not math.isfinite(humans[b, j, k]):
+                    ok[b] = False
 
 
 @njit(cache=True)
