@@ -73,9 +73,11 @@ def test_finite_rows_fast_path_equals_the_general_one():
         value = obs[key]
         value[rng.random(value.shape) < rate] = rng.choice([np.nan, np.inf, -np.inf])
     fast = finite_rows(obs)  # float64, the three crowd keys: the fused kernel
-    general = finite_rows({k: v.astype(np.float32) for k, v in obs.items()})  # the per-key loop
+    fast32 = finite_rows({k: v.astype(np.float32) for k, v in obs.items()})  # the env's float32: fused too
+    mixed = {**obs, "mask": obs["mask"].astype(np.float32)}  # dtypes differ: the per-key loop
     assert 0 < fast.sum() < batch
-    np.testing.assert_array_equal(fast, general)
+    np.testing.assert_array_equal(fast, finite_rows(mixed))
+    np.testing.assert_array_equal(fast32, fast)
     padded_nan = {k: v.copy() for k, v in obs.items()}
     padded_nan["mask"][:] = 0.0
     padded_nan["humans"][:] = np.nan  # padded slots are ignored, their content may be anything

@@ -206,8 +206,8 @@ def finite_rows(obs: dict[str, np.ndarray]) -> np.ndarray:
     ok = np.ones(batch, dtype=bool)
     if batch == 0:
         return ok
-    if obs.keys() == _CROWD_KEYS and all(_is_float64(v) for v in obs.values()):
-        # the common case (a planner's cast observation without obstacles): one compiled call
+    if obs.keys() == _CROWD_KEYS and _same_float_arrays(obs.values()):
+        # the common case (an env's observation without obstacles, or a planner's cast of it): two compiled calls
         _and_finite(obs["robot"], ok)
         _and_finite_crowd(obs["humans"], obs["mask"], ok)
         return ok
@@ -228,8 +228,10 @@ def finite_rows(obs: dict[str, np.ndarray]) -> np.ndarray:
 _CROWD_KEYS = {"robot", "humans", "mask"}
 
 
-def _is_float64(value) -> bool:
-    return isinstance(value, np.ndarray) and value.dtype == np.float64
+def _same_float_arrays(values) -> bool:
+    """Whether ``values`` are numpy arrays of one float dtype (one compiled specialisation serves them)."""
+    dtypes = {value.dtype if isinstance(value, np.ndarray) else None for value in values}
+    return len(dtypes) == 1 and next(iter(dtypes)) in (np.float32, np.float64)
 
 
 @njit(cache=True)
