@@ -196,6 +196,7 @@ class CrowdBatch:
         )
         self._orca_k_max = min(max_neighbors, n_agents - 1)
         self._orca_obstacles = orca.obstacle_arrays(self.orca_obstacles)
+        self._n_agents = num_envs * n_agents  # of the batch, for orca.agent.threads_for
 
     # -- episodes -----------------------------------------------------------------------------------------
     def generate(self, case_seed: int) -> Layout:
@@ -249,7 +250,7 @@ class CrowdBatch:
         _plan_step(
             actions, cos, sin, self.positions, self.velocities, self.goals, self.orca_radii, self.v_prefs,
             self.present, self.visible, self.humans_update, active, self._orca_obstacles, self._orca_params,
-            self._orca_k_max, threads_for(self.positions[:, :, 0].size), out,
+            self._orca_k_max, threads_for(self._n_agents), out,
         )  # fmt: skip
         return out
 
@@ -280,8 +281,9 @@ class CrowdBatch:
             judged = _free_step(
                 actions, cos, sin, self.positions, self.velocities, self.goals, self.orca_radii, self.v_prefs,
                 self.present, self.visible, self.humans_update, active, self._orca_obstacles, self._orca_params,
-                self._orca_k_max, threads_for(self.positions[:, :, 0].size), self.radii, self.time, dt, cfg.time_limit - 1, cfg.discomfort_dist,
-                cfg.discomfort_penalty_factor, cfg.reward == "crowdnav", cfg.success_reward, cfg.collision_penalty,
+                self._orca_k_max, threads_for(self._n_agents), self.radii, self.time, dt, cfg.time_limit - 1,
+                cfg.discomfort_dist, cfg.discomfort_penalty_factor, cfg.reward == "crowdnav", cfg.success_reward,
+                cfg.collision_penalty,
             )  # fmt: skip
             return StepResult(*judged, np.zeros(n_envs, dtype=np.int64))
         new_vel = self.new_velocities(actions, active)

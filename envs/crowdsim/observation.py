@@ -207,9 +207,11 @@ def finite_rows(obs: dict[str, np.ndarray]) -> np.ndarray:
     if batch == 0:
         return ok
     if obs.keys() == _CROWD_KEYS and _same_float_arrays(obs.values()):
-        # the common case (an env's observation without obstacles, or a planner's cast of it): two compiled calls
+        # the common case (an env's observation without obstacles, or a planner's cast of it): the loop's
+        # kernels on the arrays as they are, without its per-key casts and look-ups
         _and_finite(obs["robot"], ok)
-        _and_finite_crowd(obs["humans"], obs["mask"], ok)
+        _and_finite(obs["mask"], ok)
+        _and_finite_masked(obs["humans"].reshape(batch, -1), obs["mask"], ok)
         return ok
     masks = {"humans": "mask", "obstacles": "obstacle_mask"}
     for key, value in obs.items():
@@ -229,23 +231,9 @@ _CROWD_KEYS = {"robot", "humans", "mask"}
 
 
 def _same_float_arrays(values) -> bool:
-    """Whether ``values`` are numpy arrays of one float dtype (one compiled specialisation serves them)."""
+    """Whether ``values`` are numpy arrays of one float dtype (the kernels' specialisations take them as they are)."""
     dtypes = {value.dtype if isinstance(value, np.ndarray) else None for value in values}
     return len(dtypes) == 1 and next(iter(dtypes)) in (np.float32, np.float64)
-
-
-@njit(cache=True)
-def _and_finite_crowd(humans, mask, ok) -> None:
-    """:func:`finite_rows` of ``humans`` (B, n, d) under ``mask`` (B, n) and of ``mask`` itself."""
-    for b in range(humans.shape[0]):
-        for j in range(humans.shape[1]):
-            if not math.isfinite(mask[b, j]):
-                ok[b] = False
-            if mask[b, j] <= 0.5:  # padded slot (NaN masks fall through: not <= 0.5)
-                continue
-            for k in range(humans.shape[2]):
-                if not math.isfinite(humans[b, j, k]):
-                    ok[b] = False
 
 
 @njit(cache=True)

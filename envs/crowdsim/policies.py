@@ -95,7 +95,7 @@ class ORCAPolicy:
     def _plan(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         """Robot velocities of rows whose observation holds obstacle edges."""
         pad = ORCA_RADIUS_PADDING + self.safety_space
-        positions, velocities, radii, pref, max_speeds, mask, _ = _robot_problem(
+        positions, velocities, radii, pref, max_speeds, mask = _robot_problem(
             obs["robot"], obs["humans"], obs["mask"], pad, self.human_max_speed
         )
         args = (positions, velocities, radii, pref, max_speeds)
@@ -178,11 +178,7 @@ def _robot_velocities_in_maps(positions, velocities, pref, radii, max_speeds, pr
         points = np.empty((2 * segments.shape[1], 2))
         for e in range(segments.shape[1]):
             if valid[b, e]:
-                points[2 * n_walls, 0], points[2 * n_walls, 1] = segments[b, e, 0, 0], segments[b, e, 0, 1]
-                points[2 * n_walls + 1, 0], points[2 * n_walls + 1, 1] = (
-                    segments[b, e, 1, 0],
-                    segments[b, e, 1, 1],
-                )
+                points[2 * n_walls : 2 * n_walls + 2] = segments[b, e]  # the wall's start, then its end
                 n_walls += 1
         points = points[: 2 * n_walls]
         obstacles = ring_and_tree(points, np.full(n_walls, 2, np.int64))
@@ -197,8 +193,8 @@ def _robot_velocities_in_maps(positions, velocities, pref, radii, max_speeds, pr
 @njit(cache=True)
 def _robot_problem(robot, humans, mask, pad, human_max_speed):
     """The ORCA problem of the robot (agent 0) in its goal frame: positions, velocities, padded radii,
-    preferred velocities (the goal vector, normalised beyond 1 m; humans' 0), max speeds, presence and the
-    update mask (the robot only)."""
+    preferred velocities (the goal vector, normalised beyond 1 m; humans' 0), max speeds and presence. Only
+    the robot is planned: its callers update agent 0 alone."""
     batch, n_humans = humans.shape[:2]
     positions = np.zeros((batch, 1 + n_humans, 2))
     velocities = np.zeros((batch, 1 + n_humans, 2))
@@ -206,8 +202,6 @@ def _robot_problem(robot, humans, mask, pad, human_max_speed):
     pref = np.zeros((batch, 1 + n_humans, 2))
     max_speeds = np.full((batch, 1 + n_humans), human_max_speed)
     present = np.ones((batch, 1 + n_humans), dtype=np.bool_)
-    update = np.zeros((batch, 1 + n_humans), dtype=np.bool_)
-    update[:, 0] = True
     R, H = RobotColumn, HumanColumn
     for b in range(batch):
         velocities[b, 0, 0], velocities[b, 0, 1] = robot[b, R.VX], robot[b, R.VY]
@@ -220,14 +214,14 @@ def _robot_problem(robot, humans, mask, pad, human_max_speed):
             velocities[b, 1 + j, 0], velocities[b, 1 + j, 1] = h[H.VX], h[H.VY]
             radii[b, 1 + j] = h[H.RADIUS] + pad
             present[b, 1 + j] = mask[b, j] > 0.5
-    return positions, velocities, radii, pref, max_speeds, present, update
+    return positions, velocities, radii, pref, max_speeds, present
 
 
 @njit(cache=True)
 def _free_robot_actions(robot, humans, mask, ok, pad, human_max_speed, params, max_neighbors, no_obstacles):
     """The actions of rows without obstacles: :func:`_robot_problem`, the robot's ORCA velocity and
     :func:`_to_actions` in one call (the rows that are not ``ok`` stop, as there)."""
-    positions, velocities, radii, pref, max_speeds, present, _ = _robot_problem(
+    positions, velocities, radii, pref, max_speeds, present = _robot_problem(
         robot, humans, mask, pad, human_max_speed
     )
     k_max = max(0, min(max_neighbors, humans.shape[1]))
