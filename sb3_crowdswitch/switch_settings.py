@@ -64,6 +64,14 @@ def fitted_setting_hparams(
     return {**entry.get("network", {}), **(overrides or {}), **fitted[name]}
 
 
+def _single_config(hparams: Mapping[str, Any]) -> Any:
+    """The :class:`~sb3_crowdswitch.flows.config.AdministratorConfig` of one flow of ``hparams`` (its
+    ``members`` count aside)."""
+    from sb3_crowdswitch.flows.administrator import administrator_config
+
+    return administrator_config(**{k: v for k, v in hparams.items() if k != "members"})
+
+
 def fit_signature(hparams: Mapping[str, Any]) -> str | None:
     """What fitting a single flow administrator with ``hparams`` depends on -- its network and training
     options, not its decision options -- as a string (``None`` for an ensemble). Two settings with the same
@@ -71,11 +79,9 @@ def fit_signature(hparams: Mapping[str, Any]) -> str | None:
     import dataclasses
     import json
 
-    from sb3_crowdswitch.flows.administrator import administrator_config
-
     if int(hparams.get("members", 1)) > 1:
         return None
-    config = administrator_config(**{k: v for k, v in hparams.items() if k != "members"})
+    config = _single_config(hparams)
     parts = {"network": dataclasses.asdict(config.network), "training": dataclasses.asdict(config.training)}
     return json.dumps(parts, sort_keys=True)
 
@@ -89,9 +95,7 @@ def reuse_fit(administrator: Any, hparams: Mapping[str, Any]) -> Any:
     """
     import dataclasses
 
-    from sb3_crowdswitch.flows.administrator import administrator_config
-
-    config = administrator_config(**{k: v for k, v in hparams.items() if k != "members"})
+    config = _single_config(hparams)
     if (config.network, config.training) != (administrator.network, administrator.training):
         raise ValueError(f"setting {config.setting!r} needs a fit of its own: its network or training differ")
     copy = administrator.configure(**dataclasses.asdict(config.decision))
