@@ -10,8 +10,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 from numpy.typing import ArrayLike, NDArray
+
+from crowdsim.compiled import compiled
 
 __all__ = ["ACTION_SHAPE", "check_actions", "limit_norm", "limit_norm_xy"]
 
@@ -57,7 +58,7 @@ def limit_norm(actions: NDArray[np.float64]) -> NDArray[np.float64]:
     return actions * scale[..., None]
 
 
-@njit(cache=True)
+@compiled
 def limit_norm_xy(x: float, y: float) -> tuple[float, float]:
     """:func:`limit_norm` of one action (x, y), for compiled callers."""
     norm = math.hypot(x, y)

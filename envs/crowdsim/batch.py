@@ -23,10 +23,10 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
 from crowdsim import orca
 from crowdsim.actions import check_actions, limit_norm_xy
+from crowdsim.compiled import compiled
 from crowdsim.observation import build_observation, goal_frame
 from crowdsim.orca.agent import new_velocities, threads_for
 from crowdsim.outcomes import COLLISION, OUTCOMES, RUNNING, SUCCESS, TIMEOUT, judge_step
@@ -324,7 +324,7 @@ class CrowdBatch:
         }
 
 
-@njit(cache=True)
+@compiled
 def _plan_step(
     actions, cos, sin, positions, velocities, goals, orca_radii, v_prefs, present, visible, humans_update, active,
     obstacles, params, k_max, threads, out,
@@ -365,7 +365,7 @@ def _plan_step(
         out[b, 0, 1] = (x * sin[b] + y * cos[b]) * v_prefs[b, 0]
 
 
-@njit(cache=True)
+@compiled
 def _free_step(
     actions, cos, sin, positions, velocities, goals, orca_radii, v_prefs, present, visible, humans_update, active,
     obstacles, params, k_max, threads, radii, time, dt, timeout_at, discomfort_dist, discomfort_factor, scale_by_dt,
@@ -396,7 +396,7 @@ def _free_step(
     )
 
 
-@njit(cache=True)
+@compiled
 def _judged(
     positions, velocities, radii, goals, new_vel, time, active, hit_obstacle, dt, timeout_at, discomfort_dist,
     discomfort_factor, scale_by_dt, success_reward, collision_penalty, move,
@@ -419,7 +419,7 @@ def _judged(
     return rewards, terminated, truncated, outcome, hit_human, discomfort, min_dist, overlaps
 
 
-@njit(cache=True)
+@compiled
 def _episode_ends(outcome, active):
     """(terminated, truncated) of a step: success or collision ends an episode, a timeout truncates it."""
     terminated = np.empty(outcome.shape[0], dtype=np.bool_)

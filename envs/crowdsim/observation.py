@@ -18,7 +18,8 @@ from enum import IntEnum
 
 import numpy as np
 from gymnasium import spaces
-from numba import njit
+
+from crowdsim.compiled import compiled
 
 
 class RobotColumn(IntEnum):
@@ -119,7 +120,7 @@ def build_observation(
     return obs
 
 
-@njit(cache=True)
+@compiled
 def fill_crowd_rows(
     positions, velocities, radii, robot_goal, robot_v_pref, cos, sin, robot, humans, mask
 ) -> None:
@@ -236,7 +237,7 @@ def _same_float_arrays(values) -> bool:
     return len(dtypes) == 1 and next(iter(dtypes)) in (np.float32, np.float64)
 
 
-@njit(cache=True)
+@compiled
 def _and_finite(values, ok) -> None:
     for b in range(values.shape[0]):
         for k in range(values.shape[1]):
@@ -245,7 +246,7 @@ def _and_finite(values, ok) -> None:
                 break
 
 
-@njit(cache=True)
+@compiled
 def _and_finite_masked(values, row_mask, ok) -> None:
     """Rows (B, slots * width) count as finite where every slot with mask > 0.5 is (a NaN mask counts)."""
     width = values.shape[1] // max(row_mask.shape[1], 1)

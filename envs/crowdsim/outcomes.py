@@ -11,7 +11,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+
+from crowdsim.compiled import compiled
 
 __all__ = ["OUTCOMES", "RUNNING", "SUCCESS", "COLLISION", "TIMEOUT", "judge_step"]
 
@@ -19,7 +20,7 @@ OUTCOMES = ("running", "success", "collision", "timeout")
 RUNNING, SUCCESS, COLLISION, TIMEOUT = range(4)
 
 
-@njit(cache=True, error_model="numpy")
+@compiled(error_model="numpy")
 def _closest_approach(sx: float, sy: float, ex: float, ey: float) -> float:
     """Distance from the origin to the segment start -> end (CrowdNav's ``point_to_segment_dist``)."""
     gx, gy = ex - sx, ey - sy
@@ -29,7 +30,7 @@ def _closest_approach(sx: float, sy: float, ex: float, ey: float) -> float:
     return math.hypot(sx + t * gx, sy + t * gy)
 
 
-@njit(cache=True, error_model="numpy")
+@compiled(error_model="numpy")
 def judge_step(
     positions: np.ndarray,
     velocities: np.ndarray,

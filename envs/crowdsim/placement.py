@@ -11,7 +11,8 @@ prefix, so a longer array gives the same layout).  Trigonometry is not done here
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+
+from crowdsim.compiled import compiled
 
 #: a kernel's answer when its array of draws ran out
 NEED_MORE = -1
@@ -22,7 +23,7 @@ _V_LOW, _V_RANGE = 0.5, 1.5 - 0.5
 _R_LOW, _R_RANGE = 0.3, 0.5 - 0.3
 
 
-@njit(cache=True)
+@compiled
 def _too_close(x, y, points, radii, count, radius, discomfort):
     # CrowdNav compares with `<` against r_i + r_j + discomfort_dist
     for j in range(count):
@@ -31,7 +32,7 @@ def _too_close(x, y, points, radii, count, radius, discomfort):
     return False
 
 
-@njit(cache=True)
+@compiled
 def _put(points, radii, k, discomfort, x, y) -> bool:
     """Write (x, y) to row ``k + 1`` of ``points`` when it is clear of rows 0..k; whether it was."""
     if _too_close(x, y, points, radii, k + 1, radii[k + 1], discomfort):
@@ -40,7 +41,7 @@ def _put(points, radii, k, discomfort, x, y) -> bool:
     return True
 
 
-@njit(cache=True)
+@compiled
 def _exhausted(attempt, tries, k, cursor, need, n_draws) -> int:
     """Why try ``attempt`` of human ``k`` cannot be made: ``IMPOSSIBLE - k`` after ``tries`` tries,
     NEED_MORE when fewer than ``need`` draws are left; 0 when it can."""
@@ -51,7 +52,7 @@ def _exhausted(attempt, tries, k, cursor, need, n_draws) -> int:
     return 0
 
 
-@njit(cache=True)
+@compiled
 def _attributes(draws, cursor, k, radii, v_prefs, randomize):
     """Radius and v_pref of human ``k`` (row ``k + 1``); the cursor after its draws, or NEED_MORE."""
     if randomize:
@@ -63,7 +64,7 @@ def _attributes(draws, cursor, k, radii, v_prefs, randomize):
     return cursor
 
 
-@njit(cache=True)
+@compiled
 def place_circle(
     draws, cos_draws, sin_draws, starts, goals, radii, v_prefs, n, randomize, circle, discomfort, tries
 ):
@@ -90,7 +91,7 @@ def place_circle(
     return cursor
 
 
-@njit(cache=True)
+@compiled
 def place_square(draws, starts, goals, radii, v_prefs, n, randomize, width, discomfort, tries):
     """Square crossing: a side, then a start (checked against starts), then a goal (against goals)."""
     cursor = 0
@@ -113,7 +114,7 @@ def place_square(draws, starts, goals, radii, v_prefs, n, randomize, width, disc
     return cursor
 
 
-@njit(cache=True)
+@compiled
 def place_corridor(draws, starts, goals, radii, v_prefs, n, randomize, width, length, discomfort, tries):
     """Corridor: alternating directions; start and goal drawn together, checked against starts / goals."""
     cursor = 0

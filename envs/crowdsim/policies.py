@@ -7,9 +7,9 @@ real robot's observations (or as the shield's fallback).
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
 from crowdsim import orca
+from crowdsim.compiled import compiled
 from crowdsim.observation import HumanColumn, RobotColumn, as_batch, finite_rows
 from crowdsim.orca.agent import agent_velocity, work_buffers
 from crowdsim.orca.obstacle_tree import ring_and_tree
@@ -167,7 +167,7 @@ def _check_segments(segments: np.ndarray, valid: np.ndarray) -> None:
         raise ValueError(f"obstacle edge {edge} of observation row {row} has zero length")
 
 
-@njit(cache=True)
+@compiled
 def _robot_velocities_in_maps(positions, velocities, pref, radii, max_speeds, present, segments, valid,
                               params, k_max):  # fmt: skip
     """The robot's (agent 0's) ORCA velocity in each row, among that row's valid walls ``segments[b]`` (two-
@@ -190,7 +190,7 @@ def _robot_velocities_in_maps(positions, velocities, pref, radii, max_speeds, pr
     return out
 
 
-@njit(cache=True)
+@compiled
 def _robot_problem(robot, humans, mask, pad, human_max_speed):
     """The ORCA problem of the robot (agent 0) in its goal frame: positions, velocities, padded radii,
     preferred velocities (the goal vector, normalised beyond 1 m; humans' 0), max speeds and presence. Only
@@ -217,7 +217,7 @@ def _robot_problem(robot, humans, mask, pad, human_max_speed):
     return positions, velocities, radii, pref, max_speeds, present
 
 
-@njit(cache=True)
+@compiled
 def _free_robot_actions(robot, humans, mask, ok, pad, human_max_speed, params, max_neighbors, no_obstacles):
     """The actions of rows without obstacles: :func:`_robot_problem`, the robot's ORCA velocity and
     :func:`_to_actions` in one call (the rows that are not ``ok`` stop, as there)."""
@@ -238,7 +238,7 @@ def _free_robot_actions(robot, humans, mask, ok, pad, human_max_speed, params, m
     return actions
 
 
-@njit(cache=True)
+@compiled
 def _physical_rows(robot, humans, mask):
     """Rows whose robot radius and v_pref and present humans' radii are not negative (NaN rows are left to
     :func:`~crowdsim.observation.finite_rows`)."""
@@ -252,7 +252,7 @@ def _physical_rows(robot, humans, mask):
     return ok
 
 
-@njit(cache=True)
+@compiled
 def _to_actions(velocities, robot, ok):
     """Robot velocities in units of its v_pref (float32); the zero action (stop) for rows not planned."""
     actions = np.zeros((velocities.shape[0], 2), dtype=np.float32)

@@ -5,13 +5,13 @@ from __future__ import annotations
 import functools
 import math
 
-from numba import njit
+from crowdsim.compiled import compiled
 
 RVO_EPSILON = 1e-5
 
 #: how every ORCA function is compiled: cached on disk; IEEE division (inf / nan, no ZeroDivisionError checks,
 #: as numpy) -- never fastmath, which would reorder arithmetic and break the agreement with RVO2 and numpy
-kernel = functools.partial(njit, cache=True, error_model="numpy")
+kernel = functools.partial(compiled, error_model="numpy")
 
 
 @kernel(inline="always")

@@ -7,10 +7,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+
+from crowdsim.compiled import compiled
 
 
-@njit(cache=True)
+@compiled
 def _people(
     ranges, hits, cos, sin, x0, y0, full_circle, gap, min_points, min_width, max_width, person_radius
 ):
@@ -106,7 +107,7 @@ def _people(
 _SQUARE_MARGIN = 1e-9
 
 
-@njit(cache=True)
+@compiled
 def _square_bounds(gap):
     """Squared distances below ``near`` are surely within ``gap`` and above ``far`` surely beyond it, as
     ``math.hypot`` would judge them (NaN bounds, deciding nothing, for a gap whose square could underflow
@@ -117,7 +118,7 @@ def _square_bounds(gap):
     return square * (1.0 - _SQUARE_MARGIN), square * (1.0 + _SQUARE_MARGIN)
 
 
-@njit(cache=True)
+@compiled
 def _farther(dx, dy, gap, near, far) -> bool:
     """``math.hypot(dx, dy) > gap`` (the bounds of :func:`_square_bounds`): decided from the squared
     distance where that is clear by far (hypot and the sum of squares both err by a few units in the

@@ -11,7 +11,8 @@ import math
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
+
+from crowdsim.compiled import compiled
 
 #: the draws of a part that draws nothing (the kernels only read them)
 _NO_DRAWS = np.zeros(0)
@@ -88,7 +89,7 @@ def _check_fov(fov_deg: float) -> float:
     return fov_deg
 
 
-@njit(cache=True)
+@compiled
 def _box_muller(u1, u2) -> tuple[float, float]:
     """Two independent standard normals from two uniforms in [0, 1) (1 - u1 lies in (0, 1]: no log(0))."""
     radius = math.sqrt(-2.0 * math.log1p(-u1))

@@ -8,9 +8,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit, objmode
+from numba import objmode
 from scipy.optimize import linear_sum_assignment
 
+from crowdsim.compiled import compiled
 from crowdsim.observation import fill_crowd_rows
 from crowdsim.perception.info import _track_counts
 from crowdsim.perception.lidar import lidar_frame
@@ -23,7 +24,7 @@ _NO_PAIRS = np.zeros(0, dtype=np.int64)
 _NO_MOTION = np.zeros((0, 4))
 
 
-@njit(cache=True)
+@compiled
 def _crowd(positions, velocities, goals, radii, track_radius, rows, mask):
     """The crowd rows' arguments of :func:`_update_and_rows` from a single-world batch's arrays: the robot
     (agent 0), its goal direction (libm's atan2; the sensor's heading too: the robot faces its goal), the
@@ -34,7 +35,7 @@ def _crowd(positions, velocities, goals, radii, track_radius, rows, mask):
     return robot, velocities[0, 0], radii[0, 0], goal, angle, track_radius, n_humans, rows, mask
 
 
-@njit(cache=True)
+@compiled
 def _detect_and_track(episode, table, n, next_id, rows, mask, uniform):
     """A parametric frame (:func:`parametric_frame`) of a single-world batch, then the tracker's whole
     step with the crowd rows: see :func:`_track_unless_competing`.
@@ -53,7 +54,7 @@ def _detect_and_track(episode, table, n, next_id, rows, mask, uniform):
     return _track_unless_competing(z, labels, table, n, next_id, crowd)
 
 
-@njit(cache=True)
+@compiled
 def _scan_and_track(episode, table, n, next_id, rows, mask, frame):
     """A LiDAR scan (:func:`lidar_frame`), then as :func:`_detect_and_track`.
 
@@ -77,7 +78,7 @@ def _scan_and_track(episode, table, n, next_id, rows, mask, frame):
     return _track_unless_competing(z, labels, table, n, next_id, crowd)
 
 
-@njit(cache=True)
+@compiled
 def _track_unless_competing(z, labels, table, n, next_id, crowd):
     """(status, then :func:`_update_and_rows`'s results): the frame tracked and the rows written, the
     Hungarian solver called from the kernel when detections compete (status ``_COMPETING``); status
@@ -92,7 +93,7 @@ def _track_unless_competing(z, labels, table, n, next_id, crowd):
     return (status,) + done
 
 
-@njit(cache=True)
+@compiled
 def _hungarian_pairs(costs, n, k, pairs) -> int:
     """The assigned pairs within the gate of ``linear_sum_assignment`` on the gated (n, k) costs, in
     ``pairs``; returns how many.  The solver is scipy's, called back from the kernel: one round trip to
@@ -103,7 +104,7 @@ def _hungarian_pairs(costs, n, k, pairs) -> int:
     return _gated_pairs(costs, rows, cols, pairs)
 
 
-@njit(cache=True)
+@compiled
 def _gate_frame(z, state, books, n, constants, costs, pairs) -> int:
     """The gate's count for detections ``z``, or ``_RESERVE`` (tracker untouched) when there is no room."""
     k = z.shape[0]
@@ -112,7 +113,7 @@ def _gate_frame(z, state, books, n, constants, costs, pairs) -> int:
     return _predict_and_gate(state, books, n, z, constants, costs, pairs)
 
 
-@njit(cache=True)
+@compiled
 def _assigned_update_and_rows(
     status, rows, cols, costs, state, books, n, z, labels, pairs, constants, next_id, *crowd
 ):
@@ -122,7 +123,7 @@ def _assigned_update_and_rows(
     return _update_and_rows(state, books, n, z, labels, pairs, count, constants, next_id, *crowd)
 
 
-@njit(cache=True)
+@compiled
 def _update_and_rows(
     state,
     books,
@@ -158,7 +159,7 @@ def _update_and_rows(
     return kept, next_id, packed, z.shape[0], missed, false_tracks
 
 
-@njit(cache=True)
+@compiled
 def _pack(z, labels, motion, ids, sources):
     """:class:`PerceptionInfo`'s arrays packed into one int64 array (see ``PerceptionInfo._packed``): the K
     detections then the C confirmed tracks' [px, py, vx, vy] as float64 bits, then the detections' sources,
@@ -174,7 +175,7 @@ def _pack(z, labels, motion, ids, sources):
     return packed
 
 
-@njit(cache=True)
+@compiled
 def _crowd_rows(robot, robot_velocity, robot_radius, goal, angle, positions, velocities, radii, humans, mask):
     """Fill ``humans`` and ``mask`` with the crowd's rows, the nearest ``len(humans)`` first if there are more
     (stable order by centre distance), through the env's own row builder."""

@@ -5,8 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 
 import numpy as np
-from numba import njit
 
+from crowdsim.compiled import compiled
 from crowdsim.perception.detections import Detections
 from crowdsim.perception.tracker import Tracks
 
@@ -124,7 +124,7 @@ def _info(detections: Detections, tracks: Tracks, n_humans: int) -> PerceptionIn
     )
 
 
-@njit(cache=True)
+@compiled
 def _track_counts(sources, n_humans) -> tuple[int, int]:
     """(pedestrians no track follows, tracks whose last detection was clutter) from the tracks' sources."""
     followed = np.zeros(n_humans, dtype=np.bool_)

@@ -13,8 +13,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
+from crowdsim.compiled import compiled
 from crowdsim.perception.clustering import _people
 from crowdsim.perception.detections import (
     _NO_DRAWS,
@@ -46,7 +46,7 @@ def lidar_draws(
     return noise, uniform
 
 
-@njit(cache=True)
+@compiled
 def _scan(scene, max_range):
     """The noiseless scan of :meth:`LidarDetector.scene` (a tuple): ranges, hits, the rays' cos, sin."""
     centers, radii, segments, vertices, normals, polygons, x0, y0, start_dist, heading, unit, first, step = (
@@ -59,7 +59,7 @@ def _scan(scene, max_range):
     return ranges, hits, cos, sin
 
 
-@njit(cache=True)
+@compiled
 def _add_noise(ranges, noise, range_std) -> None:
     """Range noise on the rays that hit: Box-Muller on the pair of uniforms (2j, 2j + 1) that rays 2j and
     2j + 1 share, the cosine's normal for the even ray, the sine's for the odd one (a miss has no range to
@@ -75,7 +75,7 @@ def _add_noise(ranges, noise, range_std) -> None:
                 ranges[j + 1] += second * range_std
 
 
-@njit(cache=True)
+@compiled
 def lidar_frame(
     centers,
     radii,

@@ -14,8 +14,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
+from crowdsim.compiled import compiled
 from crowdsim.perception.detections import (
     _NO_DRAWS,
     Detector,
@@ -38,7 +38,7 @@ def in_view(offsets: np.ndarray, heading: float, max_range: float, fov_deg: floa
     )
 
 
-@njit(cache=True)
+@compiled
 def _in_view(points, x0, y0, heading, max_range, half_fov, limited) -> np.ndarray:
     """(K,) whether points (K, 2) lie within ``max_range`` of (x0, y0) and, when ``limited``, within
     ``half_fov`` of ``heading`` (the arithmetic of numpy's hypot and remainder, libm's atan2)."""
@@ -65,7 +65,7 @@ def parametric_draws(rng: np.random.Generator, n_humans: int, n_sites: int, para
     return rng.random(n_uniform) if n_uniform else _NO_DRAWS
 
 
-@njit(cache=True)
+@compiled
 def parametric_frame(humans, x0, y0, heading, params, sites, uniform):
     """One frame of :class:`ParametricDetector` (its ``params``) from the draws of
     :func:`parametric_draws`: detection positions (K, 2), sources (K,).

@@ -12,7 +12,8 @@ from typing import NamedTuple
 
 import numpy as np
 import pymunk
-from numba import njit
+
+from crowdsim.compiled import compiled
 
 #: a query posing as a sensor sees agents (category 01) and obstacles (category 10) alike
 _SENSOR_FILTER = pymunk.ShapeFilter(categories=0b11, mask=0b11)
@@ -20,7 +21,7 @@ _SENSOR_FILTER = pymunk.ShapeFilter(categories=0b11, mask=0b11)
 _CULL_MARGIN = 1e-6
 
 
-@njit(cache=True)
+@compiled
 def _circle_alpha(cx, cy, r, ax, ay, bx, by) -> float:
     """chipmunk's ``CircleSegmentQuery`` of a disc (cx, cy, r) along a -> b: the fraction of the first
     contact, 1.0 for none (a contact at the far end counts as none: the queries keep only fractions
@@ -38,7 +39,7 @@ def _circle_alpha(cx, cy, r, ax, ay, bx, by) -> float:
     return 1.0
 
 
-@njit(cache=True)
+@compiled
 def _closest_distance(px, py, ax, ay, bx, by) -> float:
     """Distance from p to the segment ab, as chipmunk's ``cpClosetPointOnSegment`` and ``cpvdist``."""
     dx, dy = ax - bx, ay - by
@@ -49,7 +50,7 @@ def _closest_distance(px, py, ax, ay, bx, by) -> float:
     return math.sqrt(ex * ex + ey * ey)
 
 
-@njit(cache=True)
+@compiled
 def _segment_alpha(seg, ax, ay, bx, by, near) -> float:
     """chipmunk's ``cpShapeSegmentQuery`` of a segment shape ``seg`` = [ax, ay, bx, by, nx, ny, radius]
     (world frame) along the ray a -> b with radius 0: its point query at a (only when ``near``: a start
@@ -75,7 +76,7 @@ def _segment_alpha(seg, ax, ay, bx, by, near) -> float:
     return 1.0
 
 
-@njit(cache=True)
+@compiled
 def _polygon_alpha(vertices, normals, r, ax, ay, bx, by, near) -> float:
     """chipmunk's ``cpShapeSegmentQuery`` of a convex polygon (vertices and edge normals (V, 2), world
     frame, chipmunk's order: normal i is of the edge ending at vertex i; corner radius ``r``) along a -> b
@@ -120,7 +121,7 @@ def _polygon_alpha(vertices, normals, r, ax, ay, bx, by, near) -> float:
     return alpha
 
 
-@njit(cache=True)
+@compiled
 def _shadow(dx, dy, reach, n_rays, theta0, step, max_range):
     """Index windows ((low, high) inclusive, three of them) of the rays that may meet a shape within
     ``reach`` of the offset (dx, dy) from the sensor: rays at ``theta0 + k * step`` (k < n_rays) within its
@@ -143,7 +144,7 @@ def _shadow(dx, dy, reach, n_rays, theta0, step, max_range):
     return (windows[0], windows[1], windows[2])
 
 
-@njit(cache=True)
+@compiled
 def _cast(centers, radii, obstacles, x0, y0, start_dist, max_range, cos, sin, own, layout):
     """Rays from (x0, y0) along (cos, sin), from ``start_dist`` to ``max_range``: each ray's range (inf
     where nothing was hit) and agent hit (-1 for obstacles and misses), as pymunk's ``segment_query_first``
@@ -206,7 +207,7 @@ def _cast(centers, radii, obstacles, x0, y0, start_dist, max_range, cos, sin, ow
     return ranges, hits
 
 
-@njit(cache=True)
+@compiled
 def _directions(unit, heading):
     """(cos, sin) of the rays: the scan's unit vectors relative to the heading (2, R), turned to it."""
     ch, sh = math.cos(heading), math.sin(heading)

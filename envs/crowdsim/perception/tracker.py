@@ -21,8 +21,9 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
 from scipy.optimize import linear_sum_assignment
+
+from crowdsim.compiled import compiled
 
 #: chi-square 99 % quantile with 2 degrees of freedom: the default gate on the squared Mahalanobis distance
 CHI2_2DOF_99 = 9.21
@@ -188,7 +189,7 @@ def tracks_from_table(motion: np.ndarray, books: np.ndarray) -> Tracks:
     return Tracks(books[0], motion[:, :2], motion[:, 2:], books[1], books[2])
 
 
-@njit(cache=True)
+@compiled
 def _predict_and_gate(state, books, n, z, constants, costs, pairs) -> int:
     """Predict the ``n`` tracks by ``dt`` and write the gated costs (n, K) of detections ``z`` to ``costs``.
 
@@ -249,7 +250,7 @@ def _predict_and_gate(state, books, n, z, constants, costs, pairs) -> int:
     return count
 
 
-@njit(cache=True)
+@compiled
 def _gated_pairs(costs, rows, cols, pairs) -> int:
     """Write the assigned pairs within the gate to ``pairs``; returns how many."""
     count = 0
@@ -260,7 +261,7 @@ def _gated_pairs(costs, rows, cols, pairs) -> int:
     return count
 
 
-@njit(cache=True)
+@compiled
 def _update_and_select(state, books, n, z, labels, pairs, count, constants, next_id):
     """Update the matched tracks, count misses, drop dead tracks, append the births of unmatched detections.
 

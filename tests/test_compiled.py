@@ -1,0 +1,78 @@
+"""crowdsim's kernel cache: every kernel goes through ``@compiled``, whose disk cache goes stale with the package."""
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import pkgutil
+import sys
+
+import pytest
+from numba.core.registry import CPUDispatcher
+
+import crowdsim
+import crowdsim.compiled as compiled_module
+from crowdsim.compiled import PackageFunctionCache, compiled, source_digest
+
+
+def _package_kernels() -> list[CPUDispatcher]:
+    found = []
+    for info in pkgutil.walk_packages(crowdsim.__path__, "crowdsim."):
+        module = importlib.import_module(info.name)
+        for value in vars(module).values():
+            if isinstance(value, CPUDispatcher) and value.py_func.__module__ == info.name:
+                found.append(value)
+    return found
+
+
+def test_every_kernel_of_the_package_uses_the_package_cache():
+    kernels = _package_kernels()
+    assert len(kernels) > 40  # orca, batch, observation, placement, perception ...
+    plain = [k.py_func.__qualname__ for k in kernels if not isinstance(k._cache, PackageFunctionCache)]
+    assert not plain, f"kernels compiled without crowdsim.compiled (stale caches possible): {plain}"
+
+
+def _load(path, name):
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_a_change_elsewhere_in_the_package_makes_the_cache_stale(tmp_path, monkeypatch):
+    source = tmp_path / "kernel_under_test.py"
+    source.write_text("from crowdsim.compiled import compiled\n\n@compiled\ndef twice(x):\n    return 2.0 * x\n")
+    monkeypatch.setattr(sys, "dont_write_bytecode", True)
+
+    def hits_and_misses():
+        module = _load(source, "kernel_under_test")  # a fresh dispatcher, as a new process would make
+        assert module.twice(1.5) == 3.0
+        stats = module.twice.stats
+        return sum(stats.cache_hits.values()), sum(stats.cache_misses.values())
+
+    assert hits_and_misses() == (0, 1)  # compiled and written
+    assert hits_and_misses() == (1, 0)  # loaded from disk
+    monkeypatch.setattr(compiled_module, "source_digest", lambda: "another version of the package")
+    assert hits_and_misses() == (0, 1)  # the stored code belongs to other sources: compiled again
+    assert hits_and_misses() == (1, 0)
+
+
+def test_the_digest_covers_every_source_file(tmp_path, monkeypatch):
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "a.py").write_text("A = 1\n")
+    (tmp_path / "sub" / "b.py").write_text("B = 1\n")
+    monkeypatch.setattr(compiled_module, "PACKAGE_ROOT", tmp_path)
+    source_digest.cache_clear()
+    try:
+        first = source_digest()
+        (tmp_path / "sub" / "b.py").write_text("B = 2\n")
+        source_digest.cache_clear()
+        assert source_digest() != first
+    finally:
+        source_digest.cache_clear()
+
+
+def test_cache_is_not_an_option():
+    with pytest.raises(TypeError, match="always caches"):
+        compiled(cache=False)(lambda x: x)
