@@ -285,6 +285,14 @@ def test_threaded_batches_equal_the_serial_loop_bit_for_bit():
         np.testing.assert_array_equal(results[0], _solve(stacked, mask=mask, obstacles=obs, **kw))
         for threaded in results[1:]:
             np.testing.assert_array_equal(results[0], threaded)
+        # every batch above the threshold runs the parallel kernel (one thread too): the plain loop, one
+        # environment per call, gives the same bits
+        plain = np.full_like(p.pos, np.nan)
+        for e in range(b):
+            rows = slice(e, e + 1)
+            new_velocities(p.pos[rows], p.vel[rows], p.pref[rows], p.rad[rows], p.vmax[rows], p.present[rows],
+                           p.seen[rows], p.update[rows], p.obstacles, p.params, p.k_max, plain[rows], 1)  # fmt: skip
+        np.testing.assert_array_equal(results[0], plain)
 
 
 # --------------------------------------------------------------------------------------------------------

@@ -11,7 +11,7 @@ import numpy as np
 from crowdsim import orca
 from crowdsim.compiled import compiled
 from crowdsim.observation import HumanColumn, RobotColumn, as_batch, finite_rows
-from crowdsim.orca.agent import agent_velocity, work_buffers
+from crowdsim.orca.agent import agent_velocity, new_velocities, threads_for, work_buffers
 from crowdsim.orca.obstacle_tree import ring_and_tree
 
 #: CrowdNav's ORCA padding of every radius (``crowd_sim/envs/policy/orca.py``), for robot and humans alike
@@ -83,8 +83,18 @@ class ORCAPolicy:
             # one compiled call; the settings were checked at construction, the rows just now
             params, max_neighbors = orca.kernel_settings(**self._orca_settings())
             pad = ORCA_RADIUS_PADDING + self.safety_space
+            threads = threads_for(robot.shape[0] * (1 + humans.shape[1]))
             actions = _free_robot_actions(
-                robot, humans, mask, ok, pad, self.human_max_speed, params, max_neighbors, _NO_OBSTACLES
+                robot,
+                humans,
+                mask,
+                ok,
+                pad,
+                self.human_max_speed,
+                params,
+                max_neighbors,
+                _NO_OBSTACLES,
+                threads,
             )
         else:
             safe = obs if ok.all() else {k: np.where(_row_mask(ok, v), v, 0.0) for k, v in obs.items()}
@@ -218,23 +228,30 @@ def _robot_problem(robot, humans, mask, pad, human_max_speed):
 
 
 @compiled
-def _free_robot_actions(robot, humans, mask, ok, pad, human_max_speed, params, max_neighbors, no_obstacles):
-    """The actions of rows without obstacles: :func:`_robot_problem`, the robot's ORCA velocity and
+def _free_robot_actions(
+    robot, humans, mask, ok, pad, human_max_speed, params, max_neighbors, no_obstacles, threads
+):  # fmt: skip
+    """The actions of rows without obstacles: :func:`_robot_problem`, the robot's ORCA velocity (the batch's
+    :func:`~crowdsim.orca.agent.new_velocities` with agent 0 updated, so large batches use the threads) and
     :func:`_to_actions` in one call (the rows that are not ``ok`` stop, as there)."""
     positions, velocities, radii, pref, max_speeds, present = _robot_problem(
         robot, humans, mask, pad, human_max_speed
     )
     k_max = max(0, min(max_neighbors, humans.shape[1]))
-    buffers = work_buffers(0, k_max)
+    planned = np.zeros(present.shape, dtype=np.bool_)
+    for b in range(robot.shape[0]):
+        planned[b, 0] = ok[b] and robot[b, RobotColumn.V_PREF] > 0
+    out = np.empty_like(positions)
+    new_velocities(
+        positions, velocities, pref, radii, max_speeds, present, present, planned, no_obstacles, params, k_max,
+        out, threads,
+    )  # fmt: skip
     actions = np.zeros((robot.shape[0], 2), dtype=np.float32)
     for b in range(robot.shape[0]):
-        v_pref = robot[b, RobotColumn.V_PREF]
-        if ok[b] and v_pref > 0:
-            vx, vy, _, _, _ = agent_velocity(
-                b, 0, positions, velocities, pref, radii, max_speeds, present, no_obstacles, params, buffers
-            )
-            actions[b, 0] = vx / max(v_pref, 1e-12)
-            actions[b, 1] = vy / max(v_pref, 1e-12)
+        if planned[b, 0]:
+            v_pref = robot[b, RobotColumn.V_PREF]
+            actions[b, 0] = out[b, 0, 0] / max(v_pref, 1e-12)
+            actions[b, 1] = out[b, 0, 1] / max(v_pref, 1e-12)
     return actions
 
 

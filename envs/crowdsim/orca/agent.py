@@ -166,8 +166,13 @@ def new_velocities(
     """Fill ``out`` (B, N, 2): updated agents' ORCA velocities, other present agents' input velocities,
     absent agents 0. Batches of :data:`PARALLEL_MIN_AGENTS` agents or more are split over ``threads``
     threads (callers pass :func:`threads_for`: a compiled function that asked numba itself could not be
-    cached), with the same results."""
-    if threads > 1 and pos.shape[0] * pos.shape[1] >= PARALLEL_MIN_AGENTS:
+    cached), with the same results.
+
+    Large batches take the parallel kernel even on one thread: numba compiles a parallel loop's body with
+    its arrays marked as not aliasing one another, which makes the same arithmetic about 1.5x faster than
+    the plain loop (measured at B = 512: 1.05 ms against 1.57 ms). Small batches keep the plain loop, whose
+    call does not wake numba's thread team."""
+    if pos.shape[0] * pos.shape[1] >= PARALLEL_MIN_AGENTS:
         _threaded_velocities(
             pos, vel, pref, rad, vmax, present, seen, update, obst, params, k_max, threads, out
         )
