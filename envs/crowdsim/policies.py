@@ -11,7 +11,7 @@ import numpy as np
 from crowdsim import orca
 from crowdsim.compiled import compiled
 from crowdsim.observation import HumanColumn, RobotColumn, as_batch, finite_rows
-from crowdsim.orca.agent import agent_velocity, new_velocities, threads_for, work_buffers
+from crowdsim.orca.agent import PARALLEL_MIN_AGENTS, agent_velocity, new_velocities, threads_for, work_buffers
 from crowdsim.orca.obstacle_tree import ring_and_tree
 
 #: CrowdNav's ORCA padding of every radius (``crowd_sim/envs/policy/orca.py``), for robot and humans alike
@@ -231,27 +231,51 @@ def _robot_problem(robot, humans, mask, pad, human_max_speed):
 def _free_robot_actions(
     robot, humans, mask, ok, pad, human_max_speed, params, max_neighbors, no_obstacles, threads
 ):  # fmt: skip
-    """The actions of rows without obstacles: :func:`_robot_problem`, the robot's ORCA velocity (the batch's
-    :func:`~crowdsim.orca.agent.new_velocities` with agent 0 updated, so large batches use the threads) and
-    :func:`_to_actions` in one call (the rows that are not ``ok`` stop, as there)."""
+    """The actions of rows without obstacles: :func:`_robot_problem`, the robot's ORCA velocity and
+    :func:`_to_actions` in one call (the rows that are not ``ok`` stop, as there). A large batch plans
+    through the batch kernel (:func:`~crowdsim.orca.agent.new_velocities` with agent 0 updated: threads, and
+    its faster parallel-loop code); a small one row by row, without that kernel's extra arrays."""
     positions, velocities, radii, pref, max_speeds, present = _robot_problem(
         robot, humans, mask, pad, human_max_speed
     )
     k_max = max(0, min(max_neighbors, humans.shape[1]))
-    planned = np.zeros(present.shape, dtype=np.bool_)
-    for b in range(robot.shape[0]):
-        planned[b, 0] = ok[b] and robot[b, RobotColumn.V_PREF] > 0
-    out = np.empty_like(positions)
-    new_velocities(
-        positions, velocities, pref, radii, max_speeds, present, present, planned, no_obstacles, params, k_max,
-        out, threads,
-    )  # fmt: skip
-    actions = np.zeros((robot.shape[0], 2), dtype=np.float32)
-    for b in range(robot.shape[0]):
-        if planned[b, 0]:
+    n_rows = robot.shape[0]
+    planned = np.zeros(n_rows, dtype=np.bool_)
+    for b in range(n_rows):
+        planned[b] = ok[b] and robot[b, RobotColumn.V_PREF] > 0
+    velocity = np.zeros((n_rows, 2))
+    if positions.shape[0] * positions.shape[1] >= PARALLEL_MIN_AGENTS:
+        update = np.zeros(present.shape, dtype=np.bool_)
+        update[:, 0] = planned
+        out = np.empty_like(positions)
+        new_velocities(
+            positions, velocities, pref, radii, max_speeds, present, present, update, no_obstacles, params,
+            k_max, out, threads,
+        )  # fmt: skip
+        velocity[:] = out[:, 0]
+    else:
+        buffers = work_buffers(0, k_max)
+        for b in range(n_rows):
+            if planned[b]:
+                velocity[b, 0], velocity[b, 1], _, _, _ = agent_velocity(
+                    b,
+                    0,
+                    positions,
+                    velocities,
+                    pref,
+                    radii,
+                    max_speeds,
+                    present,
+                    no_obstacles,
+                    params,
+                    buffers,
+                )
+    actions = np.zeros((n_rows, 2), dtype=np.float32)
+    for b in range(n_rows):
+        if planned[b]:
             v_pref = robot[b, RobotColumn.V_PREF]
-            actions[b, 0] = out[b, 0, 0] / max(v_pref, 1e-12)
-            actions[b, 1] = out[b, 0, 1] / max(v_pref, 1e-12)
+            actions[b, 0] = velocity[b, 0] / max(v_pref, 1e-12)
+            actions[b, 1] = velocity[b, 1] / max(v_pref, 1e-12)
     return actions
 
 
