@@ -146,3 +146,29 @@ def test_orca_policy_refuses_a_zero_length_wall():
     obs["obstacles"][3, 2:] = obs["obstacles"][3, :2]
     with pytest.raises(ValueError, match="obstacle edge 3 of observation row 0 has zero length"):
         ORCAPolicy().predict(obs)
+
+
+@pytest.mark.parametrize("scenario", ["circle_crossing", "pillar_crossing"])
+def test_orca_policy_large_batches_equal_small_ones(scenario):
+    """A batch of PARALLEL_MIN_AGENTS agents or more takes the batch kernels (threads, parallel-loop code);
+    its actions equal those of the same rows planned a few at a time, bit for bit."""
+    from crowdsim.orca.agent import PARALLEL_MIN_AGENTS
+
+    rng = np.random.default_rng(3)
+    rows = stack_observations(_observations(8, scenario))
+    n_rows = PARALLEL_MIN_AGENTS // rows["humans"].shape[1] + 5
+    batch = {key: value[rng.integers(0, 8, n_rows)].copy() for key, value in rows.items()}
+    batch["humans"][..., :2] += rng.normal(0.0, 0.3, batch["humans"][..., :2].shape).astype(np.float32)
+    batch["mask"][rng.random(batch["mask"].shape) < 0.2] = 0.0
+    if "obstacle_mask" in batch:
+        batch["obstacle_mask"][rng.random(batch["obstacle_mask"].shape) < 0.2] = 0.0
+    policy = ORCAPolicy()
+    large, _ = policy.predict(batch)
+    small = np.concatenate(
+        [
+            policy.predict({key: value[s : s + 7] for key, value in batch.items()})[0]
+            for s in range(0, n_rows, 7)
+        ]
+    )
+    np.testing.assert_array_equal(large, small)
+    assert np.abs(large).max() > 0.1  # the rows were planned

@@ -6,6 +6,7 @@ real robot's observations (or as the shield's fallback).
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 from crowdsim import orca
@@ -136,9 +137,12 @@ class ORCAPolicy:
         moved_vel, moved_pref = (np.einsum("bij,bnj->bni", rotation, a) for a in (velocities, pref))
         params, max_neighbors = orca.kernel_settings(**kwargs)
         k_max = max(0, min(max_neighbors, positions.shape[1] - 1))
-        result = _robot_velocities_in_maps(
-            moved_pos, moved_vel, moved_pref, radii, max_speeds, mask, segments, valid, params, k_max
-        )
+        problem = (moved_pos, moved_vel, moved_pref, radii, max_speeds, mask, segments, valid, params, k_max)
+        n_agents = positions.shape[0] * positions.shape[1]
+        if n_agents >= PARALLEL_MIN_AGENTS:
+            result = _robot_velocities_in_maps_blocks(*problem, threads_for(n_agents))
+        else:
+            result = _robot_velocities_in_maps(*problem)
         return np.einsum("bji,bj->bi", rotation, result)  # back with the transpose
 
 
@@ -177,26 +181,61 @@ def _check_segments(segments: np.ndarray, valid: np.ndarray) -> None:
         raise ValueError(f"obstacle edge {edge} of observation row {row} has zero length")
 
 
+@compiled(inline="always")
+def _robot_velocity_in_map(b, positions, velocities, pref, radii, max_speeds, present, segments, valid,
+                           params, k_max, out):  # fmt: skip
+    """Row b's robot (agent 0) ORCA velocity among its valid walls ``segments[b]`` (two-sided, in order, as
+    :meth:`crowdsim.orca.Obstacles.from_segments` makes them) into ``out[b]``."""
+    n_walls = 0
+    points = np.empty((2 * segments.shape[1], 2))
+    for e in range(segments.shape[1]):
+        if valid[b, e]:
+            points[2 * n_walls : 2 * n_walls + 2] = segments[b, e]  # the wall's start, then its end
+            n_walls += 1
+    obstacles = ring_and_tree(points[: 2 * n_walls], np.full(n_walls, 2, np.int64))
+    buffers = work_buffers(obstacles[0].shape[0], k_max)
+    vx, vy, _, _, _ = agent_velocity(
+        b, 0, positions, velocities, pref, radii, max_speeds, present, obstacles, params, buffers
+    )
+    out[b, 0], out[b, 1] = vx, vy
+
+
 @compiled
 def _robot_velocities_in_maps(positions, velocities, pref, radii, max_speeds, present, segments, valid,
                               params, k_max):  # fmt: skip
-    """The robot's (agent 0's) ORCA velocity in each row, among that row's valid walls ``segments[b]`` (two-
-    sided, in order, as :meth:`crowdsim.orca.Obstacles.from_segments` makes them)."""
+    """The robot's ORCA velocity in each row, among that row's own walls, row by row."""
     out = np.zeros((positions.shape[0], 2))
     for b in range(positions.shape[0]):
-        n_walls = 0
-        points = np.empty((2 * segments.shape[1], 2))
-        for e in range(segments.shape[1]):
-            if valid[b, e]:
-                points[2 * n_walls : 2 * n_walls + 2] = segments[b, e]  # the wall's start, then its end
-                n_walls += 1
-        points = points[: 2 * n_walls]
-        obstacles = ring_and_tree(points, np.full(n_walls, 2, np.int64))
-        buffers = work_buffers(obstacles[0].shape[0], k_max)
-        vx, vy, _, _, _ = agent_velocity(
-            b, 0, positions, velocities, pref, radii, max_speeds, present, obstacles, params, buffers
+        _robot_velocity_in_map(
+            b, positions, velocities, pref, radii, max_speeds, present, segments, valid, params, k_max, out
         )
-        out[b, 0], out[b, 1] = vx, vy
+    return out
+
+
+@compiled(parallel=True)
+def _robot_velocities_in_maps_blocks(positions, velocities, pref, radii, max_speeds, present, segments, valid,
+                                     params, k_max, threads):  # fmt: skip
+    """:func:`_robot_velocities_in_maps` of a large batch: one contiguous block of rows per thread, in the
+    parallel kernel's faster code (see :func:`crowdsim.orca.agent.new_velocities`); the same results."""
+    n_rows = positions.shape[0]
+    out = np.zeros((n_rows, 2))
+    n_blocks = min(threads, n_rows)
+    for block in numba.prange(n_blocks):
+        for b in range(block * n_rows // n_blocks, (block + 1) * n_rows // n_blocks):
+            _robot_velocity_in_map(
+                b,
+                positions,
+                velocities,
+                pref,
+                radii,
+                max_speeds,
+                present,
+                segments,
+                valid,
+                params,
+                k_max,
+                out,
+            )
     return out
 
 
