@@ -168,10 +168,10 @@ def new_velocities(
     threads (callers pass :func:`threads_for`: a compiled function that asked numba itself could not be
     cached), with the same results.
 
-    Large batches take the parallel kernel even on one thread: numba compiles a parallel loop's body with
-    its arrays marked as not aliasing one another, which makes the same arithmetic about 1.5x faster than
-    the plain loop (measured at B = 512: 1.05 ms against 1.57 ms). Small batches keep the plain loop, whose
-    call does not wake numba's thread team."""
+    Large batches take the parallel kernel even on one thread: numba's code for a parallel loop's body runs
+    the same arithmetic about 1.5x faster than the plain loop (B = 512: 1.05 ms against 1.57 ms; compiling the
+    plain loop with numba's non-aliasing flag or inlining the agent's solve did not close the gap). Small
+    batches keep the plain loop, whose call does not wake numba's thread team."""
     if pos.shape[0] * pos.shape[1] >= PARALLEL_MIN_AGENTS:
         _threaded_velocities(
             pos, vel, pref, rad, vmax, present, seen, update, obst, params, k_max, threads, out
