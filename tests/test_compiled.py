@@ -42,7 +42,9 @@ def _load(path, name):
 
 def test_a_change_elsewhere_in_the_package_makes_the_cache_stale(tmp_path, monkeypatch):
     source = tmp_path / "kernel_under_test.py"
-    source.write_text("from crowdsim.compiled import compiled\n\n@compiled\ndef twice(x):\n    return 2.0 * x\n")
+    source.write_text(
+        "from crowdsim.compiled import compiled\n\n@compiled\ndef twice(x):\n    return 2.0 * x\n"
+    )
     monkeypatch.setattr(sys, "dont_write_bytecode", True)
 
     def hits_and_misses():
