@@ -223,19 +223,8 @@ def _robot_velocities_in_maps_blocks(positions, velocities, pref, radii, max_spe
     for block in numba.prange(n_blocks):
         for b in range(block * n_rows // n_blocks, (block + 1) * n_rows // n_blocks):
             _robot_velocity_in_map(
-                b,
-                positions,
-                velocities,
-                pref,
-                radii,
-                max_speeds,
-                present,
-                segments,
-                valid,
-                params,
-                k_max,
-                out,
-            )
+                b, positions, velocities, pref, radii, max_speeds, present, segments, valid, params, k_max, out
+            )  # fmt: skip
     return out
 
 
@@ -297,18 +286,8 @@ def _free_robot_actions(
         for b in range(n_rows):
             if planned[b]:
                 velocity[b, 0], velocity[b, 1], _, _, _ = agent_velocity(
-                    b,
-                    0,
-                    positions,
-                    velocities,
-                    pref,
-                    radii,
-                    max_speeds,
-                    present,
-                    no_obstacles,
-                    params,
-                    buffers,
-                )
+                    b, 0, positions, velocities, pref, radii, max_speeds, present, no_obstacles, params, buffers
+                )  # fmt: skip
     actions = np.zeros((n_rows, 2), dtype=np.float32)
     for b in range(n_rows):
         if planned[b]:
