@@ -2,10 +2,12 @@
 
 Agents (robot = index 0, then humans) are kinematic circles: their motion is dictated by their commanded
 velocities (ORCA or the policy), which pymunk integrates exactly (p <- p + v dt, CrowdNav's holonomic
-update).  Static obstacles (pillars, walls) are static shapes.  In a world without obstacles nothing can
-touch (agents only collide with obstacles), so the step is that same update done on the positions array
-(bit-identical to pymunk's) and the bodies are moved there only when someone reads the space.  From the
-space come
+update).  Static obstacles (pillars, walls) are static shapes.  Agents only collide with obstacles, so a
+step in which no agent comes within reach of one (:mod:`crowdsim.proximity`: its compiled distance check,
+with a margin far above rounding) can start no contact: there the step is that same update done on the
+positions array (bit-identical to pymunk's) and pymunk is left out; in a world without obstacles that is
+every step.  The space is built, and its bodies are moved to the positions, when pymunk is next needed (a
+disc within reach, a query, a read of the space).  From the space come
 
 * the agents' positions (the space is the state; arrays are read back after each step),
 * clearance queries: signed distance from an agent's disc to the nearest obstacle,
@@ -21,6 +23,8 @@ from __future__ import annotations
 
 import numpy as np
 import pymunk
+
+from crowdsim.proximity import PROXIMITY_MARGIN, discs_near, obstacle_outlines, path_near
 
 AGENT_TYPE = 1
 OBSTACLE_TYPE = 2
@@ -51,10 +55,13 @@ class World:
         self._space: pymunk.Space | None = None
         self._bodies: list[pymunk.Body] = []
         self._agent_shapes: list[pymunk.Circle] = []
-        self.obstacle_shapes: list[pymunk.Shape] = []
-        if self._obstacles:  # contacts need the space from the first step on
-            self._build()
-        # else built on first read: a world without obstacles steps without pymunk
+        self._obstacle_shapes: list[pymunk.Shape] = []
+        self._outlines = obstacle_outlines(self._obstacles) if self._obstacles else None
+        self._radii_array = np.asarray(self.radii, dtype=np.float64)
+        # pymunk stepped last with an agent within reach of an obstacle: a contact may be on, so the next step
+        # is pymunk's too (it has to see the agent leave)
+        self._engaged = False
+        # built on first need (see the module docstring): most steps of most episodes never need it
 
     def _build(self) -> None:
         space = self._space = pymunk.Space()
@@ -92,10 +99,17 @@ class World:
         self._move_bodies()
         return self._agent_shapes
 
+    @property
+    def obstacle_shapes(self) -> list[pymunk.Shape]:
+        """The obstacles' static shapes."""
+        if self._space is None:
+            self._build()
+        return self._obstacle_shapes
+
     def _move_bodies(self) -> None:
         if self._space is None:
             self._build()
-        elif not self._obstacles:  # the positions array leads, the bodies follow
+        else:  # the positions array leads, the bodies follow
             for body, (x, y) in zip(self._bodies, self.positions.tolist(), strict=True):
                 if body.position != (x, y):
                     body.position = (x, y)
@@ -111,7 +125,7 @@ class World:
         shape.collision_type = OBSTACLE_TYPE
         shape.filter = _OBSTACLE_FILTER
         self._space.add(shape)
-        self.obstacle_shapes.append(shape)
+        self._obstacle_shapes.append(shape)
 
     def _on_agent_obstacle_contact(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data) -> None:
         agent_shape = (
@@ -125,15 +139,28 @@ class World:
         return bool(self._obstacles)
 
     def step(self, velocities: np.ndarray) -> np.ndarray:
-        """Move every agent with its velocity for one ``dt``; returns the new positions (n_agents, 2)."""
+        """Move every agent with its velocity for one ``dt``; returns the new positions (n_agents, 2).
+
+        pymunk steps the world (and counts the contacts that begin) when an agent ends the step within reach
+        of an obstacle, or was within reach after pymunk's last step; otherwise no contact can begin or end,
+        and the positions move by ``v dt`` here, as pymunk would move them."""
         if not self._obstacles:
             self.advance(velocities)
             return self.positions
+        moved = self.positions + velocities * self.dt
+        if not (self._engaged or self._within_reach(moved)):
+            self.positions[:] = moved
+            return self.positions
+        self._move_bodies()
         for body, velocity in zip(self._bodies, velocities.tolist(), strict=True):
             body.velocity = velocity
         self._space.step(self.dt)
         self.positions[:] = [body.position for body in self._bodies]
+        self._engaged = self._within_reach(self.positions)
         return self.positions
+
+    def _within_reach(self, positions: np.ndarray) -> bool:
+        return discs_near(positions, self._radii_array, *self._outlines, PROXIMITY_MARGIN)
 
     def advance(self, velocities: np.ndarray) -> None:
         """The step of a world without obstacles: ``p <- p + v dt`` on the positions (what pymunk computes
@@ -144,7 +171,7 @@ class World:
 
     def clearance(self, index: int) -> float:
         """Signed gap between agent ``index``'s disc and the nearest obstacle (inf without obstacles)."""
-        if not self.obstacle_shapes:
+        if not self._obstacles:
             return float("inf")
         body = self.bodies[index]
         hit = self.space.point_query_nearest(body.position, float("inf"), _OBSTACLES_ONLY)
@@ -153,8 +180,13 @@ class World:
         return float(hit.distance) - self.radii[index]
 
     def swept_hit(self, index: int, displacement: np.ndarray) -> bool:
-        """Whether agent ``index``'s disc touches an obstacle anywhere along ``displacement`` from now."""
-        if not self.obstacle_shapes:
+        """Whether agent ``index``'s disc touches an obstacle anywhere along ``displacement`` from now (pymunk's
+        circle cast, asked where the path comes within reach of an obstacle)."""
+        if not self._obstacles:
+            return False
+        sx, sy = self.positions[index].tolist()
+        dx, dy = float(displacement[0]), float(displacement[1])
+        if not path_near(sx, sy, sx + dx, sy + dy, self.radii[index], *self._outlines, PROXIMITY_MARGIN):
             return False
         start = self.bodies[index].position
         end = (start[0] + float(displacement[0]), start[1] + float(displacement[1]))
