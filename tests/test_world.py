@@ -111,3 +111,42 @@ def test_casts_equal_pymunks_own(name, monkeypatch):
     reference = answers()
     np.testing.assert_array_equal(new, reference)
     assert 0.05 < reference.mean() < 0.95
+
+
+def _batch_run(scenario, seed, own_map=False, n_envs=24, steps=90):
+    from crowdsim.batch import CrowdBatch
+    from crowdsim.env import build_config
+    from crowdsim.policies import ORCAPolicy
+
+    sim = CrowdBatch(build_config(scenario), n_envs)
+    for b in range(n_envs):
+        layout = sim.generate(1000 + b)
+        if own_map and b % 2:  # a map of its own: a wall across the robot's way
+            layout.obstacles = [*layout.obstacles, np.array([[-2.0, 0.5], [2.0, 0.5]])]
+        sim.reset_env(b, layout)
+    rng, policy, active, trace = np.random.default_rng(seed), ORCAPolicy(), np.ones(n_envs, bool), []
+    for _ in range(steps):
+        actions = policy.predict(sim.observe())[0].astype(np.float64)
+        wild = rng.random(n_envs) < 0.5  # half the robots drive at random, into the obstacles
+        actions[wild] = rng.uniform(-1.0, 1.0, (wild.sum(), 2))
+        result = sim.step(actions, active=active)
+        trace.append((sim.positions.copy(), result.obstacle_contacts, result.outcome, result.hit_human))
+        active &= ~(result.terminated | result.truncated)
+    return trace
+
+
+@pytest.mark.parametrize("scenario", ["pillar_crossing", "corridor"])
+def test_batch_steps_equal_an_always_pymunk_batch(scenario, monkeypatch):
+    import crowdsim.batch as batch_module
+
+    for own_map in (False, True):
+        new = _batch_run(scenario, 5, own_map)
+        with monkeypatch.context() as patch:
+            _always_pymunk(patch)
+            patch.setattr(batch_module, "rows_near", lambda pos, radii, rows, *rest: rows.copy())
+            patch.setattr(batch_module, "paths_near", lambda starts, shift, radii, rows, *rest: rows.copy())
+            reference = _batch_run(scenario, 5, own_map)
+        for step, ref in zip(new, reference, strict=True):
+            for value, expected in zip(step, ref, strict=True):
+                np.testing.assert_array_equal(value, expected)
+        assert sum(int(c.sum()) for _, c, _, _ in reference) > 0  # obstacle contacts happened

@@ -31,6 +31,7 @@ from crowdsim.observation import build_observation, goal_frame
 from crowdsim.orca.agent import new_velocities, threads_for
 from crowdsim.outcomes import COLLISION, OUTCOMES, RUNNING, SUCCESS, TIMEOUT, judge_step
 from crowdsim.policies import ORCA_RADIUS_PADDING
+from crowdsim.proximity import PROXIMITY_MARGIN, obstacle_outlines, paths_near, rows_near
 from crowdsim.scenarios import DISCOMFORT_DIST, AgentSpec, Layout, Scenario
 from crowdsim.world import World
 
@@ -196,6 +197,10 @@ class CrowdBatch:
         )
         self._orca_k_max = min(max_neighbors, n_agents - 1)
         self._orca_obstacles = orca.obstacle_arrays(self.orca_obstacles)
+        # the step's proximity checks (crowdsim.proximity): pymunk only where an agent comes near an obstacle
+        self._outlines = obstacle_outlines(self.polygons)
+        self._contact_totals = np.zeros(num_envs, dtype=np.int64)  # each episode's obstacle contacts so far
+        self._own_map = np.zeros(num_envs, dtype=bool)  # layouts with other obstacles than the scenario's
         self._n_agents = num_envs * n_agents  # of the batch, for orca.agent.threads_for
 
     # -- episodes -----------------------------------------------------------------------------------------
@@ -225,6 +230,8 @@ class CrowdBatch:
         self.worlds[index] = World(
             self.positions[index], self.radii[index], layout.obstacles, self.config.time_step
         )
+        self._contact_totals[index] = 0
+        self._own_map[index] = obstacle_outlines(layout.obstacles) is not self._outlines  # cached per map
 
     def observe(self, indices: np.ndarray | slice = slice(None)) -> dict[str, np.ndarray]:
         return build_observation(
@@ -287,10 +294,14 @@ class CrowdBatch:
             )  # fmt: skip
             return StepResult(*judged, np.zeros(n_envs, dtype=np.int64))
         new_vel = self.new_velocities(actions, active)
+        outlines = (*self._outlines, PROXIMITY_MARGIN)
         hit_obstacle = np.zeros(n_envs, dtype=bool)
-        contacts = np.zeros(n_envs, dtype=np.int64)
-        for b in np.flatnonzero(active):
-            hit_obstacle[b] = self.worlds[b].swept_hit(0, new_vel[b, 0] * dt)
+        shift = new_vel[:, 0] * dt
+        # pymunk's swept cast where the robot's path comes within reach of an obstacle (no hit elsewhere); a
+        # world with a map of its own checks itself
+        near_path = paths_near(self.positions[:, 0], shift, self.radii[:, 0], active, *outlines)
+        for b in np.flatnonzero(near_path | (self._own_map & active)):
+            hit_obstacle[b] = self.worlds[b].swept_hit(0, shift[b])
 
         # judged before anyone moves; then everybody moves, also on terminal steps (CrowdNav), and time advances
         rewards, terminated, truncated, outcome, hit_human, discomfort, min_dist, overlaps = _judged(
@@ -298,12 +309,20 @@ class CrowdBatch:
             cfg.time_limit - 1, cfg.discomfort_dist, cfg.discomfort_penalty_factor, cfg.reward == "crowdnav",
             cfg.success_reward, cfg.collision_penalty, False,
         )  # fmt: skip
-        for b in np.flatnonzero(active):  # pymunk moves the agents (contacts with obstacles)
+        # pymunk moves the worlds where an agent ends within reach of an obstacle or was after pymunk's last step
+        # (contacts); every other world moves by v dt, as its own step would move it
+        moved = self.positions + new_vel * dt
+        engaged = np.fromiter((world is not None and world.engaged for world in self.worlds), bool, n_envs)
+        stepped = (rows_near(moved, self.radii, active, *outlines) | engaged | self._own_map) & active
+        for b in np.flatnonzero(stepped):
             world = self.worlds[b]
             world.step(new_vel[b])
-            self.velocities[b] = new_vel[b]
-            contacts[b] = world.contact_counts.sum()
+            self._contact_totals[b] = world.contact_counts.sum()
+        far = active & ~stepped
+        self.positions[far] = moved[far]
+        self.velocities[active] = new_vel[active]
         np.add(self.time, dt, out=self.time, where=active)
+        contacts = np.where(active, self._contact_totals, 0)
         return StepResult(
             rewards, terminated, truncated, active, outcome, hit_human, discomfort, min_dist, self.time.copy(),
             overlaps, contacts,

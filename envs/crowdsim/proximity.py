@@ -130,3 +130,26 @@ def path_near(sx, sy, ex, ey, radius, edges, vertices, offsets, margin) -> bool:
         if gap_sq <= reach * reach:
             return True
     return _inside_a_hull(sx, sy, vertices, offsets) or _inside_a_hull(ex, ey, vertices, offsets)
+
+
+@compiled
+def rows_near(positions, radii, rows, edges, vertices, offsets, margin):
+    """:func:`discs_near` of each batch row b with ``rows[b]`` (positions (B, N, 2), radii (B, N)); (B,) bool."""
+    near = np.zeros(positions.shape[0], dtype=np.bool_)
+    for b in range(positions.shape[0]):
+        if rows[b]:
+            near[b] = discs_near(positions[b], radii[b], edges, vertices, offsets, margin)
+    return near
+
+
+@compiled
+def paths_near(starts, displacements, radii, rows, edges, vertices, offsets, margin):
+    """:func:`path_near` of each batch row b with ``rows[b]``: its disc (starts (B, 2), radii (B,)) moved by
+    ``displacements[b]``; (B,) bool."""
+    near = np.zeros(starts.shape[0], dtype=np.bool_)
+    for b in range(starts.shape[0]):
+        if rows[b]:
+            sx, sy = starts[b, 0], starts[b, 1]
+            ex, ey = sx + displacements[b, 0], sy + displacements[b, 1]
+            near[b] = path_near(sx, sy, ex, ey, radii[b], edges, vertices, offsets, margin)
+    return near

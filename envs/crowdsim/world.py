@@ -135,6 +135,13 @@ class World:
         arbiter.process_collision = False  # kinematic bodies: we only want the event, not a response
 
     @property
+    def engaged(self) -> bool:
+        """Whether pymunk stepped last with an agent within reach of an obstacle (its next step is pymunk's
+        too). A world neither engaged nor within reach after a step moves by ``p <- p + v dt`` alone, which a
+        batch may do for all its worlds at once (:class:`crowdsim.batch.CrowdBatch`)."""
+        return self._engaged
+
+    @property
     def has_obstacles(self) -> bool:
         return bool(self._obstacles)
 
