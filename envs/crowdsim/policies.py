@@ -84,19 +84,13 @@ class ORCAPolicy:
             # one compiled call; the settings were checked at construction, the rows just now
             params, max_neighbors = orca.kernel_settings(**self._orca_settings())
             pad = ORCA_RADIUS_PADDING + self.safety_space
-            threads = threads_for(robot.shape[0] * (1 + humans.shape[1]))
-            actions = _free_robot_actions(
-                robot,
-                humans,
-                mask,
-                ok,
-                pad,
-                self.human_max_speed,
-                params,
-                max_neighbors,
-                _NO_OBSTACLES,
-                threads,
-            )
+            settings = (pad, self.human_max_speed, params, max_neighbors, _NO_OBSTACLES)
+            problem = (robot, humans, mask, ok, *settings)
+            n_agents = robot.shape[0] * (1 + humans.shape[1])
+            if n_agents >= PARALLEL_MIN_AGENTS:
+                actions = _free_robot_actions_batched(*problem, threads_for(n_agents))
+            else:
+                actions = _free_robot_actions(*problem)
         else:
             safe = obs if ok.all() else {k: np.where(_row_mask(ok, v), v, 0.0) for k, v in obs.items()}
             actions = _to_actions(self._plan(safe), safe["robot"], ok)
@@ -256,45 +250,42 @@ def _robot_problem(robot, humans, mask, pad, human_max_speed):
 
 
 @compiled
-def _free_robot_actions(
-    robot, humans, mask, ok, pad, human_max_speed, params, max_neighbors, no_obstacles, threads
-):  # fmt: skip
-    """The actions of rows without obstacles: :func:`_robot_problem`, the robot's ORCA velocity and
-    :func:`_to_actions` in one call (the rows that are not ``ok`` stop, as there). A large batch plans
-    through the batch kernel (:func:`~crowdsim.orca.agent.new_velocities` with agent 0 updated: threads, and
-    its faster parallel-loop code); a small one row by row, without that kernel's extra arrays."""
+def _free_robot_actions(robot, humans, mask, ok, pad, human_max_speed, params, max_neighbors, no_obstacles):
+    """The actions of rows without obstacles: :func:`_robot_problem`, the robot's ORCA velocity row by row
+    and :func:`_to_actions` in one call (the rows that are not ``ok`` stop, as there)."""
     positions, velocities, radii, pref, max_speeds, present = _robot_problem(
         robot, humans, mask, pad, human_max_speed
     )
+    buffers = work_buffers(0, max(0, min(max_neighbors, humans.shape[1])))
+    velocity = np.zeros((robot.shape[0], 2))
+    for b in range(robot.shape[0]):
+        if ok[b] and robot[b, RobotColumn.V_PREF] > 0:
+            velocity[b, 0], velocity[b, 1], _, _, _ = agent_velocity(
+                b, 0, positions, velocities, pref, radii, max_speeds, present, no_obstacles, params, buffers
+            )  # fmt: skip
+    return _to_actions(velocity, robot, ok)
+
+
+@compiled
+def _free_robot_actions_batched(
+    robot, humans, mask, ok, pad, human_max_speed, params, max_neighbors, no_obstacles, threads
+):  # fmt: skip
+    """:func:`_free_robot_actions` of a large batch, through the batch kernel (:func:`~crowdsim.orca.agent.
+    new_velocities` with agent 0 updated: numba's threads and the parallel loop's faster code); the same
+    actions. A kernel of its own, so that a single robot's decision never compiles the parallel one."""
+    positions, velocities, radii, pref, max_speeds, present = _robot_problem(
+        robot, humans, mask, pad, human_max_speed
+    )
+    update = np.zeros(present.shape, dtype=np.bool_)
+    for b in range(robot.shape[0]):
+        update[b, 0] = ok[b] and robot[b, RobotColumn.V_PREF] > 0
+    out = np.empty_like(positions)
     k_max = max(0, min(max_neighbors, humans.shape[1]))
-    n_rows = robot.shape[0]
-    planned = np.zeros(n_rows, dtype=np.bool_)
-    for b in range(n_rows):
-        planned[b] = ok[b] and robot[b, RobotColumn.V_PREF] > 0
-    velocity = np.zeros((n_rows, 2))
-    if positions.shape[0] * positions.shape[1] >= PARALLEL_MIN_AGENTS:
-        update = np.zeros(present.shape, dtype=np.bool_)
-        update[:, 0] = planned
-        out = np.empty_like(positions)
-        new_velocities(
-            positions, velocities, pref, radii, max_speeds, present, present, update, no_obstacles, params,
-            k_max, out, threads,
-        )  # fmt: skip
-        velocity[:] = out[:, 0]
-    else:
-        buffers = work_buffers(0, k_max)
-        for b in range(n_rows):
-            if planned[b]:
-                velocity[b, 0], velocity[b, 1], _, _, _ = agent_velocity(
-                    b, 0, positions, velocities, pref, radii, max_speeds, present, no_obstacles, params, buffers
-                )  # fmt: skip
-    actions = np.zeros((n_rows, 2), dtype=np.float32)
-    for b in range(n_rows):
-        if planned[b]:
-            v_pref = robot[b, RobotColumn.V_PREF]
-            actions[b, 0] = velocity[b, 0] / max(v_pref, 1e-12)
-            actions[b, 1] = velocity[b, 1] / max(v_pref, 1e-12)
-    return actions
+    new_velocities(
+        positions, velocities, pref, radii, max_speeds, present, present, update, no_obstacles, params, k_max,
+        out, threads,
+    )  # fmt: skip
+    return _to_actions(np.ascontiguousarray(out[:, 0]), robot, ok)
 
 
 @compiled
