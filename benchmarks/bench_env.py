@@ -11,7 +11,10 @@ Rows (env-steps per second; ratio = against the reference loop):
 - one ``CrowdNavEnv`` driven by ``ORCAPolicy`` (observation -> predict -> step, as a user's loop does);
 - ``CrowdNavVectorEnv`` at B = 1, 64, 512 driven by ``ORCAPolicy`` on the batched observation;
 - a 500-case ORCA evaluation of circle crossing (``crowdsim.rollout.rollout``) against the reference loop
-  over the same 500 cases.
+  over the same 500 cases;
+- the obstacle scenarios (pillar crossing, corridor): ``CrowdNavVectorEnv`` at B = 64 and 512 driven by
+  ``ORCAPolicy``, against the same env with pymunk stepping and casting every world on every step
+  (``crowdsim.proximity.PROXIMITY_MARGIN = inf``, the world before the proximity check), same episodes.
 
 Rates are per second of this process's CPU time (the machine may be shared), rows taking turns over
 ``--rounds`` rounds, best kept; a second column gives them per second of wall-clock time, in which the vector
@@ -25,10 +28,11 @@ from __future__ import annotations
 import argparse
 import math
 import time
+from contextlib import contextmanager
 
 import numba
 
-from crowdsim import CrowdNavEnv, CrowdNavVectorEnv, ORCAPolicy
+from crowdsim import CrowdNavEnv, CrowdNavVectorEnv, ORCAPolicy, proximity
 from crowdsim.batch import CrowdBatch
 from crowdsim.env import build_config
 from crowdsim.rollout import case_seeds, rollout
@@ -162,8 +166,8 @@ def single_env_stepper():
     return step
 
 
-def vector_env_stepper(num_envs: int):
-    venv, policy = CrowdNavVectorEnv(num_envs), ORCAPolicy()
+def vector_env_stepper(num_envs: int, scenario: str = "circle_crossing"):
+    venv, policy = CrowdNavVectorEnv(num_envs, scenario), ORCAPolicy()
     state = {"obs": venv.reset(seed=1000)[0]}
 
     def step() -> int:
@@ -172,6 +176,36 @@ def vector_env_stepper(num_envs: int):
         return num_envs
 
     return step
+
+
+@contextmanager
+def pymunk_every_step():
+    """Every world stepped and cast by pymunk, as before the proximity check."""
+    margin, proximity.PROXIMITY_MARGIN = proximity.PROXIMITY_MARGIN, math.inf
+    try:
+        yield
+    finally:
+        proximity.PROXIMITY_MARGIN = margin
+
+
+def obstacle_rows(seconds: float, rounds: int) -> None:
+    """Env-steps per wall-second of the obstacle scenarios' vector env, proximity check on and off, in turns."""
+    print(
+        "obstacle scenarios, CrowdNavVectorEnv + ORCAPolicy (steps/wall-s; pymunk every step = the reference)"
+    )
+    for scenario in ("pillar_crossing", "corridor"):
+        for num_envs in (64, 512):
+            # two envs on the same seeds: the rows take turns on identical episodes
+            near, every = vector_env_stepper(num_envs, scenario), vector_env_stepper(num_envs, scenario)
+            best = [0.0, 0.0]
+            for _ in range(rounds):
+                best[0] = max(best[0], rates(near, seconds / rounds)[1])
+                with pymunk_every_step():
+                    best[1] = max(best[1], rates(every, seconds / rounds)[1])
+            print(
+                f"  {scenario:16s} B={num_envs:<4d} pymunk near obstacles {best[0]:9.0f}   every step {best[1]:9.0f}"
+                f"   {best[0] / best[1]:5.2f}x"
+            )
 
 
 def rates(step, seconds: float) -> tuple[float, float]:
@@ -227,6 +261,7 @@ def main() -> None:
         f" CPU ({ref_s / ours_s:.2f}x), {ours_wall:.2f} s wall ({ref_s / ours_wall:.2f}x); same outcome and time in"
         f" {same}/{args.cases} cases"
     )
+    obstacle_rows(args.seconds, args.rounds)
 
 
 if __name__ == "__main__":

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
 import crowdsim.world as world_module
+from crowdsim import proximity
 from crowdsim.proximity import PROXIMITY_MARGIN, discs_near, obstacle_outlines, path_near
 from crowdsim.scenarios import make_scenario
 from crowdsim.world import World
@@ -23,8 +26,7 @@ def _maps() -> dict[str, list[np.ndarray]]:
 
 def _always_pymunk(monkeypatch) -> None:
     """The world as it was before the proximity check: every step and every cast asks pymunk."""
-    monkeypatch.setattr(world_module, "discs_near", lambda *args: True)
-    monkeypatch.setattr(world_module, "path_near", lambda *args: True)
+    monkeypatch.setattr(proximity, "PROXIMITY_MARGIN", math.inf)
 
 
 def _walk(obstacles, seed, steps=250, n_agents=6):
@@ -137,14 +139,10 @@ def _batch_run(scenario, seed, own_map=False, n_envs=24, steps=90):
 
 @pytest.mark.parametrize("scenario", ["pillar_crossing", "corridor"])
 def test_batch_steps_equal_an_always_pymunk_batch(scenario, monkeypatch):
-    import crowdsim.batch as batch_module
-
     for own_map in (False, True):
         new = _batch_run(scenario, 5, own_map)
         with monkeypatch.context() as patch:
             _always_pymunk(patch)
-            patch.setattr(batch_module, "rows_near", lambda pos, radii, rows, *rest: rows.copy())
-            patch.setattr(batch_module, "paths_near", lambda starts, shift, radii, rows, *rest: rows.copy())
             reference = _batch_run(scenario, 5, own_map)
         for step, ref in zip(new, reference, strict=True):
             for value, expected in zip(step, ref, strict=True):

@@ -24,14 +24,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from crowdsim import orca
+from crowdsim import orca, proximity
 from crowdsim.actions import check_actions, limit_norm_xy
 from crowdsim.compiled import compiled
 from crowdsim.observation import build_observation, goal_frame
 from crowdsim.orca.agent import new_velocities, threads_for
 from crowdsim.outcomes import COLLISION, OUTCOMES, RUNNING, SUCCESS, TIMEOUT, judge_step
 from crowdsim.policies import ORCA_RADIUS_PADDING
-from crowdsim.proximity import PROXIMITY_MARGIN, obstacle_outlines, paths_near, rows_near
+from crowdsim.proximity import obstacle_outlines, paths_near, rows_near
 from crowdsim.scenarios import DISCOMFORT_DIST, AgentSpec, Layout, Scenario
 from crowdsim.world import World
 
@@ -294,7 +294,7 @@ class CrowdBatch:
             )  # fmt: skip
             return StepResult(*judged, np.zeros(n_envs, dtype=np.int64))
         new_vel = self.new_velocities(actions, active)
-        outlines = (*self._outlines, PROXIMITY_MARGIN)
+        outlines = (*self._outlines, proximity.PROXIMITY_MARGIN)
         hit_obstacle = np.zeros(n_envs, dtype=bool)
         shift = new_vel[:, 0] * dt
         # pymunk's swept cast where the robot's path comes within reach of an obstacle (no hit elsewhere); a

@@ -21,7 +21,8 @@ from scipy.spatial import ConvexHull
 from crowdsim.compiled import compiled
 
 #: distance (m) beyond touching at which pymunk is still asked: twice pymunk's collision slop as the
-#: world sets it (1e-3 m), so that no contact pymunk could report is skipped
+#: world sets it (1e-3 m), so that no contact pymunk could report is skipped. Read at every step: ``math.inf``
+#: hands every world to pymunk on every step (the reference the tests and ``bench_env.py`` compare with)
 PROXIMITY_MARGIN = 2e-3
 
 

@@ -24,7 +24,8 @@ from __future__ import annotations
 import numpy as np
 import pymunk
 
-from crowdsim.proximity import PROXIMITY_MARGIN, discs_near, obstacle_outlines, path_near
+from crowdsim import proximity
+from crowdsim.proximity import discs_near, obstacle_outlines, path_near
 
 AGENT_TYPE = 1
 OBSTACLE_TYPE = 2
@@ -167,7 +168,7 @@ class World:
         return self.positions
 
     def _within_reach(self, positions: np.ndarray) -> bool:
-        return discs_near(positions, self._radii_array, *self._outlines, PROXIMITY_MARGIN)
+        return discs_near(positions, self._radii_array, *self._outlines, proximity.PROXIMITY_MARGIN)
 
     def advance(self, velocities: np.ndarray) -> None:
         """The step of a world without obstacles: ``p <- p + v dt`` on the positions (what pymunk computes
@@ -193,7 +194,9 @@ class World:
             return False
         sx, sy = self.positions[index].tolist()
         dx, dy = float(displacement[0]), float(displacement[1])
-        if not path_near(sx, sy, sx + dx, sy + dy, self.radii[index], *self._outlines, PROXIMITY_MARGIN):
+        if not path_near(
+            sx, sy, sx + dx, sy + dy, self.radii[index], *self._outlines, proximity.PROXIMITY_MARGIN
+        ):
             return False
         start = self.bodies[index].position
         end = (start[0] + float(displacement[0]), start[1] + float(displacement[1]))
