@@ -78,3 +78,13 @@ def test_the_digest_covers_every_source_file(tmp_path, monkeypatch):
 def test_cache_is_not_an_option():
     with pytest.raises(TypeError, match="always caches"):
         compiled(cache=False)(lambda x: x)
+
+
+def test_without_numbas_cache_classes_kernels_still_compile_and_cache(monkeypatch):
+    assert PackageFunctionCache is not None  # this numba has them
+    monkeypatch.setattr(compiled_module, "PackageFunctionCache", None)
+    compiled_module._warn_plain_cache.cache_clear()
+    with pytest.warns(RuntimeWarning, match="cached by numba alone"):
+        kernel = compiled(lambda x: x + 1.0)
+    assert kernel(1.0) == 2.0
+    compiled_module._warn_plain_cache.cache_clear()

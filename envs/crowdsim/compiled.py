@@ -17,12 +17,13 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numba
 from numba import njit
-from numba.core.caching import CompileResultCacheImpl, FunctionCache
 
 PACKAGE_ROOT = Path(__file__).resolve().parent
 
@@ -44,17 +45,24 @@ class _PackageStamp:
         return super().get_source_stamp(), source_digest()
 
 
-class _PackageCacheImpl(CompileResultCacheImpl):
-    # numba's locators, in numba's order, each with the package's stamp
-    _locator_classes = [
-        type(cls.__name__, (_PackageStamp, cls), {}) for cls in CompileResultCacheImpl._locator_classes
-    ]
+def _package_function_cache() -> type | None:
+    """numba's on-disk function cache with the package's stamp, or None where this numba lacks the classes it
+    extends (``numba.core.caching``'s cache implementation and locators: stable for years, but not public)."""
+    try:
+        from numba.core.caching import CompileResultCacheImpl, FunctionCache
+
+        locators = [
+            type(cls.__name__, (_PackageStamp, cls), {}) for cls in CompileResultCacheImpl._locator_classes
+        ]
+    except (ImportError, AttributeError, TypeError):
+        return None
+    impl = type("_PackageCacheImpl", (CompileResultCacheImpl,), {"_locator_classes": locators})
+    doc = "numba's on-disk function cache, stale when the function's file or any other file of the package changes."
+    return type("PackageFunctionCache", (FunctionCache,), {"_impl_class": impl, "__doc__": doc})
 
 
-class PackageFunctionCache(FunctionCache):
-    """numba's on-disk function cache, stale when the function's file or any other file of the package changes."""
-
-    _impl_class = _PackageCacheImpl
+#: None where numba's cache internals are not there (then kernels are cached by numba alone, with a warning)
+PackageFunctionCache = _package_function_cache()
 
 
 def compiled(function: Callable | None = None, /, **options: Any):
@@ -67,6 +75,20 @@ def compiled(function: Callable | None = None, /, **options: Any):
         return functools.partial(compiled, **options)
     if "cache" in options:
         raise TypeError("compiled() always caches on disk; do not pass cache=")
+    if PackageFunctionCache is None:
+        _warn_plain_cache()
+        return njit(cache=True, **options)(function)
     dispatcher = njit(**options)(function)
     dispatcher._cache = PackageFunctionCache(dispatcher.py_func)  # what njit(cache=True) does, our stamp
     return dispatcher
+
+
+@functools.cache
+def _warn_plain_cache() -> None:
+    warnings.warn(
+        f"numba {numba.__version__} lacks the cache classes crowdsim.compiled extends: kernels are cached by numba "
+        "alone, which can keep a stale copy of a changed file's kernel inside another file's; delete crowdsim's "
+        "__pycache__ folders after changing or upgrading the package",
+        RuntimeWarning,
+        stacklevel=3,
+    )
