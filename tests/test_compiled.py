@@ -58,6 +58,9 @@ def test_a_change_elsewhere_in_the_package_makes_the_cache_stale(tmp_path, monke
     monkeypatch.setattr(compiled_module, "source_digest", lambda: "another version of the package")
     assert hits_and_misses() == (0, 1)  # the stored code belongs to other sources: compiled again
     assert hits_and_misses() == (1, 0)
+    monkeypatch.setattr(compiled_module, "compile_settings", lambda: (1, "default"))
+    assert hits_and_misses() == (0, 1)  # compiled under other thread settings: compiled again
+    assert hits_and_misses() == (1, 0)
 
 
 def test_the_digest_covers_every_source_file(tmp_path, monkeypatch):
@@ -88,3 +91,39 @@ def test_without_numbas_cache_classes_kernels_still_compile_and_cache(monkeypatc
         kernel = compiled(lambda x: x + 1.0)
     assert kernel(1.0) == 2.0
     compiled_module._warn_plain_cache.cache_clear()
+
+
+_ONE_THREAD_BATCH = """
+import numpy as np
+from crowdsim import CrowdNavVectorEnv, ORCAPolicy
+obs = CrowdNavVectorEnv(400).reset(seed=1000)[0]
+ORCAPolicy().predict(obs)  # 2400 agents: the batch kernel, parallel code, compiled on one thread
+"""
+_ENV_STEP = """
+import numpy as np
+from crowdsim import CrowdNavEnv
+env = CrowdNavEnv()
+env.reset(seed=1001)
+env.step(np.array([1.0, 0.0]))
+print("stepped")
+"""
+
+
+@pytest.mark.slow
+def test_kernels_cached_under_another_thread_count_are_not_loaded(tmp_path):
+    """The crash this guards against, end to end in fresh processes sharing one cache folder: a parallel
+    kernel cached by a NUMBA_NUM_THREADS=1 process, linked into the env's step by a two-thread process, used
+    to segfault the next two-thread process."""
+    import os
+    import subprocess
+
+    def run(code, threads):
+        env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path), "NUMBA_NUM_THREADS": str(threads)}
+        return subprocess.run(
+            [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600
+        )
+
+    assert run(_ONE_THREAD_BATCH, 1).returncode == 0
+    for _ in range(2):
+        done = run(_ENV_STEP, 2)
+        assert done.returncode == 0 and "stepped" in done.stdout, done.stderr[-2000:]

@@ -1,5 +1,5 @@
 """How crowdsim's numba kernels are compiled: ``@compiled``, numba's ``njit`` cached on disk, with a cache
-that goes stale whenever any source file of the package changes.
+that goes stale whenever any source file of the package changes, or numba's thread settings do.
 
 numba invalidates a cached function when *its own* source file changes, but not when a function it calls
 from another file does (numba issue #6845): the cache keeps the old callee's machine code linked in. After a
@@ -8,6 +8,12 @@ step would keep running the old ORCA code -- a wrong answer without a word, or a
 an array the two share has changed (both seen here). So every kernel's cache stamp is numba's own (its
 file's hash) *and* a digest of every ``.py`` file of the package: any change recompiles the package's
 kernels once, in the first process that calls them, and later processes load them again.
+
+The stamp also holds the thread count the process started with (``NUMBA_NUM_THREADS``) and the threading
+layer asked for: a parallel kernel cached by a ``NUMBA_NUM_THREADS=1`` process, then linked into a kernel by a
+two-thread process, crashed the next two-thread process that loaded that kernel (seen here; numba keys its
+cache by neither). A process started with other settings recompiles instead. ``numba.set_num_threads`` at
+run time changes nothing here.
 
 The cache files stay where numba puts them (``__pycache__`` beside the sources, ``$NUMBA_CACHE_DIR``, or the
 user-wide cache when the package folder is read-only), with numba's names.
@@ -38,11 +44,19 @@ def source_digest() -> str:
     return digest.hexdigest()
 
 
-class _PackageStamp:
-    """A numba cache locator's source stamp extended by :func:`source_digest`."""
+def compile_settings() -> tuple[int, str]:
+    """The numba settings that compiled code depends on beyond its sources: the thread count the process
+    started with (``NUMBA_NUM_THREADS``) and the threading layer asked for. A parallel kernel compiled and
+    cached under one thread count segfaults here when a process started with another loads a kernel that
+    calls it (numba keys its cache by neither)."""
+    return numba.config.NUMBA_NUM_THREADS, str(numba.config.THREADING_LAYER)
 
-    def get_source_stamp(self) -> tuple[Any, str]:
-        return super().get_source_stamp(), source_digest()
+
+class _PackageStamp:
+    """A numba cache locator's source stamp extended by :func:`source_digest` and :func:`compile_settings`."""
+
+    def get_source_stamp(self) -> tuple[Any, str, tuple[int, str]]:
+        return super().get_source_stamp(), source_digest(), compile_settings()
 
 
 def _package_function_cache() -> type | None:
