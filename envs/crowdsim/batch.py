@@ -198,7 +198,7 @@ class CrowdBatch:
         self._orca_k_max = min(max_neighbors, n_agents - 1)
         self._orca_obstacles = orca.obstacle_arrays(self.orca_obstacles)
         # the step's proximity checks (crowdsim.proximity): pymunk only where an agent comes near an obstacle
-        self._outlines = obstacle_outlines(self.polygons)
+        self._outlines = obstacle_outlines(self.polygons) if self.polygons else None  # as World.outlines
         self._contact_totals = np.zeros(num_envs, dtype=np.int64)  # each episode's obstacle contacts so far
         self._own_map = np.zeros(num_envs, dtype=bool)  # layouts with other obstacles than the scenario's
         self._n_agents = num_envs * n_agents  # of the batch, for orca.agent.threads_for
@@ -231,7 +231,7 @@ class CrowdBatch:
             self.positions[index], self.radii[index], layout.obstacles, self.config.time_step
         )
         self._contact_totals[index] = 0
-        self._own_map[index] = obstacle_outlines(layout.obstacles) is not self._outlines  # cached per map
+        self._own_map[index] = self.worlds[index].outlines is not self._outlines  # one object per map
 
     def observe(self, indices: np.ndarray | slice = slice(None)) -> dict[str, np.ndarray]:
         return build_observation(

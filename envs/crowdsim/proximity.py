@@ -19,6 +19,7 @@ import numpy as np
 from scipy.spatial import ConvexHull
 
 from crowdsim.compiled import compiled
+from crowdsim.orca.geometry import left_of
 
 #: distance (m) beyond touching at which pymunk is still asked: twice pymunk's collision slop as the
 #: world sets it (1e-3 m), so that no contact pymunk could report is skipped. Read at every step: ``math.inf``
@@ -73,15 +74,10 @@ def _point_segment_sq(px, py, ax, ay, bx, by) -> float:
 
 
 @compiled(inline="always")
-def _side(ax, ay, bx, by, px, py) -> float:
-    return (bx - ax) * (py - ay) - (by - ay) * (px - ax)
-
-
-@compiled(inline="always")
 def _segments_sq(ax, ay, bx, by, cx, cy, dx, dy) -> float:
     """Squared distance between segments a-b and c-d (0 where they cross)."""
-    s1, s2 = _side(ax, ay, bx, by, cx, cy), _side(ax, ay, bx, by, dx, dy)
-    s3, s4 = _side(cx, cy, dx, dy, ax, ay), _side(cx, cy, dx, dy, bx, by)
+    s1, s2 = left_of(ax, ay, bx, by, cx, cy), left_of(ax, ay, bx, by, dx, dy)
+    s3, s4 = left_of(cx, cy, dx, dy, ax, ay), left_of(cx, cy, dx, dy, bx, by)
     if ((s1 > 0.0 and s2 < 0.0) or (s1 < 0.0 and s2 > 0.0)) and (
         (s3 > 0.0 and s4 < 0.0) or (s3 < 0.0 and s4 > 0.0)
     ):
@@ -99,7 +95,7 @@ def _inside_a_hull(px, py, vertices, offsets) -> bool:
         inside = True
         for k in range(lo, hi):
             n = k + 1 if k + 1 < hi else lo
-            if _side(vertices[k, 0], vertices[k, 1], vertices[n, 0], vertices[n, 1], px, py) < 0.0:
+            if left_of(vertices[k, 0], vertices[k, 1], vertices[n, 0], vertices[n, 1], px, py) < 0.0:
                 inside = False
                 break
         if inside:

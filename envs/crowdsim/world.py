@@ -136,6 +136,12 @@ class World:
         arbiter.process_collision = False  # kinematic bodies: we only want the event, not a response
 
     @property
+    def outlines(self) -> proximity.ObstacleOutlines | None:
+        """The obstacles as the proximity check reads them (:func:`crowdsim.proximity.obstacle_outlines`, one
+        object per map), None without obstacles."""
+        return self._outlines
+
+    @property
     def engaged(self) -> bool:
         """Whether pymunk stepped last with an agent within reach of an obstacle (its next step is pymunk's
         too). A world neither engaged nor within reach after a step moves by ``p <- p + v dt`` alone, which a
