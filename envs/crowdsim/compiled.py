@@ -71,7 +71,7 @@ def _package_function_cache() -> type | None:
     except (ImportError, AttributeError, TypeError):
         return None
     impl = type("_PackageCacheImpl", (CompileResultCacheImpl,), {"_locator_classes": locators})
-    doc = "numba's on-disk function cache, stale when the function's file or any other file of the package changes."
+    doc = "numba's on-disk function cache, stale when any file of the package or numba's thread settings change."
     return type("PackageFunctionCache", (FunctionCache,), {"_impl_class": impl, "__doc__": doc})
 
 

@@ -16,7 +16,6 @@ import functools
 from typing import NamedTuple
 
 import numpy as np
-from scipy.spatial import ConvexHull
 
 from crowdsim.compiled import compiled
 from crowdsim.orca.geometry import left_of
@@ -44,6 +43,8 @@ def obstacle_outlines(polygons: list[np.ndarray]) -> ObstacleOutlines:
 @functools.lru_cache(maxsize=64)
 def _outlines(key: tuple) -> ObstacleOutlines:
     # scenarios reuse one map for every episode: computed once per map
+    from scipy.spatial import ConvexHull  # here: importing crowdsim need not load scipy.spatial
+
     edges, vertices, offsets = [], [], [0]
     for data, count in key:
         polygon = np.frombuffer(data, dtype=np.float64).reshape(count, 2)
