@@ -1,10 +1,13 @@
 import numpy as np
 import pytest
 
+from crowdsim import placement
 from crowdsim.scenarios import (
     AgentSpec,
     CircleCrossing,
     Corridor,
+    Layout,
+    LayoutBatch,
     PillarCrossing,
     SquareCrossing,
     make_scenario,
@@ -149,3 +152,75 @@ def test_a_subclass_with_its_own_placement_keeps_it():
     b = scenario.generate(np.random.RandomState(3), 5, ROBOT, HUMAN, draw_ahead=True)
     np.testing.assert_array_equal(a.human_starts, b.human_starts)
     assert not scenario._compiled() and CircleCrossing()._compiled() and PillarCrossing()._compiled()
+
+
+def test_draw_streams_are_randomstate_streams():
+    seeds = np.array([0, 1, 1000, 2**31 - 2, 2**32 - 1, 123456789])
+    draws = placement.draw_streams(seeds, 300)
+    for seed, row in zip(seeds, draws, strict=True):
+        np.testing.assert_array_equal(row, np.random.RandomState(int(seed)).random_sample(300))
+
+
+class _OwnGenerate(CircleCrossing):
+    """A user scenario whose generate() is its own: generate_many must call it."""
+
+    def generate(self, rng, n_humans, robot, human, randomize_attributes=False, *, draw_ahead=False):
+        layout = super().generate(rng, n_humans, robot, human, randomize_attributes)
+        layout.human_starts = layout.human_starts + 0.25
+        layout.obstacles = [np.array([[0.0, 0.0], [1.0, 0.0]])]
+        return layout
+
+
+def _case_by_case(scenario, seeds, n, randomize):
+    layouts = [scenario.generate(np.random.RandomState(s), n, ROBOT, HUMAN, randomize) for s in seeds]
+    return LayoutBatch.stack(layouts)
+
+
+@pytest.mark.parametrize(
+    "scenario",
+    [CircleCrossing(), SquareCrossing(), PillarCrossing(), Corridor(), CircleCrossing(3.0), _OwnPlacement(),
+     _OwnGenerate()],
+    ids=repr,
+)  # fmt: skip
+@pytest.mark.parametrize("n, randomize", [(5, False), (5, True), (10, True)])
+def test_generate_many_equals_generate_case_by_case(scenario, n, randomize, monkeypatch):
+    # many cases drawn together (one compiled draw and one placement call) give each case's layout bit for bit
+    seeds = np.array(
+        [s for s in range(1000, 1150) if not isinstance(_drawn(scenario, s, n, randomize, False), str)]
+    )
+    assert len(seeds) > 50  # crowds that fit (a batch with one that does not raises, as generate() does)
+    one_case, draw_streams = [], placement.draw_streams
+    monkeypatch.setattr(
+        scenario,
+        "generate",
+        lambda *a, generate=scenario.generate, **k: one_case.append(1) or generate(*a, **k),
+    )
+    monkeypatch.setattr(
+        placement, "draw_streams", lambda seeds, count: draws.append(len(seeds)) or draw_streams(seeds, count)
+    )
+    draws: list[int] = []
+    together = scenario.generate_many(seeds, n, ROBOT, HUMAN, randomize)
+    monkeypatch.undo()
+    expected = _case_by_case(scenario, seeds, n, randomize)
+    for name in ("starts", "goals", "radii", "v_prefs"):
+        np.testing.assert_array_equal(getattr(together, name), getattr(expected, name), err_msg=name)
+    for got, want in zip(together.obstacles, expected.obstacles, strict=True):
+        assert len(got) == len(want) and all(np.array_equal(a, b) for a, b in zip(got, want, strict=True))
+    layout = together.layout(7)
+    assert isinstance(layout, Layout) and layout.n_humans == n
+    np.testing.assert_array_equal(layout.human_starts, expected.starts[7, 1:])
+    if isinstance(scenario, (_OwnPlacement, _OwnGenerate)):
+        assert len(one_case) == len(seeds) and not draws  # their own placement or generate, case by case
+    else:
+        assert not one_case and draws[0] == len(seeds)  # all cases drawn together
+        if isinstance(scenario, CircleCrossing) and scenario.circle_radius == 3.0 and n == 10:
+            assert len(draws) > 1 and draws[-1] < len(seeds)  # crowded: cases drawn again, longer
+
+
+def test_generate_many_refuses_what_randomstate_refuses():
+    with pytest.raises(ValueError):
+        CircleCrossing().generate_many([1000, -1], 5, ROBOT, HUMAN)
+    with pytest.raises(ValueError, match="could not place human"):
+        CircleCrossing(circle_radius=1.0).generate_many([0, 1], 40, ROBOT, HUMAN)
+    with pytest.raises(ValueError, match="as many humans"):
+        LayoutBatch.stack([_layout(CircleCrossing(), 0, n=3), _layout(CircleCrossing(), 0, n=4)])

@@ -99,3 +99,37 @@ def test_autoreset_infos_are_what_gymnasiums_add_info_builds():
     for key, value in expected.items():
         np.testing.assert_array_equal(infos[key], value, err_msg=key)
         assert infos[key].dtype == value.dtype, key
+
+
+def test_reset_infos_are_what_gymnasiums_add_info_builds():
+    venv = CrowdNavVectorEnv(5)
+    _, infos = venv.reset(seed=[7, None, 9, None, 11])
+    assert list(venv.case_seeds[[0, 2, 4]]) == [7, 9, 11]
+    expected: dict = {}
+    for i in range(5):
+        expected = venv._add_info(expected, {"case_seed": int(venv.case_seeds[i]), "time": 0.0}, i)
+    assert infos.keys() == expected.keys()
+    for key, value in expected.items():
+        np.testing.assert_array_equal(infos[key], value, err_msg=key)
+        assert infos[key].dtype == value.dtype, key
+
+
+def test_a_batch_builds_an_obstacle_free_world_when_asked_for_it():
+    venv = CrowdNavVectorEnv(3)
+    venv.reset(seed=0)
+    assert all(world is None for world in venv.sim.worlds)  # the obstacle-free step needs none
+    world = venv.sim.world(1)
+    assert world is venv.sim.world(1) and np.shares_memory(world.positions, venv.sim.positions[1])
+    assert not world.obstacle_shapes and world.radii == venv.sim.radii[1].tolist()
+    venv.step(np.zeros((3, 2)))
+    np.testing.assert_array_equal(world.positions, venv.sim.positions[1])  # a view of the batch's state
+    pillar = CrowdNavVectorEnv(2, "pillar_crossing")
+    pillar.reset(seed=0)
+    assert all(world is not None for world in pillar.sim.worlds)  # its step casts against the pillar
+    env = CrowdNavEnv()
+    env.reset(seed=3)
+    first = env.world
+    env.reset(seed=4)
+    assert env.world is not first and env.world is env.world
+    with pytest.raises(RuntimeError, match="not been reset"):
+        CrowdNavVectorEnv(2).sim.world(0)

@@ -32,7 +32,7 @@ from crowdsim.orca.agent import new_velocities, threads_for
 from crowdsim.outcomes import COLLISION, OUTCOMES, RUNNING, SUCCESS, TIMEOUT, judge_step
 from crowdsim.policies import ORCA_RADIUS_PADDING
 from crowdsim.proximity import obstacle_outlines, paths_near, rows_near
-from crowdsim.scenarios import DISCOMFORT_DIST, AgentSpec, Layout, Scenario
+from crowdsim.scenarios import DISCOMFORT_DIST, AgentSpec, Layout, LayoutBatch, Scenario
 from crowdsim.world import World
 
 REWARD_MODES = ("crowdnav", "paper")
@@ -180,7 +180,7 @@ class CrowdBatch:
         self.v_prefs = np.zeros((num_envs, n_agents))
         self.time = np.zeros(num_envs)
         self.worlds: list[World | None] = [None] * num_envs
-        self.layouts: list[Layout | None] = [None] * num_envs
+        self._layouts: list[tuple[LayoutBatch, int] | None] = [None] * num_envs  # see layout()
         # the robot is agent 0; humans skip it in their ORCA when it is invisible
         self.visible = np.ones((num_envs, n_agents), dtype=bool)
         self.visible[:, 0] = config.robot_visible
@@ -206,32 +206,60 @@ class CrowdBatch:
     # -- episodes -----------------------------------------------------------------------------------------
     def generate(self, case_seed: int) -> Layout:
         """The layout of the episode with this seed (CrowdNav test case i has seed 1000 + i)."""
+        return self.generate_many([case_seed]).layout(0)
+
+    def generate_many(self, case_seeds) -> LayoutBatch:
+        """The layouts of these episodes, drawn together (see :meth:`Scenario.generate_many`)."""
         cfg = self.config
-        self._case_rng.seed(case_seed)  # reseeding equals a new RandomState(case_seed), 60x cheaper
-        return cfg.scenario.generate(
-            self._case_rng, cfg.human_num, cfg.robot, cfg.human, cfg.randomize_attributes, draw_ahead=True
+        return cfg.scenario.generate_many(
+            case_seeds, cfg.human_num, cfg.robot, cfg.human, cfg.randomize_attributes, self._case_rng
         )
 
     def reset_env(self, index: int, layout: Layout) -> None:
-        if layout.n_humans != self.config.human_num:
-            raise ValueError(f"layout has {layout.n_humans} humans, the env expects {self.config.human_num}")
-        self.positions[index, 0] = layout.robot_start
-        self.positions[index, 1:] = layout.human_starts
-        self.velocities[index] = 0.0
-        self.goals[index, 0] = layout.robot_goal
-        self.goals[index, 1:] = layout.human_goals
-        self.radii[index, 0] = layout.robot_radius
-        self.radii[index, 1:] = layout.human_radii
-        self.v_prefs[index, 0] = layout.robot_v_pref
-        self.v_prefs[index, 1:] = layout.human_v_prefs
-        self.orca_radii[index] = self.radii[index] + ORCA_RADIUS_PADDING + self.config.human_orca.safety_space
-        self.time[index] = 0.0
-        self.layouts[index] = layout
-        self.worlds[index] = World(
-            self.positions[index], self.radii[index], layout.obstacles, self.config.time_step
-        )
-        self._contact_totals[index] = 0
-        self._own_map[index] = self.worlds[index].outlines is not self._outlines  # one object per map
+        """Start env ``index``'s episode from ``layout``."""
+        self.reset_envs([index], LayoutBatch.stack([layout]))
+
+    def reset_envs(self, indices, layouts: LayoutBatch) -> None:
+        """Start the episodes of envs ``indices`` from ``layouts`` (one each, in order), one write per array."""
+        rows = np.asarray(indices, dtype=np.int64).reshape(-1)
+        if len(rows) != len(layouts):
+            raise ValueError(f"{len(rows)} envs to reset with {len(layouts)} layouts")
+        if layouts.n_humans != self.config.human_num:
+            raise ValueError(f"layout has {layouts.n_humans} humans, the env expects {self.config.human_num}")
+        self.positions[rows] = layouts.starts
+        self.velocities[rows] = 0.0
+        self.goals[rows] = layouts.goals
+        self.radii[rows] = layouts.radii
+        self.v_prefs[rows] = layouts.v_prefs
+        self.orca_radii[rows] = layouts.radii + ORCA_RADIUS_PADDING + self.config.human_orca.safety_space
+        self.time[rows] = 0.0
+        self._contact_totals[rows] = 0
+        self._own_map[rows] = False
+        for i, index in enumerate(rows.tolist()):
+            self._layouts[index] = (layouts, i)  # a Layout when asked for (layout())
+            self.worlds[index] = None
+            if self._outlines is not None or layouts.obstacles[i]:
+                # a map the step needs: pymunk's world now (an obstacle-free one waits for world())
+                world = self.world(index)
+                self._own_map[index] = world.outlines is not self._outlines  # one object per map
+
+    def layout(self, index: int) -> Layout:
+        """The layout env ``index``'s episode started from (views of the arrays it was reset with)."""
+        start = self._layouts[index]
+        if start is None:
+            raise RuntimeError(f"env {index} has not been reset")
+        layouts, i = start
+        return layouts.layout(i)
+
+    def world(self, index: int) -> World:
+        """Env ``index``'s :class:`~crowdsim.world.World` (pymunk's bodies, contacts and casts), built when first
+        asked for: an obstacle-free batch steps without it."""
+        world = self.worlds[index]
+        if world is None:
+            obstacles = self.layout(index).obstacles
+            world = World(self.positions[index], self.radii[index], obstacles, self.config.time_step)
+            self.worlds[index] = world
+        return world
 
     def observe(self, indices: np.ndarray | slice = slice(None)) -> dict[str, np.ndarray]:
         return build_observation(

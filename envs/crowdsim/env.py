@@ -168,7 +168,7 @@ class CrowdNavEnv(gym.Env):
     @property
     def world(self):
         """The pymunk :class:`~crowdsim.world.World` of the current episode."""
-        return self.sim.worlds[0]
+        return self.sim.world(0)
 
     def render(self):
         if self.render_mode is None:

@@ -141,3 +141,67 @@ def place_corridor(draws, starts, goals, radii, v_prefs, n, randomize, width, le
                 goals[k + 1, 0], goals[k + 1, 1] = x1, y1
                 break
     return cursor
+
+
+@compiled
+def place_circle_rows(
+    draws, cos_draws, sin_draws, starts, goals, radii, v_prefs, used, n, randomize, circle, discomfort, tries
+):
+    """:func:`place_circle` on every row of the (k, m) ``draws`` and (k, 1 + n, ...) arrays; ``used[i]`` is
+    row i's answer. One call for many cases (the per-case call costs more than the placement)."""
+    for i in range(len(draws)):
+        used[i] = place_circle(
+            draws[i], cos_draws[i], sin_draws[i], starts[i], goals[i], radii[i], v_prefs[i], n, randomize,
+            circle, discomfort, tries,
+        )  # fmt: skip
+
+
+@compiled
+def place_square_rows(draws, starts, goals, radii, v_prefs, used, n, randomize, width, discomfort, tries):
+    """:func:`place_square` on every row (see :func:`place_circle_rows`)."""
+    for i in range(len(draws)):
+        used[i] = place_square(
+            draws[i], starts[i], goals[i], radii[i], v_prefs[i], n, randomize, width, discomfort, tries
+        )
+
+
+@compiled
+def place_corridor_rows(
+    draws, starts, goals, radii, v_prefs, used, n, randomize, width, length, discomfort, tries
+):
+    """:func:`place_corridor` on every row (see :func:`place_circle_rows`)."""
+    for i in range(len(draws)):
+        used[i] = place_corridor(
+            draws[i],
+            starts[i],
+            goals[i],
+            radii[i],
+            v_prefs[i],
+            n,
+            randomize,
+            width,
+            length,
+            discomfort,
+            tries,
+        )
+
+
+#: case seeds numpy's ``RandomState(seed)`` accepts, and so :func:`draw_streams`
+SEED_LIMIT = 2**32
+
+
+@compiled
+def draw_streams(seeds, count):
+    """(k, count) array: row i holds the first ``count`` values of ``RandomState(seeds[i]).random_sample()``.
+
+    numba's ``np.random`` is numpy's legacy MT19937, seeded and drawn as ``RandomState`` does (a test holds
+    the two equal), so the layouts of many cases are drawn in one call instead of one reseed and one draw
+    call each. It reseeds numba's own generator of the calling thread; nothing else in crowdsim draws from it.
+    Seeds must lie in ``[0, SEED_LIMIT)``, as ``RandomState`` requires (the caller checks).
+    """
+    out = np.empty((len(seeds), count))
+    for i in range(len(seeds)):
+        np.random.seed(seeds[i])  # noqa: NPY002 (numba's legacy generator is the point)
+        for j in range(count):
+            out[i, j] = np.random.random()  # noqa: NPY002
+    return out

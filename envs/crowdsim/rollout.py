@@ -160,7 +160,7 @@ def _run_chunk(act: PolicyFn, seeds: list[int], config, on_step, record: bool, b
     episodes = []
     for b, seed in enumerate(seeds):
         t = end_step[b]
-        layout = sim.layouts[b]
+        layout = sim.layout(b)
         episode_extras = {
             key: np.array([e[key][b] for e in extras[:t]]) for key in (extras[0] if extras else {})
         }

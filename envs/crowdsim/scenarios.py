@@ -9,6 +9,7 @@ same pattern and add static obstacles, which the paper's method never saw.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -46,6 +47,63 @@ class Layout:
     @property
     def n_humans(self) -> int:
         return len(self.human_starts)
+
+
+@dataclass
+class LayoutBatch:
+    """Several episodes' initial conditions as stacked arrays, the robot in row 0 of each episode (the layout
+    of a batch's state arrays, so a batch resets many episodes with one write per array).
+
+    :meth:`layout` gives episode ``i`` as a :class:`Layout` whose arrays are views of these.
+    """
+
+    starts: np.ndarray  # (k, 1 + n, 2) robot start, then the humans'
+    goals: np.ndarray  # (k, 1 + n, 2)
+    radii: np.ndarray  # (k, 1 + n)
+    v_prefs: np.ndarray  # (k, 1 + n)
+    obstacles: list[list[np.ndarray]]  # each episode's map (generated episodes share the scenario's list)
+
+    def __len__(self) -> int:
+        return len(self.starts)
+
+    @property
+    def n_humans(self) -> int:
+        return self.starts.shape[1] - 1
+
+    def layout(self, i: int) -> Layout:
+        return Layout(
+            robot_start=self.starts[i, 0],
+            robot_goal=self.goals[i, 0],
+            robot_radius=float(self.radii[i, 0]),
+            robot_v_pref=float(self.v_prefs[i, 0]),
+            human_starts=self.starts[i, 1:],
+            human_goals=self.goals[i, 1:],
+            human_radii=self.radii[i, 1:],
+            human_v_prefs=self.v_prefs[i, 1:],
+            obstacles=self.obstacles[i],
+        )
+
+    @classmethod
+    def stack(cls, layouts: Sequence[Layout]) -> LayoutBatch:
+        """The batch of ``layouts``, which must hold as many humans each."""
+        counts = {layout.n_humans for layout in layouts}
+        if len(counts) != 1:
+            raise ValueError(f"layouts of a batch must hold as many humans each, got {sorted(counts)}")
+        return cls(
+            starts=np.array(
+                [np.vstack([lay.robot_start, lay.human_starts]) for lay in layouts], dtype=np.float64
+            ),
+            goals=np.array(
+                [np.vstack([lay.robot_goal, lay.human_goals]) for lay in layouts], dtype=np.float64
+            ),
+            radii=np.array(
+                [np.hstack([lay.robot_radius, lay.human_radii]) for lay in layouts], dtype=np.float64
+            ),
+            v_prefs=np.array(
+                [np.hstack([lay.robot_v_pref, lay.human_v_prefs]) for lay in layouts], dtype=np.float64
+            ),
+            obstacles=[lay.obstacles for lay in layouts],
+        )
 
 
 class Scenario:
@@ -101,6 +159,68 @@ class Scenario:
             obstacles=self.obstacles(),
         )
 
+    def generate_many(
+        self,
+        case_seeds: Sequence[int] | np.ndarray,
+        n_humans: int,
+        robot: AgentSpec,
+        human: AgentSpec,
+        randomize_attributes: bool = False,
+        rng: np.random.RandomState | None = None,
+    ) -> LayoutBatch:
+        """The layouts of these cases: episode ``i`` is ``generate(RandomState(case_seeds[i]), ...)``'s, bit
+        for bit (CrowdNav test case ``i`` has seed 1000 + i).
+
+        The built-in scenarios draw every case's stream in one compiled call
+        (:func:`crowdsim.placement.draw_streams`) and place all cases' humans in another; the few cases that use
+        up their draws are drawn again, longer. A scenario with its own placement or ``generate`` and a seed
+        ``RandomState`` refuses go through :meth:`generate`, one case at a time (which raises its errors).
+
+        :param rng: a ``RandomState`` to reseed for those cases (saves building one per call).
+        """
+        seeds = np.asarray(case_seeds, dtype=np.int64).reshape(-1)
+        starts = np.empty((len(seeds), 1 + n_humans, 2))
+        goals = np.empty_like(starts)
+        radii = np.full((len(seeds), 1 + n_humans), float(human.radius))
+        v_prefs = np.full((len(seeds), 1 + n_humans), float(human.v_pref))
+        starts[:, 0], goals[:, 0] = (0.0, -self.robot_distance), (0.0, self.robot_distance)
+        radii[:, 0], v_prefs[:, 0] = robot.radius, robot.v_pref
+        if self._drawn_together() and len(seeds) and 0 <= seeds.min() <= seeds.max() < placement.SEED_LIMIT:
+            arrays = (starts, goals, radii, v_prefs)
+            self._place_drawn(seeds, arrays, n_humans, randomize_attributes)
+            return LayoutBatch(*arrays, [self.obstacles()] * len(seeds))  # one map for every case
+        maps: list[list[np.ndarray]] = [[]] * len(seeds)
+        for i in range(len(seeds)):  # a scenario of its own, or a seed RandomState refuses: case by case
+            rng = np.random.RandomState() if rng is None else rng
+            rng.seed(int(seeds[i]))
+            layout = self.generate(rng, n_humans, robot, human, randomize_attributes, draw_ahead=True)
+            starts[i, 0], starts[i, 1:] = layout.robot_start, layout.human_starts
+            goals[i, 0], goals[i, 1:] = layout.robot_goal, layout.human_goals
+            radii[i, 0], radii[i, 1:] = layout.robot_radius, layout.human_radii
+            v_prefs[i, 0], v_prefs[i, 1:] = layout.robot_v_pref, layout.human_v_prefs
+            maps[i] = layout.obstacles
+        return LayoutBatch(starts, goals, radii, v_prefs, maps)
+
+    def _place_drawn(self, seeds: np.ndarray, arrays: tuple, n_humans: int, randomize: bool) -> None:
+        """Place every case's humans into ``arrays`` (starts, goals, radii, v_prefs) from its stream, drawn
+        for all cases at once; cases that use up their draws get twice as many, as :meth:`_humans_compiled`
+        extends its stream, until every case is placed."""
+        count, pending = 8 * n_humans + 8, np.arange(len(seeds))
+        while True:
+            # the first pass writes into the arrays themselves, later ones into the pending rows' copies
+            rows = arrays if len(pending) == len(seeds) else tuple(a[pending] for a in arrays)
+            draws = placement.draw_streams(seeds[pending], count)
+            used = self._place_rows(draws, *rows, n_humans, randomize)
+            if rows is not arrays:
+                for array, part in zip(arrays, rows, strict=True):
+                    array[pending] = part
+            if (used < placement.NEED_MORE).any():
+                raise _impossible(self, placement.IMPOSSIBLE - int(used[used < placement.NEED_MORE][0]))
+            pending = pending[used == placement.NEED_MORE]
+            if not len(pending):
+                return
+            count *= 2
+
     def _humans_python(self, rng, robot_start, robot_goal, n_humans, robot, human, randomize):
         """Human starts, goals, radii and v_prefs, drawn one call at a time (CrowdNav's order)."""
         placed = _Placed(robot_start, robot_goal, robot.radius, n_humans)
@@ -128,14 +248,28 @@ class Scenario:
         raise NotImplementedError
 
     # -- compiled placement (built-in scenarios; a subclass with its own _place_human uses the Python one) --
+    def _drawn_together(self) -> bool:
+        # generate_many replays generate(): a subclass with a generate() of its own keeps it
+        return type(self).generate is Scenario.generate and self._compiled()
+
     def _compiled(self) -> bool:
         # the kernel replays _place_human only where both are defined by the same class
-        owner = next(cls for cls in type(self).__mro__ if "_place_human" in vars(cls))
-        return "_place_compiled" in vars(owner)
+        return "_place_compiled" in vars(_owner(type(self), "_place_human"))
 
     def _place_compiled(self, draws, starts, goals, radii, v_prefs, n_humans, randomize) -> int:
         """Run the compiled placement on ``draws``: draws used, or a ``crowdsim.placement`` code."""
         raise NotImplementedError
+
+    def _place_rows(self, draws, starts, goals, radii, v_prefs, n_humans, randomize) -> np.ndarray:
+        """:meth:`_place_compiled` on every row of (k, ...) arrays: (k,) answers. The built-in scenarios do all
+        rows in one compiled call; a subclass with a ``_place_compiled`` of its own gets this row loop."""
+        return np.array(
+            [
+                self._place_compiled(draws[i], starts[i], goals[i], radii[i], v_prefs[i], n_humans, randomize)
+                for i in range(len(draws))
+            ],
+            dtype=np.int64,
+        )
 
     def _humans_compiled(self, rng, robot_start, robot_goal, n_humans, robot, human, randomize):
         """:meth:`_humans_python`'s arrays from the compiled placement on values drawn ahead from ``rng``."""
@@ -189,6 +323,11 @@ class _Placed:
         return bool((gaps < radius + self._radii[: self._count] + DISCOMFORT_DIST).any())
 
 
+def _owner(cls: type, name: str) -> type:
+    """The class of ``cls``'s MRO that defines ``name``."""
+    return next(base for base in cls.__mro__ if name in vars(base))
+
+
 def _impossible(scenario: Scenario, index: int) -> ValueError:
     return ValueError(
         f"{type(scenario).__name__}: could not place human {index} after {MAX_PLACEMENT_TRIES} draws; "
@@ -234,6 +373,17 @@ class CircleCrossing(Scenario):
             self.circle_radius, DISCOMFORT_DIST, MAX_PLACEMENT_TRIES,
         )  # fmt: skip
 
+    def _place_rows(self, draws, starts, goals, radii, v_prefs, n_humans, randomize) -> np.ndarray:
+        if _owner(type(self), "_place_compiled") is not CircleCrossing:
+            return super()._place_rows(draws, starts, goals, radii, v_prefs, n_humans, randomize)
+        angles = draws * np.pi * 2  # numpy's cos/sin, elementwise: the same values as row by row
+        used = np.empty(len(draws), dtype=np.int64)
+        placement.place_circle_rows(
+            draws, np.cos(angles), np.sin(angles), starts, goals, radii, v_prefs, used, n_humans, randomize,
+            self.circle_radius, DISCOMFORT_DIST, MAX_PLACEMENT_TRIES,
+        )  # fmt: skip
+        return used
+
 
 class SquareCrossing(Scenario):
     """CrowdNav square crossing: humans cross from one side of the y axis to the other.
@@ -273,6 +423,16 @@ class SquareCrossing(Scenario):
             draws, starts, goals, radii, v_prefs, n_humans, randomize,
             self.square_width, DISCOMFORT_DIST, MAX_PLACEMENT_TRIES,
         )  # fmt: skip
+
+    def _place_rows(self, draws, starts, goals, radii, v_prefs, n_humans, randomize) -> np.ndarray:
+        if _owner(type(self), "_place_compiled") is not SquareCrossing:
+            return super()._place_rows(draws, starts, goals, radii, v_prefs, n_humans, randomize)
+        used = np.empty(len(draws), dtype=np.int64)
+        placement.place_square_rows(
+            draws, starts, goals, radii, v_prefs, used, n_humans, randomize,
+            self.square_width, DISCOMFORT_DIST, MAX_PLACEMENT_TRIES,
+        )  # fmt: skip
+        return used
 
 
 def regular_polygon(center: tuple[float, float], radius: float, sides: int) -> np.ndarray:
@@ -373,6 +533,16 @@ class Corridor(Scenario):
             draws, starts, goals, radii, v_prefs, n_humans, randomize,
             self.width, self.length, DISCOMFORT_DIST, MAX_PLACEMENT_TRIES,
         )  # fmt: skip
+
+    def _place_rows(self, draws, starts, goals, radii, v_prefs, n_humans, randomize) -> np.ndarray:
+        if _owner(type(self), "_place_compiled") is not Corridor:
+            return super()._place_rows(draws, starts, goals, radii, v_prefs, n_humans, randomize)
+        used = np.empty(len(draws), dtype=np.int64)
+        placement.place_corridor_rows(
+            draws, starts, goals, radii, v_prefs, used, n_humans, randomize,
+            self.width, self.length, DISCOMFORT_DIST, MAX_PLACEMENT_TRIES,
+        )  # fmt: skip
+        return used
 
 
 SCENARIOS: dict[str, type[Scenario]] = {

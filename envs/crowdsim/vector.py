@@ -56,19 +56,23 @@ class CrowdNavVectorEnv(VectorEnv):
         self._pending_reset = np.zeros(num_envs, dtype=bool)
         self._started = False
 
-    def _reset_slot(self, index: int, seed: int | None, layout=None) -> dict:
-        if seed is not None:
-            self._generators[index], _ = seeding.np_random(int(seed))
-        elif self._generators[index] is None:
-            self._generators[index], _ = seeding.np_random()
-        if layout is None:
-            case_seed = int(seed) if seed is not None else draw_case_seed(self._generators[index])
-            layout = self.sim.generate(case_seed)
-        else:
-            case_seed = -1
-        self.case_seeds[index] = case_seed
-        self.sim.reset_env(index, layout)
-        return {"case_seed": case_seed if case_seed >= 0 else None, "time": 0.0}
+    def _reset_rows(self, rows: np.ndarray, seeds: list[int | None] | None = None) -> np.ndarray:
+        """Start new episodes in sub-envs ``rows``, all in one batch reset; their case seeds.
+
+        A given seed reseeds the sub-env's generator and is the case seed (``reset(seed=...)``); without one the
+        case seed is drawn from the sub-env's generator, as a single env's unseeded ``reset()`` draws it.
+        """
+        case_seeds = np.empty(len(rows), dtype=np.int64)
+        for k, index in enumerate(rows.tolist()):
+            seed = None if seeds is None else seeds[k]
+            if seed is not None:
+                self._generators[index], _ = seeding.np_random(int(seed))
+            elif self._generators[index] is None:
+                self._generators[index], _ = seeding.np_random()
+            case_seeds[k] = int(seed) if seed is not None else draw_case_seed(self._generators[index])
+        self.sim.reset_envs(rows, self.sim.generate_many(case_seeds))
+        self.case_seeds[rows] = case_seeds
+        return case_seeds
 
     def _add_reset_infos(self, infos: dict, rows: np.ndarray, case_seeds: np.ndarray) -> dict:
         """What ``_add_info`` adds for the reset infos ``{"case_seed": s, "time": 0.0}`` of ``rows``, in one go
@@ -93,9 +97,8 @@ class CrowdNavVectorEnv(VectorEnv):
         layout = check_reset_options(options)
         if layout is not None:
             raise ValueError("options['layout'] is for single environments; reset sub-envs individually")
-        infos: dict = {}
-        for i, s in enumerate(seeds):
-            infos = self._add_info(infos, self._reset_slot(i, s), i)
+        rows = np.arange(self.num_envs)
+        infos = self._add_reset_infos({}, rows, self._reset_rows(rows, seeds))
         self._pending_reset[:] = False
         self._started = True
         return self.sim.observe(), infos
@@ -111,15 +114,15 @@ class CrowdNavVectorEnv(VectorEnv):
         infos = result.batched_infos()
         rows = np.flatnonzero(resetting)
         if len(rows):
-            case_seeds = [self._reset_slot(i, None)["case_seed"] for i in rows]
-            infos = self._add_reset_infos(infos, rows, np.asarray(case_seeds, dtype=np.int64))
+            infos = self._add_reset_infos(infos, rows, self._reset_rows(rows))
         done = result.terminated | result.truncated
         if self.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP and done.any():
             final_obs = self.sim.observe()
-            for i in np.flatnonzero(done):
+            ended = np.flatnonzero(done)
+            for i in ended:
                 final = {"final_obs": {k: v[i] for k, v in final_obs.items()}, "final_info": result.info(i)}
                 infos = self._add_info(infos, final, i)
-                self._reset_slot(i, None)
+            self._reset_rows(ended)
             self._pending_reset[:] = False
         else:
             self._pending_reset = done

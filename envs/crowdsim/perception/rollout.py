@@ -109,7 +109,7 @@ class _EpisodeLog:
 
     def episode(self, env: PerceivedCrowd, seed: int) -> Episode:
         base = env.unwrapped
-        layout = base.sim.layouts[0]
+        layout = base.sim.layout(0)
         return Episode(
             case_seed=seed,
             outcome=self.outcome,

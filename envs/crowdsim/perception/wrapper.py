@@ -197,7 +197,7 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
         self._n_humans = sim.positions.shape[1] - 1
         if self._parametric:
             return world, self._track_radius, detector._params, self._sites
-        scene = self._episode_scene(sim.worlds[0])
+        scene = self._episode_scene(sim.world(0))
         draws = (self._scan_block, self._scan_noise, self._scan_width)
         return (world, self._track_radius, scene, detector._params, draws)
 
@@ -215,7 +215,7 @@ class PerceivedCrowd(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
                 self._episode, tracker._table, tracker._n, tracker._next_id, rows, mask, draws
             )
         else:
-            if self._geometry[0] is not self._base.sim.worlds[0]:  # the inner env was reset past us
+            if self._geometry[0] is not self._base.sim.world(0):  # the inner env was reset past us
                 self._episode = self._episode_arguments()
             frame = self._scan_frame
             if frame == self._scan_frames:  # the block is read: draw the next frames' numbers
