@@ -133,3 +133,31 @@ def test_a_batch_builds_an_obstacle_free_world_when_asked_for_it():
     assert env.world is not first and env.world is env.world
     with pytest.raises(RuntimeError, match="not been reset"):
         CrowdNavVectorEnv(2).sim.world(0)
+
+
+@pytest.mark.parametrize("scenario", ["circle_crossing", "pillar_crossing"])
+def test_batched_infos_are_the_per_env_infos_gymnasium_would_add(scenario):
+    # the vector env's infos are built column-wise; they must equal gymnasium's _add_info over each stepped
+    # env's own info dict (StepResult.info), strings and Nones included
+    venv = CrowdNavVectorEnv(24, scenario)
+    obs, _ = venv.reset(seed=1000)
+    rng = np.random.default_rng(3)
+    outcomes = set()
+    for step in range(60):
+        active = rng.random(24) < 0.8
+        actions = np.where(active[:, None], _noisy_orca(obs, rng), 0.0)
+        result = venv.sim.step(actions, active=active)
+        expected: dict = {}
+        for b in np.flatnonzero(active):
+            expected = venv._add_info(expected, result.info(b), b)
+        infos = result.batched_infos()
+        assert infos.keys() == expected.keys()
+        for key, value in expected.items():
+            assert infos[key].dtype == value.dtype, key
+            assert infos[key].tolist() == value.tolist(), key
+        outcomes |= set(infos["outcome"][active]) | set(infos["collision_with"][active])
+        ended = np.flatnonzero(result.terminated | result.truncated)
+        if len(ended):
+            venv.sim.reset_envs(ended, venv.sim.generate_many(rng.integers(0, 10_000, len(ended))))
+        obs = venv.sim.observe()
+    assert {"running", "collision", "human"} <= outcomes  # the run saw collisions

@@ -36,6 +36,12 @@ from crowdsim.scenarios import DISCOMFORT_DIST, AgentSpec, Layout, LayoutBatch, 
 from crowdsim.world import World
 
 REWARD_MODES = ("crowdnav", "paper")
+# StepResult.batched_infos' string columns: OUTCOMES by code, then None for an env that was not stepped
+_OUTCOME_NAMES = np.array([*OUTCOMES, None], dtype=object)
+_NOT_STEPPED = len(OUTCOMES)
+# and what a collision was with: None (not stepped), "" (no collision), "human", "obstacle"
+_COLLIDED_WITH = np.array([None, "", "human", "obstacle"], dtype=object)
+_NOTHING, _HUMAN, _OBSTACLE = 1, 2, 3
 
 
 @dataclass(frozen=True)
@@ -129,15 +135,19 @@ class StepResult:
         mask = self.active
         if not mask.any():
             return {}
-        names = np.array(OUTCOMES, dtype=object)[self.outcome]
         collision = (self.outcome == COLLISION) & mask
-        with_what = np.where(self.hit_human, "human", "obstacle").astype(object)
+        # the two string columns picked from small object tables by code (None where not stepped): an
+        # object-array np.where costs several times as much
+        outcome_code = np.where(mask, self.outcome, _NOT_STEPPED)
+        with_code = np.where(
+            collision, np.where(self.hit_human, _HUMAN, _OBSTACLE), np.where(mask, _NOTHING, 0)
+        )
         values = {
             "is_success": (self.outcome == SUCCESS) & mask,
             "collision": collision,
             "timeout": (self.outcome == TIMEOUT) & mask,
-            "outcome": np.where(mask, names, None),
-            "collision_with": np.where(mask, np.where(collision, with_what, ""), None),
+            "outcome": _OUTCOME_NAMES[outcome_code],
+            "collision_with": _COLLIDED_WITH[with_code],
             "min_dist": np.where(mask, self.min_dist, 0.0),
             "discomfort": self.discomfort & mask,
             "time": np.where(mask, self.time, 0.0),
