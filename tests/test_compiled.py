@@ -127,3 +127,14 @@ def test_kernels_cached_under_another_thread_count_are_not_loaded(tmp_path):
     for _ in range(2):
         done = run(_ENV_STEP, 2)
         assert done.returncode == 0 and "stepped" in done.stdout, done.stderr[-2000:]
+
+
+def test_importing_crowdsim_registers_numbas_threading_layer():
+    """Cached kernels that link in a parallel kernel refer to the threading layer's symbols; a fresh process
+    must have them registered before its first kernel is loaded (else: LLVM's "Symbol not found:
+    allocate_sched", or a segfault, in a single env's first step)."""
+    import subprocess
+
+    code = "import crowdsim, numba.np.ufunc.parallel as p; print(p._is_initialized)"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0 and done.stdout.strip() == "True", done.stderr[-2000:]

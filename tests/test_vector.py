@@ -143,7 +143,7 @@ def test_batched_infos_are_the_per_env_infos_gymnasium_would_add(scenario):
     obs, _ = venv.reset(seed=1000)
     rng = np.random.default_rng(3)
     outcomes = set()
-    for step in range(60):
+    for _ in range(60):
         active = rng.random(24) < 0.8
         actions = np.where(active[:, None], _noisy_orca(obs, rng), 0.0)
         result = venv.sim.step(actions, active=active)

@@ -15,6 +15,13 @@ two-thread process, crashed the next two-thread process that loaded that kernel 
 cache by neither). A process started with other settings recompiles instead. ``numba.set_num_threads`` at
 run time changes nothing here.
 
+Importing this module registers numba's threading layer (``numba.get_num_threads()`` does it). A kernel that
+links in a parallel one (the batch step holds the humans' threaded ORCA kernel as a branch) refers to the
+layer's symbols; numba registers them when it compiles a parallel kernel, not when it loads one from the
+cache, so a process that compiled such a caller against a cached parallel kernel before anything had
+registered them stopped with ``LLVM ERROR: Symbol not found: allocate_sched`` or a segfault (seen here: a
+single env's first step, whose small batch never asks numba for its threads). Registering starts no thread.
+
 The cache files stay where numba puts them (``__pycache__`` beside the sources, ``$NUMBA_CACHE_DIR``, or the
 user-wide cache when the package folder is read-only), with numba's names.
 """
@@ -32,6 +39,7 @@ import numba
 from numba import njit
 
 PACKAGE_ROOT = Path(__file__).resolve().parent
+numba.get_num_threads()  # registers the threading layer's symbols before any kernel is loaded (see above)
 
 
 @functools.cache
