@@ -161,3 +161,53 @@ def test_batched_infos_are_the_per_env_infos_gymnasium_would_add(scenario):
             venv.sim.reset_envs(ended, venv.sim.generate_many(rng.integers(0, 10_000, len(ended))))
         obs = venv.sim.observe()
     assert {"running", "collision", "human"} <= outcomes  # the run saw collisions
+
+
+def test_a_large_batch_steps_and_observes_as_small_batches_do():
+    # 400 envs (2400 agents) take the one-parallel-loop step and observation; 50-env batches the serial ones
+    from crowdsim.batch import CrowdBatch
+    from crowdsim.env import build_config
+    from crowdsim.orca.agent import PARALLEL_MIN_AGENTS
+
+    config = build_config("circle_crossing")
+    large, parts = CrowdBatch(config, 400), [CrowdBatch(config, 50) for _ in range(8)]
+    assert 400 * 6 >= PARALLEL_MIN_AGENTS > 50 * 6
+    seeds = np.arange(1000, 1400)
+    large.reset_envs(np.arange(400), large.generate_many(seeds))
+    for k, part in enumerate(parts):
+        part.reset_envs(np.arange(50), part.generate_many(seeds[50 * k : 50 * (k + 1)]))
+    rng, policy = np.random.default_rng(5), ORCAPolicy()
+    for _ in range(40):
+        observed = large.observe()
+        pieces = [part.observe() for part in parts]
+        for key, value in observed.items():
+            np.testing.assert_array_equal(
+                value, np.concatenate([piece[key] for piece in pieces]), err_msg=key
+            )
+        actions = policy.predict(observed)[0] + rng.normal(0, 0.7, (400, 2))
+        active = rng.random(400) < 0.9
+        actions[~active] = 0.0
+        result = large.step(actions, active=active)
+        results = [
+            part.step(actions[50 * k : 50 * (k + 1)], active=active[50 * k : 50 * (k + 1)])
+            for k, part in enumerate(parts)
+        ]
+        for field in (
+            "rewards",
+            "terminated",
+            "truncated",
+            "outcome",
+            "hit_human",
+            "discomfort",
+            "min_dist",
+            "time",
+            "human_overlaps",
+        ):
+            np.testing.assert_array_equal(
+                getattr(result, field), np.concatenate([getattr(r, field) for r in results]), err_msg=field
+            )
+        for name in ("positions", "velocities", "time"):
+            np.testing.assert_array_equal(
+                getattr(large, name), np.concatenate([getattr(p, name) for p in parts])
+            )
+    assert result.outcome.max() > 0  # some episodes ended on the way (collisions under the noise)

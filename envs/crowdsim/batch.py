@@ -22,14 +22,16 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from crowdsim import orca, proximity
 from crowdsim.actions import check_actions, limit_norm_xy
 from crowdsim.compiled import compiled
 from crowdsim.observation import build_observation, goal_frame
-from crowdsim.orca.agent import new_velocities, threads_for
-from crowdsim.outcomes import COLLISION, OUTCOMES, RUNNING, SUCCESS, TIMEOUT, judge_step
+from crowdsim.orca.agent import PARALLEL_MIN_AGENTS, env_velocities, new_velocities, threads_for, work_buffers
+from crowdsim.orca.geometry import kernel
+from crowdsim.outcomes import COLLISION, OUTCOMES, RUNNING, SUCCESS, TIMEOUT, judge_env, judge_step
 from crowdsim.policies import ORCA_RADIUS_PADDING
 from crowdsim.proximity import obstacle_outlines, paths_near, rows_near
 from crowdsim.scenarios import DISCOMFORT_DIST, AgentSpec, Layout, LayoutBatch, Scenario
@@ -381,45 +383,74 @@ class CrowdBatch:
         }
 
 
+@compiled(inline="always")
+def _preferred(b, positions, goals, humans_update, active, pref, update) -> None:
+    """Env ``b``'s preferred velocities and which of its agents ORCA updates (its humans, when it steps)."""
+    for i in range(positions.shape[1]):
+        # CrowdNav's preferred velocity: the goal vector, normalised only when longer than 1 m
+        dx, dy = goals[b, i, 0] - positions[b, i, 0], goals[b, i, 1] - positions[b, i, 1]
+        dist = math.hypot(dx, dy)
+        if dist > 1.0:
+            dx, dy = dx / max(dist, 1e-12), dy / max(dist, 1e-12)
+        pref[b, i, 0], pref[b, i, 1] = dx, dy
+        update[b, i] = humans_update[b, i] and active[b]
+
+
+@compiled(inline="always")
+def _robot_velocity(b, actions, cos, sin, v_prefs, out) -> None:
+    """Env ``b``'s robot velocity: its action, norm limited to 1, rotated to the world frame."""
+    x, y = limit_norm_xy(actions[b, 0], actions[b, 1])
+    out[b, 0, 0] = (x * cos[b] - y * sin[b]) * v_prefs[b, 0]
+    out[b, 0, 1] = (x * sin[b] + y * cos[b]) * v_prefs[b, 0]
+
+
 @compiled
 def _plan_step(
     actions, cos, sin, positions, velocities, goals, orca_radii, v_prefs, present, visible, humans_update, active,
     obstacles, params, k_max, threads, out,
 ) -> None:  # fmt: skip
     """The step's velocities: robot (agent 0) from its action, humans from ORCA towards their goals."""
-    n_envs, n_agents = positions.shape[:2]
     pref = np.empty_like(positions)
     update = np.empty_like(humans_update)
-    for b in range(n_envs):
-        for i in range(n_agents):
-            # CrowdNav's preferred velocity: the goal vector, normalised only when longer than 1 m
-            dx, dy = goals[b, i, 0] - positions[b, i, 0], goals[b, i, 1] - positions[b, i, 1]
-            dist = math.hypot(dx, dy)
-            if dist > 1.0:
-                dx, dy = dx / max(dist, 1e-12), dy / max(dist, 1e-12)
-            pref[b, i, 0], pref[b, i, 1] = dx, dy
-            update[b, i] = humans_update[b, i] and active[b]
+    for b in range(positions.shape[0]):
+        _preferred(b, positions, goals, humans_update, active, pref, update)
     # neighbours' max speed is irrelevant to an agent's own solve (decentralised == centralised)
     new_velocities(
-        positions,
-        velocities,
-        pref,
-        orca_radii,
-        v_prefs,
-        present,
-        visible,
-        update,
-        obstacles,
-        params,
-        k_max,
-        out,
+        positions, velocities, pref, orca_radii, v_prefs, present, visible, update, obstacles, params, k_max, out,
         threads,
-    )
-    for b in range(n_envs):
-        # the action, norm limited to 1, rotated to the world frame
-        x, y = limit_norm_xy(actions[b, 0], actions[b, 1])
-        out[b, 0, 0] = (x * cos[b] - y * sin[b]) * v_prefs[b, 0]
-        out[b, 0, 1] = (x * sin[b] + y * cos[b]) * v_prefs[b, 0]
+    )  # fmt: skip
+    for b in range(positions.shape[0]):
+        _robot_velocity(b, actions, cos, sin, v_prefs, out)
+
+
+@kernel(parallel=True)
+def _threaded_free_step(
+    actions, cos, sin, positions, velocities, goals, robot_goals, orca_radii, v_prefs, present, visible,
+    humans_update, active, radii, time, obstacles, params, k_max, threads, dt, timeout_at, discomfort_dist,
+    discomfort_factor, scale_by_dt, success_reward, collision_penalty, pref, update, new_vel, no_obstacle,
+    outcome, hit_human, discomfort, min_dist, rewards, overlaps,
+) -> None:  # fmt: skip
+    """:func:`_plan_step` then :func:`~crowdsim.outcomes.judge_step` with the move, done env by env in one
+    parallel loop (one contiguous block of envs per thread, as
+    :func:`~crowdsim.orca.agent.new_velocities` splits a large batch): envs share nothing, so every number is
+    the one the two serial passes give. Every array is an argument of its own and every step inlined: numba's
+    parallel loop lost writes to arrays unpacked from tuples, and would not inline a body of this many arguments."""
+    n_envs = positions.shape[0]
+    n_blocks = min(threads, n_envs)
+    for block in numba.prange(n_blocks):
+        buffers = work_buffers(obstacles[0].shape[0], k_max)
+        for b in range(block * n_envs // n_blocks, (block + 1) * n_envs // n_blocks):
+            _preferred(b, positions, goals, humans_update, active, pref, update)
+            env_velocities(
+                b, positions, velocities, pref, orca_radii, v_prefs, present, visible, update, obstacles, params,
+                buffers, new_vel,
+            )  # fmt: skip
+            _robot_velocity(b, actions, cos, sin, v_prefs, new_vel)
+            judge_env(
+                b, positions, velocities, radii, robot_goals, new_vel, time, active, no_obstacle, dt, timeout_at,
+                discomfort_dist, discomfort_factor, scale_by_dt, success_reward, collision_penalty, True, outcome,
+                hit_human, discomfort, min_dist, rewards, overlaps,
+            )  # fmt: skip
 
 
 @compiled
@@ -430,15 +461,29 @@ def _free_step(
 ):  # fmt: skip
     """A step of a batch without static obstacles: velocities, judgement and the move, in one call; returns
     the fields of a :class:`StepResult` but the obstacle contacts (rewards ... human_overlaps)."""
+    n_envs = positions.shape[0]
     new_vel = np.empty_like(positions)
-    _plan_step(
-        actions, cos, sin, positions, velocities, goals, orca_radii, v_prefs, present, visible, humans_update,
-        active, obstacles, params, k_max, threads, new_vel,
-    )  # fmt: skip
-    rewards, terminated, truncated, outcome, hit_human, discomfort, min_dist, overlaps = _judged(
-        positions, velocities, radii, goals, new_vel, time, active, np.zeros(positions.shape[0], dtype=np.bool_),
-        dt, timeout_at, discomfort_dist, discomfort_factor, scale_by_dt, success_reward, collision_penalty, True,
-    )  # fmt: skip
+    if n_envs * positions.shape[1] >= PARALLEL_MIN_AGENTS:  # the whole step in one parallel loop
+        pref, update = np.empty_like(positions), np.empty_like(humans_update)
+        outcome, hit_human = np.empty(n_envs, dtype=np.int8), np.empty(n_envs, dtype=np.bool_)
+        discomfort, min_dist = np.empty(n_envs, dtype=np.bool_), np.empty(n_envs)
+        rewards, overlaps = np.empty(n_envs), np.empty(n_envs, dtype=np.int64)
+        _threaded_free_step(
+            actions, cos, sin, positions, velocities, goals, goals[:, 0], orca_radii, v_prefs, present, visible,
+            humans_update, active, radii, time, obstacles, params, k_max, threads, dt, timeout_at, discomfort_dist,
+            discomfort_factor, scale_by_dt, success_reward, collision_penalty, pref, update, new_vel,
+            np.zeros(n_envs, dtype=np.bool_), outcome, hit_human, discomfort, min_dist, rewards, overlaps,
+        )  # fmt: skip
+        terminated, truncated = _episode_ends(outcome, active)
+    else:
+        _plan_step(
+            actions, cos, sin, positions, velocities, goals, orca_radii, v_prefs, present, visible, humans_update,
+            active, obstacles, params, k_max, threads, new_vel,
+        )  # fmt: skip
+        rewards, terminated, truncated, outcome, hit_human, discomfort, min_dist, overlaps = _judged(
+            positions, velocities, radii, goals, new_vel, time, active, np.zeros(n_envs, dtype=np.bool_), dt,
+            timeout_at, discomfort_dist, discomfort_factor, scale_by_dt, success_reward, collision_penalty, True,
+        )  # fmt: skip
     return (
         rewards,
         terminated,

@@ -16,10 +16,12 @@ from __future__ import annotations
 import math
 from enum import IntEnum
 
+import numba
 import numpy as np
 from gymnasium import spaces
 
 from crowdsim.compiled import compiled
+from crowdsim.orca.agent import PARALLEL_MIN_AGENTS, threads_for
 
 
 class RobotColumn(IntEnum):
@@ -111,13 +113,46 @@ def build_observation(
     robot = np.empty((batch, ROBOT_DIM), dtype=np.float32)
     humans = np.zeros((batch, max_humans, HUMAN_DIM), dtype=np.float32)
     mask = np.zeros((batch, max_humans), dtype=np.float32)
-    fill_crowd_rows(positions, velocities, radii, robot_goal, robot_v_pref, cos, sin, robot, humans, mask)
+    if positions.shape[0] * positions.shape[1] >= PARALLEL_MIN_AGENTS:  # as the step's ORCA splits a batch
+        threads = threads_for(positions.shape[0] * positions.shape[1])
+        _threaded_crowd_rows(
+            positions, velocities, radii, robot_goal, robot_v_pref, cos, sin, robot, humans, mask, threads
+        )
+    else:
+        fill_crowd_rows(positions, velocities, radii, robot_goal, robot_v_pref, cos, sin, robot, humans, mask)
     obs = {"robot": robot, "humans": humans, "mask": mask}
     if max_segments > 0:
         obs["obstacles"], obs["obstacle_mask"] = _segments_in_goal_frame(
             segments, positions[:, 0], cos, sin, max_segments
         )
     return obs
+
+
+@compiled(inline="always")
+def _env_rows(
+    b, positions, velocities, radii, robot_goal, robot_v_pref, cos, sin, robot, humans, mask
+) -> None:
+    """:func:`fill_crowd_rows` for environment ``b``."""
+    R, H = RobotColumn, HumanColumn
+    px, py, c, s = positions[b, 0, 0], positions[b, 0, 1], cos[b], sin[b]
+    vx, vy = velocities[b, 0, 0], velocities[b, 0, 1]
+    robot[b, R.GOAL_DISTANCE] = math.hypot(robot_goal[b, 0] - px, robot_goal[b, 1] - py)
+    robot[b, R.V_PREF] = robot_v_pref[b]
+    robot[b, R.THETA] = 0.0
+    robot[b, R.RADIUS] = radii[b, 0]
+    robot[b, R.VX] = vx * c + vy * s
+    robot[b, R.VY] = vy * c - vx * s
+    for j in range(1, positions.shape[1]):
+        ox, oy = positions[b, j, 0] - px, positions[b, j, 1] - py
+        hx, hy = velocities[b, j, 0], velocities[b, j, 1]
+        humans[b, j - 1, H.PX] = ox * c + oy * s
+        humans[b, j - 1, H.PY] = oy * c - ox * s
+        humans[b, j - 1, H.VX] = hx * c + hy * s
+        humans[b, j - 1, H.VY] = hy * c - hx * s
+        humans[b, j - 1, H.RADIUS] = radii[b, j]
+        humans[b, j - 1, H.DISTANCE] = math.hypot(ox, oy)
+        humans[b, j - 1, H.RADIUS_SUM] = radii[b, j] + radii[b, 0]
+        mask[b, j - 1] = 1.0
 
 
 @compiled
@@ -128,28 +163,22 @@ def fill_crowd_rows(
     from world-frame positions/velocities (B, 1 + n, 2), radii (B, 1 + n), goals (B, 2), v_prefs (B,) and the
     goal frame's ``cos``/``sin`` (B,) (:func:`goal_frame`), into ``robot`` (B, 6), ``humans`` (B, >= n, 7)
     and ``mask`` (B, >= n); rows beyond n are left as they are. The one writer of the observation's layout."""
-    R, H = RobotColumn, HumanColumn
     for b in range(positions.shape[0]):
-        px, py, c, s = positions[b, 0, 0], positions[b, 0, 1], cos[b], sin[b]
-        vx, vy = velocities[b, 0, 0], velocities[b, 0, 1]
-        robot[b, R.GOAL_DISTANCE] = math.hypot(robot_goal[b, 0] - px, robot_goal[b, 1] - py)
-        robot[b, R.V_PREF] = robot_v_pref[b]
-        robot[b, R.THETA] = 0.0
-        robot[b, R.RADIUS] = radii[b, 0]
-        robot[b, R.VX] = vx * c + vy * s
-        robot[b, R.VY] = vy * c - vx * s
-        for j in range(1, positions.shape[1]):
-            row = humans[b, j - 1]
-            ox, oy = positions[b, j, 0] - px, positions[b, j, 1] - py
-            hx, hy = velocities[b, j, 0], velocities[b, j, 1]
-            row[H.PX] = ox * c + oy * s
-            row[H.PY] = oy * c - ox * s
-            row[H.VX] = hx * c + hy * s
-            row[H.VY] = hy * c - hx * s
-            row[H.RADIUS] = radii[b, j]
-            row[H.DISTANCE] = math.hypot(ox, oy)
-            row[H.RADIUS_SUM] = radii[b, j] + radii[b, 0]
-            mask[b, j - 1] = 1.0
+        _env_rows(b, positions, velocities, radii, robot_goal, robot_v_pref, cos, sin, robot, humans, mask)
+
+
+@compiled(parallel=True)
+def _threaded_crowd_rows(
+    positions, velocities, radii, robot_goal, robot_v_pref, cos, sin, robot, humans, mask, threads
+) -> None:
+    """:func:`fill_crowd_rows` with one contiguous block of environments per thread (large batches)."""
+    n_envs = positions.shape[0]
+    n_blocks = min(threads, n_envs)
+    for block in numba.prange(n_blocks):
+        for b in range(block * n_envs // n_blocks, (block + 1) * n_envs // n_blocks):
+            _env_rows(
+                b, positions, velocities, radii, robot_goal, robot_v_pref, cos, sin, robot, humans, mask
+            )
 
 
 def _segments_in_goal_frame(segments, robot_pos, cos, sin, max_segments):

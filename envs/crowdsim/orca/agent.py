@@ -23,6 +23,7 @@ __all__ = [
     "new_velocities",
     "orca_lines_of",
     "threads_for",
+    "env_velocities",
     "work_buffers",
 ]
 
@@ -118,7 +119,7 @@ def threads_for(n_agents: int) -> int:
 
 
 @kernel(inline="always")
-def _env_velocities(b, pos, vel, pref, rad, vmax, present, seen, update, obst, params, buffers, out) -> None:
+def env_velocities(b, pos, vel, pref, rad, vmax, present, seen, update, obst, params, buffers, out) -> None:
     """:func:`new_velocities` for environment b."""
     for i in range(pos.shape[1]):
         if not present[b, i]:
@@ -144,7 +145,7 @@ def _threaded_velocities(
     for block in numba.prange(n_blocks):
         buffers = work_buffers(obst[0].shape[0], k_max)
         for b in range(block * n_envs // n_blocks, (block + 1) * n_envs // n_blocks):
-            _env_velocities(b, pos, vel, pref, rad, vmax, present, seen, update, obst, params, buffers, out)
+            env_velocities(b, pos, vel, pref, rad, vmax, present, seen, update, obst, params, buffers, out)
 
 
 @kernel
@@ -179,7 +180,7 @@ def new_velocities(
         return
     buffers = work_buffers(obst[0].shape[0], k_max)
     for b in range(pos.shape[0]):
-        _env_velocities(b, pos, vel, pref, rad, vmax, present, seen, update, obst, params, buffers, out)
+        env_velocities(b, pos, vel, pref, rad, vmax, present, seen, update, obst, params, buffers, out)
 
 
 @kernel
