@@ -211,3 +211,23 @@ def test_a_large_batch_steps_and_observes_as_small_batches_do():
                 getattr(large, name), np.concatenate([getattr(p, name) for p in parts])
             )
     assert result.outcome.max() > 0  # some episodes ended on the way (collisions under the noise)
+
+
+def test_the_batchs_goal_frame_follows_any_write_to_the_robots_or_goals():
+    # observe() and the next step share one goal frame; a write from anywhere must still be seen
+    from crowdsim.batch import CrowdBatch
+    from crowdsim.env import build_config
+    from crowdsim.observation import goal_frame
+
+    sim = CrowdBatch(build_config("circle_crossing"), 4)
+    sim.reset_envs(np.arange(4), sim.generate_many([1000, 1001, 1002, 1003]))
+    first = sim.goal_frame()
+    assert sim.goal_frame()[0] is first[0]  # unchanged state: the same arrays
+    for array, shift in ((sim.positions, (0.5, -0.25)), (sim.goals, (1.0, 0.0))):
+        array[2, 0] += shift
+        cos, sin = sim.goal_frame()
+        expected = goal_frame(sim.positions[:, 0], sim.goals[:, 0])
+        np.testing.assert_array_equal(cos, expected[0])
+        np.testing.assert_array_equal(sin, expected[1])
+        assert cos[2] != first[0][2] and np.array_equal(cos[[0, 1, 3]], first[0][[0, 1, 3]])
+        first = cos, sin

@@ -214,6 +214,7 @@ class CrowdBatch:
         self._contact_totals = np.zeros(num_envs, dtype=np.int64)  # each episode's obstacle contacts so far
         self._own_map = np.zeros(num_envs, dtype=bool)  # layouts with other obstacles than the scenario's
         self._n_agents = num_envs * n_agents  # of the batch, for orca.agent.threads_for
+        self._frame: tuple[np.ndarray, ...] | None = None  # see goal_frame()
 
     # -- episodes -----------------------------------------------------------------------------------------
     def generate(self, case_seed: int) -> Layout:
@@ -274,6 +275,7 @@ class CrowdBatch:
         return world
 
     def observe(self, indices: np.ndarray | slice = slice(None)) -> dict[str, np.ndarray]:
+        everyone = isinstance(indices, slice) and indices == slice(None)
         return build_observation(
             self.positions[indices],
             self.velocities[indices],
@@ -283,7 +285,20 @@ class CrowdBatch:
             self.config.max_humans,
             self.segments,
             self.max_segments,
+            self.goal_frame() if everyone else None,
         )
+
+    def goal_frame(self) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`~crowdsim.observation.goal_frame` of every env's robot and goal: the one computed last when
+        both are unchanged since (compared exactly, so a write from anywhere is seen), else anew. An
+        observation and the next step share it (numpy's arctan2, cos and sin, 2 x 24 us at B = 512)."""
+        robots, goals = self.positions[:, 0], self.goals[:, 0]
+        last = self._frame
+        if last is not None and np.array_equal(last[0], robots) and np.array_equal(last[1], goals):
+            return last[2], last[3]
+        cos, sin = goal_frame(robots, goals)
+        self._frame = (robots.copy(), goals.copy(), cos, sin)
+        return cos, sin
 
     # -- velocities ---------------------------------------------------------------------------------------
     def new_velocities(self, actions: np.ndarray, active: np.ndarray) -> np.ndarray:
@@ -292,7 +307,7 @@ class CrowdBatch:
 
         The state is finite by construction (actions are checked), so the ORCA kernel runs without
         :func:`crowdsim.orca.solve`'s per-call input checks; its settings were checked once."""
-        cos, sin = goal_frame(self.positions[:, 0], self.goals[:, 0])
+        cos, sin = self.goal_frame()
         out = np.empty_like(self.positions)
         _plan_step(
             actions, cos, sin, self.positions, self.velocities, self.goals, self.orca_radii, self.v_prefs,
@@ -324,7 +339,7 @@ class CrowdBatch:
             if not checked:
                 actions = check_actions(actions, n_envs, ignore=~active)  # rows being reset may hold anything
         if self.orca_obstacles is None:  # no pymunk in the loop: the whole step is one compiled call
-            cos, sin = goal_frame(self.positions[:, 0], self.goals[:, 0])
+            cos, sin = self.goal_frame()
             judged = _free_step(
                 actions, cos, sin, self.positions, self.velocities, self.goals, self.orca_radii, self.v_prefs,
                 self.present, self.visible, self.humans_update, active, self._orca_obstacles, self._orca_params,

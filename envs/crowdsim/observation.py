@@ -95,6 +95,7 @@ def build_observation(
     max_humans: int,
     segments: np.ndarray | None = None,
     max_segments: int = 0,
+    frame: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> dict[str, np.ndarray]:
     """Batched observation from world state.
 
@@ -106,10 +107,11 @@ def build_observation(
     :param max_humans: padded number of human rows (>= n).
     :param segments: (E, 2, 2) world-frame obstacle edges, shared by the batch.
     :param max_segments: padded number of obstacle rows (>= E); 0 = no obstacle keys.
+    :param frame: :func:`goal_frame` of these robots and goals, where the caller has it already.
     :return: dict of float32 arrays with a leading batch axis.
     """
     batch = positions.shape[0]
-    cos, sin = goal_frame(positions[:, 0], robot_goal)
+    cos, sin = goal_frame(positions[:, 0], robot_goal) if frame is None else frame
     robot = np.empty((batch, ROBOT_DIM), dtype=np.float32)
     humans = np.zeros((batch, max_humans, HUMAN_DIM), dtype=np.float32)
     mask = np.zeros((batch, max_humans), dtype=np.float32)

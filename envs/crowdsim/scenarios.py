@@ -376,11 +376,16 @@ class CircleCrossing(Scenario):
     def _place_rows(self, draws, starts, goals, radii, v_prefs, n_humans, randomize) -> np.ndarray:
         if _owner(type(self), "_place_compiled") is not CircleCrossing:
             return super()._place_rows(draws, starts, goals, radii, v_prefs, n_humans, randomize)
-        angles = draws * np.pi * 2  # numpy's cos/sin, elementwise: the same values as row by row
+        # numpy's cos/sin, elementwise: the same values as row by row. Without random attributes every try
+        # takes three draws, angle first, so only every third draw is read as an angle
+        every = 1 if randomize else 3
+        angles = draws[:, ::every] * np.pi * 2
+        cos, sin = np.empty_like(draws), np.empty_like(draws)
+        cos[:, ::every], sin[:, ::every] = np.cos(angles), np.sin(angles)
         used = np.empty(len(draws), dtype=np.int64)
         placement.place_circle_rows(
-            draws, np.cos(angles), np.sin(angles), starts, goals, radii, v_prefs, used, n_humans, randomize,
-            self.circle_radius, DISCOMFORT_DIST, MAX_PLACEMENT_TRIES,
+            draws, cos, sin, starts, goals, radii, v_prefs, used, n_humans, randomize, self.circle_radius,
+            DISCOMFORT_DIST, MAX_PLACEMENT_TRIES,
         )  # fmt: skip
         return used
 
