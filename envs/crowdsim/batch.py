@@ -475,7 +475,10 @@ def _free_step(
     success_reward, collision_penalty,
 ):  # fmt: skip
     """A step of a batch without static obstacles: velocities, judgement and the move, in one call; returns
-    the fields of a :class:`StepResult` but the obstacle contacts (rewards ... human_overlaps)."""
+    the fields of a :class:`StepResult` but the obstacle contacts (rewards ... human_overlaps). Batches of
+    :data:`~crowdsim.orca.agent.PARALLEL_MIN_AGENTS` agents or more run it env by env in one parallel loop
+    (:func:`_threaded_free_step`, on one thread too, for the parallel loop's faster code), smaller ones in the
+    two serial passes; the numbers are the same."""
     n_envs = positions.shape[0]
     new_vel = np.empty_like(positions)
     if n_envs * positions.shape[1] >= PARALLEL_MIN_AGENTS:  # the whole step in one parallel loop
