@@ -32,33 +32,13 @@ def _closest_approach(sx: float, sy: float, ex: float, ey: float) -> float:
 
 @compiled(error_model="numpy", inline="always")
 def judge_env(
-    b: int,
-    positions: np.ndarray,
-    velocities: np.ndarray,
-    radii: np.ndarray,
-    robot_goals: np.ndarray,
-    new_vel: np.ndarray,
-    time: np.ndarray,
-    active: np.ndarray,
-    hit_obstacle: np.ndarray,
-    dt: float,
-    timeout_at: float,
-    discomfort_dist: float,
-    discomfort_factor: float,
-    scale_by_dt: bool,
-    success_reward: float,
-    collision_penalty: float,
-    move: bool,
-    outcome: np.ndarray,
-    hit_human: np.ndarray,
-    discomfort: np.ndarray,
-    min_dist: np.ndarray,
-    rewards: np.ndarray,
-    overlaps: np.ndarray,
-) -> None:
+    b, positions, velocities, radii, robot_goals, new_vel, time, active, hit_obstacle, dt, timeout_at,
+    discomfort_dist, discomfort_factor, scale_by_dt, success_reward, collision_penalty, move, outcome, hit_human,
+    discomfort, min_dist, rewards, overlaps,
+) -> None:  # fmt: skip
     """:func:`judge_step` for environment ``b`` alone (its loop body), for a step that runs each environment's
-    whole step in turn. Each output is written once, after the branches (numba's parallel loop lost writes
-    made inside the branches of an inlined body that returned early)."""
+    whole step in turn (arguments as :func:`judge_step`'s). Each output is written once, after the branches,
+    with no early return: the form checked inside numba's parallel loop, which inlines it."""
     n_agents = positions.shape[1]
     dmin = math.inf
     rx, ry, r0 = positions[b, 0, 0], positions[b, 0, 1], radii[b, 0]

@@ -261,15 +261,32 @@ class Scenario:
         raise NotImplementedError
 
     def _place_rows(self, draws, starts, goals, radii, v_prefs, n_humans, randomize) -> np.ndarray:
-        """:meth:`_place_compiled` on every row of (k, ...) arrays: (k,) answers. The built-in scenarios do all
-        rows in one compiled call; a subclass with a ``_place_compiled`` of its own gets this row loop."""
-        return np.array(
-            [
-                self._place_compiled(draws[i], starts[i], goals[i], radii[i], v_prefs[i], n_humans, randomize)
-                for i in range(len(draws))
-            ],
-            dtype=np.int64,
-        )
+        """:meth:`_place_compiled` on every row of (k, ...) arrays: (k,) answers. The class that defines
+        ``_place_compiled`` does all rows in one compiled call when it also says how (:meth:`_rows_kernel`);
+        otherwise (a subclass with a placement of its own) this loops over the rows."""
+        owner = _owner(type(self), "_place_compiled")
+        if "_rows_kernel" not in vars(owner):
+            return np.array(
+                [
+                    self._place_compiled(
+                        draws[i], starts[i], goals[i], radii[i], v_prefs[i], n_humans, randomize
+                    )
+                    for i in range(len(draws))
+                ],
+                dtype=np.int64,
+            )
+        kernel, leading, settings = owner._rows_kernel(self, draws, randomize)
+        used = np.empty(len(draws), dtype=np.int64)
+        kernel(
+            draws, *leading, starts, goals, radii, v_prefs, used, n_humans, randomize, *settings, DISCOMFORT_DIST,
+            MAX_PLACEMENT_TRIES,
+        )  # fmt: skip
+        return used
+
+    def _rows_kernel(self, draws: np.ndarray, randomize: bool) -> tuple:
+        """``(kernel, arrays after the draws, settings before the discomfort distance)`` of the
+        ``crowdsim.placement`` ``*_rows`` kernel that replays :meth:`_place_compiled` on all rows."""
+        raise NotImplementedError
 
     def _humans_compiled(self, rng, robot_start, robot_goal, n_humans, robot, human, randomize):
         """:meth:`_humans_python`'s arrays from the compiled placement on values drawn ahead from ``rng``."""
@@ -373,21 +390,14 @@ class CircleCrossing(Scenario):
             self.circle_radius, DISCOMFORT_DIST, MAX_PLACEMENT_TRIES,
         )  # fmt: skip
 
-    def _place_rows(self, draws, starts, goals, radii, v_prefs, n_humans, randomize) -> np.ndarray:
-        if _owner(type(self), "_place_compiled") is not CircleCrossing:
-            return super()._place_rows(draws, starts, goals, radii, v_prefs, n_humans, randomize)
+    def _rows_kernel(self, draws, randomize):
         # numpy's cos/sin, elementwise: the same values as row by row. Without random attributes every try
         # takes three draws, angle first, so only every third draw is read as an angle
         every = 1 if randomize else 3
         angles = draws[:, ::every] * np.pi * 2
         cos, sin = np.empty_like(draws), np.empty_like(draws)
         cos[:, ::every], sin[:, ::every] = np.cos(angles), np.sin(angles)
-        used = np.empty(len(draws), dtype=np.int64)
-        placement.place_circle_rows(
-            draws, cos, sin, starts, goals, radii, v_prefs, used, n_humans, randomize, self.circle_radius,
-            DISCOMFORT_DIST, MAX_PLACEMENT_TRIES,
-        )  # fmt: skip
-        return used
+        return placement.place_circle_rows, (cos, sin), (self.circle_radius,)
 
 
 class SquareCrossing(Scenario):
@@ -429,15 +439,8 @@ class SquareCrossing(Scenario):
             self.square_width, DISCOMFORT_DIST, MAX_PLACEMENT_TRIES,
         )  # fmt: skip
 
-    def _place_rows(self, draws, starts, goals, radii, v_prefs, n_humans, randomize) -> np.ndarray:
-        if _owner(type(self), "_place_compiled") is not SquareCrossing:
-            return super()._place_rows(draws, starts, goals, radii, v_prefs, n_humans, randomize)
-        used = np.empty(len(draws), dtype=np.int64)
-        placement.place_square_rows(
-            draws, starts, goals, radii, v_prefs, used, n_humans, randomize,
-            self.square_width, DISCOMFORT_DIST, MAX_PLACEMENT_TRIES,
-        )  # fmt: skip
-        return used
+    def _rows_kernel(self, draws, randomize):
+        return placement.place_square_rows, (), (self.square_width,)
 
 
 def regular_polygon(center: tuple[float, float], radius: float, sides: int) -> np.ndarray:
@@ -539,15 +542,8 @@ class Corridor(Scenario):
             self.width, self.length, DISCOMFORT_DIST, MAX_PLACEMENT_TRIES,
         )  # fmt: skip
 
-    def _place_rows(self, draws, starts, goals, radii, v_prefs, n_humans, randomize) -> np.ndarray:
-        if _owner(type(self), "_place_compiled") is not Corridor:
-            return super()._place_rows(draws, starts, goals, radii, v_prefs, n_humans, randomize)
-        used = np.empty(len(draws), dtype=np.int64)
-        placement.place_corridor_rows(
-            draws, starts, goals, radii, v_prefs, used, n_humans, randomize,
-            self.width, self.length, DISCOMFORT_DIST, MAX_PLACEMENT_TRIES,
-        )  # fmt: skip
-        return used
+    def _rows_kernel(self, draws, randomize):
+        return placement.place_corridor_rows, (), (self.width, self.length)
 
 
 SCENARIOS: dict[str, type[Scenario]] = {
