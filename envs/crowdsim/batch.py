@@ -340,7 +340,8 @@ class CrowdBatch:
                 actions = check_actions(actions, n_envs, ignore=~active)  # rows being reset may hold anything
         if self.orca_obstacles is None:  # no pymunk in the loop: the whole step is one compiled call
             cos, sin = self.goal_frame()
-            judged = _free_step(
+            step = _threaded_free_step_of if self._n_agents >= PARALLEL_MIN_AGENTS else _free_step
+            judged = step(
                 actions, cos, sin, self.positions, self.velocities, self.goals, self.orca_radii, self.v_prefs,
                 self.present, self.visible, self.humans_update, active, self._orca_obstacles, self._orca_params,
                 self._orca_k_max, threads_for(self._n_agents), self.radii, self.time, dt, cfg.time_limit - 1,
@@ -475,33 +476,53 @@ def _free_step(
     success_reward, collision_penalty,
 ):  # fmt: skip
     """A step of a batch without static obstacles: velocities, judgement and the move, in one call; returns
-    the fields of a :class:`StepResult` but the obstacle contacts (rewards ... human_overlaps). Batches of
-    :data:`~crowdsim.orca.agent.PARALLEL_MIN_AGENTS` agents or more run it env by env in one parallel loop
-    (:func:`_threaded_free_step`, on one thread too, for the parallel loop's faster code), smaller ones in the
-    two serial passes; the numbers are the same."""
-    n_envs = positions.shape[0]
+    the fields of a :class:`StepResult` but the obstacle contacts (rewards ... human_overlaps). Small batches:
+    the two serial passes; :func:`_threaded_free_step_of` is the same step of a large batch (a kernel of its
+    own, so that a single env never compiles the parallel loop)."""
     new_vel = np.empty_like(positions)
-    if n_envs * positions.shape[1] >= PARALLEL_MIN_AGENTS:  # the whole step in one parallel loop
-        pref, update = np.empty_like(positions), np.empty_like(humans_update)
-        outcome, hit_human = np.empty(n_envs, dtype=np.int8), np.empty(n_envs, dtype=np.bool_)
-        discomfort, min_dist = np.empty(n_envs, dtype=np.bool_), np.empty(n_envs)
-        rewards, overlaps = np.empty(n_envs), np.empty(n_envs, dtype=np.int64)
-        _threaded_free_step(
-            actions, cos, sin, positions, velocities, goals, goals[:, 0], orca_radii, v_prefs, present, visible,
-            humans_update, active, radii, time, obstacles, params, k_max, threads, dt, timeout_at, discomfort_dist,
-            discomfort_factor, scale_by_dt, success_reward, collision_penalty, pref, update, new_vel,
-            np.zeros(n_envs, dtype=np.bool_), outcome, hit_human, discomfort, min_dist, rewards, overlaps,
-        )  # fmt: skip
-        terminated, truncated = _episode_ends(outcome, active)
-    else:
-        _plan_step(
-            actions, cos, sin, positions, velocities, goals, orca_radii, v_prefs, present, visible, humans_update,
-            active, obstacles, params, k_max, threads, new_vel,
-        )  # fmt: skip
-        rewards, terminated, truncated, outcome, hit_human, discomfort, min_dist, overlaps = _judged(
-            positions, velocities, radii, goals, new_vel, time, active, np.zeros(n_envs, dtype=np.bool_), dt,
-            timeout_at, discomfort_dist, discomfort_factor, scale_by_dt, success_reward, collision_penalty, True,
-        )  # fmt: skip
+    _plan_step(
+        actions, cos, sin, positions, velocities, goals, orca_radii, v_prefs, present, visible, humans_update,
+        active, obstacles, params, k_max, threads, new_vel,
+    )  # fmt: skip
+    rewards, terminated, truncated, outcome, hit_human, discomfort, min_dist, overlaps = _judged(
+        positions, velocities, radii, goals, new_vel, time, active, np.zeros(positions.shape[0], dtype=np.bool_),
+        dt, timeout_at, discomfort_dist, discomfort_factor, scale_by_dt, success_reward, collision_penalty, True,
+    )  # fmt: skip
+    return (
+        rewards,
+        terminated,
+        truncated,
+        active,
+        outcome,
+        hit_human,
+        discomfort,
+        min_dist,
+        time.copy(),
+        overlaps,
+    )
+
+
+@compiled
+def _threaded_free_step_of(
+    actions, cos, sin, positions, velocities, goals, orca_radii, v_prefs, present, visible, humans_update, active,
+    obstacles, params, k_max, threads, radii, time, dt, timeout_at, discomfort_dist, discomfort_factor, scale_by_dt,
+    success_reward, collision_penalty,
+):  # fmt: skip
+    """:func:`_free_step` of a batch of :data:`~crowdsim.orca.agent.PARALLEL_MIN_AGENTS` agents or more: the
+    step env by env in one parallel loop (:func:`_threaded_free_step`, on one thread too, for the parallel
+    loop's faster code); the same numbers."""
+    n_envs = positions.shape[0]
+    pref, update, new_vel = np.empty_like(positions), np.empty_like(humans_update), np.empty_like(positions)
+    outcome, hit_human = np.empty(n_envs, dtype=np.int8), np.empty(n_envs, dtype=np.bool_)
+    discomfort, min_dist = np.empty(n_envs, dtype=np.bool_), np.empty(n_envs)
+    rewards, overlaps = np.empty(n_envs), np.empty(n_envs, dtype=np.int64)
+    _threaded_free_step(
+        actions, cos, sin, positions, velocities, goals, goals[:, 0], orca_radii, v_prefs, present, visible,
+        humans_update, active, radii, time, obstacles, params, k_max, threads, dt, timeout_at, discomfort_dist,
+        discomfort_factor, scale_by_dt, success_reward, collision_penalty, pref, update, new_vel,
+        np.zeros(n_envs, dtype=np.bool_), outcome, hit_human, discomfort, min_dist, rewards, overlaps,
+    )  # fmt: skip
+    terminated, truncated = _episode_ends(outcome, active)
     return (
         rewards,
         terminated,
