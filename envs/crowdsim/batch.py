@@ -488,18 +488,8 @@ def _free_step(
         positions, velocities, radii, goals, new_vel, time, active, np.zeros(positions.shape[0], dtype=np.bool_),
         dt, timeout_at, discomfort_dist, discomfort_factor, scale_by_dt, success_reward, collision_penalty, True,
     )  # fmt: skip
-    return (
-        rewards,
-        terminated,
-        truncated,
-        active,
-        outcome,
-        hit_human,
-        discomfort,
-        min_dist,
-        time.copy(),
-        overlaps,
-    )
+    return (rewards, terminated, truncated, active, outcome, hit_human, discomfort, min_dist, time.copy(),
+            overlaps)  # fmt: skip
 
 
 @compiled
@@ -523,18 +513,8 @@ def _threaded_free_step_of(
         np.zeros(n_envs, dtype=np.bool_), outcome, hit_human, discomfort, min_dist, rewards, overlaps,
     )  # fmt: skip
     terminated, truncated = _episode_ends(outcome, active)
-    return (
-        rewards,
-        terminated,
-        truncated,
-        active,
-        outcome,
-        hit_human,
-        discomfort,
-        min_dist,
-        time.copy(),
-        overlaps,
-    )
+    return (rewards, terminated, truncated, active, outcome, hit_human, discomfort, min_dist, time.copy(),
+            overlaps)  # fmt: skip
 
 
 @compiled
