@@ -503,9 +503,7 @@ def _threaded_free_step_of(
     loop's faster code); the same numbers."""
     n_envs = positions.shape[0]
     pref, update, new_vel = np.empty_like(positions), np.empty_like(humans_update), np.empty_like(positions)
-    outcome, hit_human = np.empty(n_envs, dtype=np.int8), np.empty(n_envs, dtype=np.bool_)
-    discomfort, min_dist = np.empty(n_envs, dtype=np.bool_), np.empty(n_envs)
-    rewards, overlaps = np.empty(n_envs), np.empty(n_envs, dtype=np.int64)
+    outcome, hit_human, discomfort, min_dist, rewards, overlaps = _judgement_arrays(n_envs)
     _threaded_free_step(
         actions, cos, sin, positions, velocities, goals, goals[:, 0], orca_radii, v_prefs, present, visible,
         humans_update, active, radii, time, obstacles, params, k_max, threads, dt, timeout_at, discomfort_dist,
@@ -518,19 +516,27 @@ def _threaded_free_step_of(
 
 
 @compiled
+def _judgement_arrays(n_envs):
+    """Fresh (B,) arrays for :func:`~crowdsim.outcomes.judge_step`'s outputs: ``(outcome, hit_human,
+    discomfort, min_dist, rewards, human_overlaps)``."""
+    return (
+        np.empty(n_envs, dtype=np.int8),
+        np.empty(n_envs, dtype=np.bool_),
+        np.empty(n_envs, dtype=np.bool_),
+        np.empty(n_envs),
+        np.empty(n_envs),
+        np.empty(n_envs, dtype=np.int64),
+    )
+
+
+@compiled
 def _judged(
     positions, velocities, radii, goals, new_vel, time, active, hit_obstacle, dt, timeout_at, discomfort_dist,
     discomfort_factor, scale_by_dt, success_reward, collision_penalty, move,
 ):  # fmt: skip
     """:func:`~crowdsim.outcomes.judge_step` into new arrays, and the episode ends; returns ``(rewards,
     terminated, truncated, outcome, hit_human, discomfort, min_dist, human_overlaps)``."""
-    n_envs = positions.shape[0]
-    outcome = np.empty(n_envs, dtype=np.int8)
-    hit_human = np.empty(n_envs, dtype=np.bool_)
-    discomfort = np.empty(n_envs, dtype=np.bool_)
-    min_dist = np.empty(n_envs)
-    rewards = np.empty(n_envs)
-    overlaps = np.empty(n_envs, dtype=np.int64)
+    outcome, hit_human, discomfort, min_dist, rewards, overlaps = _judgement_arrays(positions.shape[0])
     judge_step(
         positions, velocities, radii, goals[:, 0], new_vel, time, active, hit_obstacle, dt, timeout_at,
         discomfort_dist, discomfort_factor, scale_by_dt, success_reward, collision_penalty, move, outcome,

@@ -179,27 +179,27 @@ class Scenario:
         :param rng: a ``RandomState`` to reseed for those cases (saves building one per call).
         """
         seeds = np.asarray(case_seeds, dtype=np.int64).reshape(-1)
+        drawn = not len(seeds) or (
+            self._drawn_together() and 0 <= seeds.min() <= seeds.max() < placement.SEED_LIMIT
+        )
+        if not drawn:  # a scenario of its own, or a seed RandomState refuses: case by case
+            rng = np.random.RandomState() if rng is None else rng
+            layouts = []
+            for seed in seeds.tolist():
+                rng.seed(seed)
+                layouts.append(
+                    self.generate(rng, n_humans, robot, human, randomize_attributes, draw_ahead=True)
+                )
+            return LayoutBatch.stack(layouts)
         starts = np.empty((len(seeds), 1 + n_humans, 2))
         goals = np.empty_like(starts)
         radii = np.full((len(seeds), 1 + n_humans), float(human.radius))
         v_prefs = np.full((len(seeds), 1 + n_humans), float(human.v_pref))
         starts[:, 0], goals[:, 0] = (0.0, -self.robot_distance), (0.0, self.robot_distance)
         radii[:, 0], v_prefs[:, 0] = robot.radius, robot.v_pref
-        if self._drawn_together() and len(seeds) and 0 <= seeds.min() <= seeds.max() < placement.SEED_LIMIT:
-            arrays = (starts, goals, radii, v_prefs)
-            self._place_drawn(seeds, arrays, n_humans, randomize_attributes)
-            return LayoutBatch(*arrays, [self.obstacles()] * len(seeds))  # one map for every case
-        maps: list[list[np.ndarray]] = [[]] * len(seeds)
-        for i in range(len(seeds)):  # a scenario of its own, or a seed RandomState refuses: case by case
-            rng = np.random.RandomState() if rng is None else rng
-            rng.seed(int(seeds[i]))
-            layout = self.generate(rng, n_humans, robot, human, randomize_attributes, draw_ahead=True)
-            starts[i, 0], starts[i, 1:] = layout.robot_start, layout.human_starts
-            goals[i, 0], goals[i, 1:] = layout.robot_goal, layout.human_goals
-            radii[i, 0], radii[i, 1:] = layout.robot_radius, layout.human_radii
-            v_prefs[i, 0], v_prefs[i, 1:] = layout.robot_v_pref, layout.human_v_prefs
-            maps[i] = layout.obstacles
-        return LayoutBatch(starts, goals, radii, v_prefs, maps)
+        if len(seeds):
+            self._place_drawn(seeds, (starts, goals, radii, v_prefs), n_humans, randomize_attributes)
+        return LayoutBatch(starts, goals, radii, v_prefs, [self.obstacles()] * len(seeds))  # one map for all
 
     def _place_drawn(self, seeds: np.ndarray, arrays: tuple, n_humans: int, randomize: bool) -> None:
         """Place every case's humans into ``arrays`` (starts, goals, radii, v_prefs) from its stream, drawn
