@@ -409,6 +409,90 @@ def test_switching_policy_with_evaluate_policy(flow_admin):
     assert np.isfinite(mean) and np.isfinite(std)
 
 
+class RowCounting:
+    """A feed-forward stand-in model (ORCA's actions) that records the batch sizes it is asked about."""
+
+    def __init__(self):
+        self.orca, self.sizes = ORCAPolicy(), []
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        self.sizes.append(len(observation["robot"]))
+        actions, _ = self.orca.predict(observation)
+        return 0.8 * actions, state  # not the fallback's actions: a mix-up between rows would show
+
+
+class WholeBatch:
+    """The same policy without ``keep_rows``: the rollout asks it about every row to the end."""
+
+    def __init__(self, policy):
+        self.policy = policy
+
+    def predict(self, *args, **kwargs):
+        return self.policy.predict(*args, **kwargs)
+
+    def start(self, case_seeds):
+        self.policy.start(case_seeds)
+
+
+def test_rollout_narrows_the_policy_batch_to_running_cases_with_the_same_episodes(monkeypatch):
+    import crowdsim.rollout as rollout_module
+
+    monkeypatch.setattr(rollout_module, "MIN_POLICY_ROWS", 6)
+    seeds = case_seeds(40)
+
+    def run(narrow: bool):
+        model = RowCounting()
+        # random switching with a dwell: per-row state that must follow its row when the batch narrows
+        policy = SwitchingPolicy(model, RandomSwitch(0.4, seed=3), min_dwell=3)
+
+        def on_step(obs, actions, alive):
+            assert len(obs["robot"]) == len(actions) == len(alive) == len(policy.last_active)
+            return {"active": policy.last_active.copy(), "score": policy.last_scores.copy()}
+
+        episodes = rollout(policy if narrow else WholeBatch(policy), seeds, batch_size=40, on_step=on_step)
+        return episodes, model.sizes
+
+    narrowed, sizes = run(True)
+    whole, whole_sizes = run(False)
+    assert (
+        set(whole_sizes) == {40} and min(sizes) < 40 and min(sizes) >= 6
+    )  # it narrowed, to the floor at most
+    assert sizes == sorted(sizes, reverse=True)
+    for a, b in zip(narrowed, whole, strict=True):
+        assert (a.case_seed, a.outcome, a.time) == (b.case_seed, b.outcome, b.time)
+        np.testing.assert_array_equal(a.robot, b.robot)
+        np.testing.assert_array_equal(a.humans, b.humans)
+        for key in ("active", "score"):
+            np.testing.assert_array_equal(a.extras[key], b.extras[key])
+
+
+def test_random_switch_keeps_the_whole_batch_draws_when_narrowed():
+    def obs(n):
+        return {"humans": np.zeros((n, 5, 7)), "mask": np.ones((n, 5))}
+
+    whole, narrowed = RandomSwitch(0.5, seed=7), RandomSwitch(0.5, seed=7)
+    first = narrowed.score(obs(10))
+    np.testing.assert_array_equal(first, whole.score(obs(10)))
+    narrowed.keep_rows(np.array([1, 4, 5, 9]))
+    np.testing.assert_array_equal(narrowed.score(obs(4)), whole.score(obs(10))[[1, 4, 5, 9]])
+    narrowed.keep_rows(np.array([0, 3]))  # indices into the narrowed rows: cases 1 and 9
+    np.testing.assert_array_equal(narrowed.score(obs(2)), whole.score(obs(10))[[1, 9]])
+    narrowed.start(range(3))  # a new batch: one draw per row again, the stream goes on
+    np.testing.assert_array_equal(narrowed.score(obs(3)), whole.score(obs(3)))
+
+
+def test_switch_keep_carries_each_rows_state():
+    switch = HysteresisSwitch(0.5, 0.2, min_dwell=3, batch_size=4)
+    switch.update(np.array([1.0, 0.0, 1.0, 0.0]))
+    switch.update(np.array([0.0, 1.0, 0.0, 0.0]))
+    held, switches = switch.held.copy(), switch.switches.copy()
+    switch.keep(np.array([0, 1]))
+    np.testing.assert_array_equal(switch.held, held[:2])
+    np.testing.assert_array_equal(switch.switches, switches[:2])
+    # row 0 has driven on the fallback for 2 steps of its dwell of 3: a low score does not free it yet
+    np.testing.assert_array_equal(switch.update(np.array([0.0, 0.0])), [True, True])
+
+
 # --------------------------------------------------------------------------------------- RandomSwitch
 def test_random_switch_rate_and_seed():
     obs = {"humans": np.zeros((20000, 5, 7)), "mask": np.ones((20000, 5))}

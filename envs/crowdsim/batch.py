@@ -275,7 +275,8 @@ class CrowdBatch:
         return world
 
     def observe(self, indices: np.ndarray | slice = slice(None)) -> dict[str, np.ndarray]:
-        everyone = isinstance(indices, slice) and indices == slice(None)
+        """The crowd observation of envs ``indices`` (default: all), their rows in that order."""
+        cos, sin = self.goal_frame()  # every env's, shared with the step: a subset's rows are views of it
         return build_observation(
             self.positions[indices],
             self.velocities[indices],
@@ -285,7 +286,7 @@ class CrowdBatch:
             self.config.max_humans,
             self.segments,
             self.max_segments,
-            self.goal_frame() if everyone else None,
+            (cos[indices], sin[indices]),
         )
 
     def goal_frame(self) -> tuple[np.ndarray, np.ndarray]:

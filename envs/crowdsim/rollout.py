@@ -104,6 +104,12 @@ def rollout(
 
     A policy with a ``start(case_seeds)`` method is told which cases the rows of the coming batch are
     (per-episode behaviour such as mixtures needs it).
+
+    A policy with a ``keep_rows(rows)`` method (:class:`~sb3_crowdswitch.shield.SwitchingPolicy`) is asked
+    about running cases only: once an eighth of its rows have finished, the batch it sees narrows to the running
+    ones (never below :data:`MIN_POLICY_ROWS` rows), and ``keep_rows`` gets the indices, into its current
+    rows, of the rows that stay, so that its per-row state follows them. ``on_step`` then sees the policy's
+    rows, whose values are stored for their cases. Without ``record``; other policies see every row.
     """
     act = _as_policy_fn(policy)
     config = build_config(**(env_kwargs or {}))
@@ -117,30 +123,78 @@ def rollout(
         chunk = list(seeds[start : start + batch_size])
         if hasattr(policy, "start"):
             policy.start(chunk)
-        episodes.extend(_run_chunk(act, chunk, config, on_step, record, bar))
+        narrows = hasattr(policy, "keep_rows") and not record
+        episodes.extend(_run_chunk(act, chunk, config, on_step, record, bar, policy if narrows else None))
     if bar is not None:
         bar.close()
     return episodes
 
 
-def _run_chunk(act: PolicyFn, seeds: list[int], config, on_step, record: bool, bar) -> list[Episode]:
-    sim = CrowdBatch(config, num_envs=len(seeds))
-    for b, seed in enumerate(seeds):
-        sim.reset_env(b, sim.generate(seed))
-    active = np.ones(len(seeds), dtype=bool)
+#: the fewest rows a narrowed policy batch keeps (padded with finished cases): the policy's kernels pick their
+#: code paths by batch size (MKL's small-matrix GEMM below 16 rows rounds differently, the flows' dense
+#: attention switches formula below 65,536 elements), so that a case's actions do not depend on how many
+#: others still run, a batch never gets narrower than this
+MIN_POLICY_ROWS = 64
+
+
+def _narrowed(rows: np.ndarray, active: np.ndarray, policy) -> np.ndarray:
+    """The cases the policy's batch holds from now on: ``rows`` (case indices, the batch's row order) less
+    the finished ones once they are an eighth of it, padded with finished ones up to :data:`MIN_POLICY_ROWS`; the
+    policy is told which of its rows stay."""
+    running = active[rows]
+    if len(rows) <= MIN_POLICY_ROWS or 8 * (len(rows) - int(running.sum())) < len(rows):
+        return rows
+    keep = np.flatnonzero(running)
+    if len(keep) < MIN_POLICY_ROWS:
+        padding = np.flatnonzero(~running)[: MIN_POLICY_ROWS - len(keep)]
+        keep = np.sort(np.concatenate([keep, padding]))
+    policy.keep_rows(keep)
+    return rows[keep]
+
+
+def _scattered(values: dict, rows: np.ndarray, n: int) -> dict:
+    """``on_step``'s values for the policy's rows as arrays over all ``n`` cases (zero for the others, which are
+    finished: their episodes never read them)."""
+    out = {}
+    for key, value in values.items():
+        value = np.asarray(value)
+        out[key] = np.zeros((n, *value.shape[1:]), dtype=value.dtype)
+        out[key][rows] = value
+    return out
+
+
+def _run_chunk(
+    act: PolicyFn, seeds: list[int], config, on_step, record: bool, bar, narrowing=None
+) -> list[Episode]:
+    """The episodes of one batch of cases; ``narrowing``: the policy whose batch narrows to the running cases
+    (see :func:`rollout`), or None."""
+    n = len(seeds)
+    sim = CrowdBatch(config, num_envs=n)
+    sim.reset_envs(np.arange(n), sim.generate_many(seeds))  # every case's layout in one draw
+    active = np.ones(n, dtype=bool)
+    rows = np.arange(n)  # the cases of the policy's batch, in its row order
     positions = [sim.positions.copy()]
     rewards, separations, extras, observations, actions_taken = [], [], [], [], []
     outcomes = [""] * len(seeds)
     end_step = np.zeros(len(seeds), dtype=np.int64)
     step = 0
     while active.any():
-        obs = sim.observe()
-        actions = np.asarray(act(obs), dtype=np.float64).reshape(len(seeds), 2)
+        if narrowing is not None:
+            rows = _narrowed(rows, active, narrowing)
+        whole = len(rows) == n
+        obs = sim.observe() if whole else sim.observe(rows)
+        proposed = np.asarray(act(obs), dtype=np.float64).reshape(len(rows), 2)
+        if whole:
+            actions = proposed
+        else:  # finished cases are not stepped: their actions are never read
+            actions = np.zeros((n, 2))
+            actions[rows] = proposed
         if record:
             observations.append(obs)
             actions_taken.append(actions)
         if on_step is not None:
-            extras.append(on_step(obs, actions, active.copy()) or {})
+            values = on_step(obs, proposed, active[rows]) or {}
+            extras.append(values if whole else _scattered(values, rows, n))
         result = sim.step(actions, active=active)
         positions.append(sim.positions.copy())
         rewards.append(result.rewards)
@@ -157,13 +211,15 @@ def _run_chunk(act: PolicyFn, seeds: list[int], config, on_step, record: bool, b
         observations.append(sim.observe())
     positions_arr = np.stack(positions)  # (T + 1, B, 1 + n, 2)
     rewards_arr, sep_arr = np.stack(rewards), np.stack(separations)
+    # each recorded value as one (T, B) array, so that an episode's series is a slice of it
+    extras_arr = {
+        key: np.stack([np.asarray(e[key]) for e in extras]) for key in (extras[0] if extras else {})
+    }
     episodes = []
     for b, seed in enumerate(seeds):
         t = end_step[b]
         layout = sim.layout(b)
-        episode_extras = {
-            key: np.array([e[key][b] for e in extras[:t]]) for key in (extras[0] if extras else {})
-        }
+        episode_extras = {key: values[:t, b].copy() for key, values in extras_arr.items()}
         episodes.append(
             Episode(
                 case_seed=seed,

@@ -75,6 +75,12 @@ class HysteresisSwitch:
             self.switches = np.zeros(batch_size, dtype=np.int64)  # mode changes since the row's reset
             self.fallback_steps = np.zeros(batch_size, dtype=np.int64)
 
+    def keep(self, rows: np.ndarray) -> None:
+        """Keep only ``rows`` (indices, in their new order), with their state: the batch narrows."""
+        rows = np.asarray(rows, dtype=np.int64)
+        self.active, self.held = self.active[rows], self.held[rows]
+        self.switches, self.fallback_steps = self.switches[rows], self.fallback_steps[rows]
+
     def reset(self, rows: np.ndarray | None = None) -> None:
         """Back to the learned policy for ``rows`` (a bool mask; all rows when None)."""
         rows = slice(None) if rows is None else np.asarray(rows, dtype=bool)

@@ -52,9 +52,19 @@ class SwitchingPolicy(Switching):
     def start(self, case_seeds: Any) -> None:
         """A new batch of episodes is starting (``crowdsim.rollout`` calls this): reset every row."""
         self.switch.resize(len(case_seeds), force=True)
-        for policy in (self.model, self.fallback):
-            if hasattr(policy, "start"):
-                policy.start(case_seeds)
+        for part in (self.model, self.fallback, self.administrator):
+            if hasattr(part, "start"):
+                part.start(case_seeds)
+
+    def keep_rows(self, rows: np.ndarray) -> None:
+        """The batch narrows to ``rows`` (indices into the current rows, in order): each kept row keeps its
+        switching state, and the administrator, model and fallback are told where they have a ``keep_rows`` of
+        their own (``crowdsim.rollout`` calls this as a batch's episodes end)."""
+        rows = np.asarray(rows, dtype=np.int64)
+        self.switch.keep(rows)
+        for part in (self.administrator, self.model, self.fallback):
+            if hasattr(part, "keep_rows"):
+                part.keep_rows(rows)
 
     def reset(self) -> None:
         """Forget all switching state."""

@@ -29,13 +29,33 @@ class RandomSwitch:
     def reseed(self, seed: int | None = None) -> None:
         """Restart the random stream."""
         self._rng = np.random.default_rng(seed)
+        self._width, self._rows = 0, None  # see keep_rows
+
+    def start(self, case_seeds: Any) -> None:
+        """A new batch of episodes (``SwitchingPolicy.start``): one draw per case, the stream goes on."""
+        self._width, self._rows = len(case_seeds), None
+
+    def keep_rows(self, rows: np.ndarray) -> None:
+        """The batch narrows to ``rows`` (indices into the current rows): later calls still draw one number
+        per row of the batch before it narrowed and use the kept rows' ones, so that every row sees the same
+        draws as in the whole batch."""
+        current = np.arange(self._width) if self._rows is None else self._rows
+        self._rows = current[np.asarray(rows, dtype=np.int64)]
 
     def score(self, observation: Any):
         """1.0 (switch) with probability ``rate`` per observation, else 0.0; a scalar for one observation."""
         # only the number of rows matters: a draw needs no more of the observation than its humans' shape
         humans = np.asarray(observation["humans"])
         single = humans.ndim == 2
-        draws = (self._rng.random(1 if single else len(humans)) < self.rate).astype(np.float64)
+        rows = 1 if single else len(humans)
+        if self._rows is not None and rows != len(self._rows):  # another batch: the narrowing is over
+            self._rows = None
+        if self._rows is None:
+            self._width = rows
+            draws = self._rng.random(rows)
+        else:
+            draws = self._rng.random(self._width)[self._rows]
+        draws = (draws < self.rate).astype(np.float64)
         return np.float64(draws[0]) if single else draws
 
     def __repr__(self) -> str:
