@@ -16,8 +16,10 @@ from __future__ import annotations
 
 import json
 import math
+import multiprocessing
 import time
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +29,7 @@ from sb3_crowdswitch import plots
 from sb3_crowdswitch.sweep.aggregate import EXTRA_COLUMNS, TABLE_COLUMNS, seed_results
 from sb3_crowdswitch.sweep.config import Preset, as_preset
 from sb3_crowdswitch.sweep.driver import execute
+from sb3_crowdswitch.sweep.executors import worker_count
 from sb3_crowdswitch.sweep.storage import EPISODE_ARRAYS, Cache, jsonable, load_entry, read_json, save_entry
 from sb3_crowdswitch.sweep.tasks import Storage, build_graph, load_flow, load_model, package_version, run_task
 
@@ -100,41 +103,48 @@ def _report(scenario: str, method: str, m: dict) -> None:
 
 
 def _figures(out: Path, preset: Preset, episodes: dict, flows: dict) -> list[str]:
+    """Draw every figure (in :func:`figure_jobs`' order), side by side in ``preset.workers`` processes."""
     figures = out / "figures"
     figures.mkdir(parents=True, exist_ok=True)
-    n = preset.trajectory_examples
-    written = [
-        plots.scenario_examples(
-            {s: e["ORCA"][0] for s, e in episodes.items()}, figures / "fig5_scenarios.png"
-        )
-    ]
+    jobs = figure_jobs(figures, preset.trajectory_examples, episodes, flows)
+    workers = worker_count(preset.workers, len(jobs))
+    if workers == 1:
+        written = [draw(*args) for draw, args in jobs]
+    else:  # matplotlib draws on one core: the big trajectory grids take seconds each
+        context = multiprocessing.get_context("spawn")  # torch's threads have started: no fork
+        with ProcessPoolExecutor(workers, mp_context=context) as pool:
+            written = [future.result() for future in [pool.submit(draw, *args) for draw, args in jobs]]
+    return [str(p.relative_to(out)) for p in written]
+
+
+def figure_jobs(
+    figures: Path, n: int, episodes: dict, flows: dict
+) -> list[tuple[Callable[..., Path], tuple]]:
+    """Each figure as ``(plots function, its arguments)``: the trajectory grids (the slowest) first, each with
+    only the episodes it draws."""
+    jobs: list[tuple[Callable[..., Path], tuple]] = []
     for scenario, per_method in episodes.items():
-        written.append(
-            plots.trajectories(per_method, figures / f"fig6_trajectories_{scenario}.png", n, scenario)
-        )
+        drawn = {method: runs[:n] for method, runs in per_method.items()}
+        jobs.append((plots.trajectories, (drawn, figures / f"fig6_trajectories_{scenario}.png", n, scenario)))
+    first = {s: e["ORCA"][0] for s, e in episodes.items()}
+    jobs.append((plots.scenario_examples, (first, figures / "fig5_scenarios.png")))
     main = "circle_crossing" if "circle_crossing" in episodes else next(iter(episodes))
     for setting in flows:
         method = f"proposed ({setting})"
         runs = episodes[main][method]
         example = next((e for e in runs if e.success and e.extras["active"].any()), runs[0])
         title = f"{main}, {method}: case {example.case_seed - 1000}"
-        written.append(plots.switching_points(example, figures / f"fig7_switching_{setting}.png", title))
-        written.append(
-            plots.switching_heatmap(
-                runs, figures / f"fig8_heatmap_{setting}.png", f"{main}, {method}: fallback share"
-            )
-        )
+        jobs.append((plots.switching_points, (example, figures / f"fig7_switching_{setting}.png", title)))
+        heatmap = f"{main}, {method}: fallback share"
+        jobs.append((plots.switching_heatmap, (runs, figures / f"fig8_heatmap_{setting}.png", heatmap)))
         scores = {s: np.concatenate([e.extras["score"] for e in eps[method]]) for s, eps in episodes.items()}
         admin = flows[setting][0]
         lines = {"threshold": admin.threshold}
         if admin.exit_threshold != admin.threshold and np.isfinite(admin.exit_threshold):
             lines["exit threshold"] = admin.exit_threshold
-        written.append(
-            plots.score_histograms(
-                scores, lines, figures / f"scores_{setting}.png", f"administrator scores ({setting})"
-            )
-        )
-    return [str(p.relative_to(out)) for p in written]
+        title = f"administrator scores ({setting})"
+        jobs.append((plots.score_histograms, (scores, lines, figures / f"scores_{setting}.png", title)))
+    return jobs
 
 
 def _fmt(value) -> str:

@@ -134,8 +134,12 @@ def test_quick_preset_end_to_end_and_cached_rerun(tmp_path, monkeypatch):
     # a rerun finds every stage in the cache: it writes no cache entry or dataset file, and gives
     # the same numbers (checked through files, not wall time, which depends on the machine's load)
     before = _file_stamps(out / "cache", tmp_path / "datasets")
+    drawn = {name: (out / name).read_bytes() for name in document["meta"]["figures"]}
+    # the rerun draws its figures in this process: the same files as the worker processes drew
+    monkeypatch.setattr("sb3_crowdswitch.reproduce.worker_count", lambda requested, jobs: 1)
     run(out, preset="quick", progress=False)
     assert _file_stamps(out / "cache", tmp_path / "datasets") == before
+    assert {name: (out / name).read_bytes() for name in drawn} == drawn
     rerun = json.loads((out / "results.json").read_text())  # JSON: NaN metrics became null, comparable
     assert rerun["circle_crossing"] == results["circle_crossing"]
 
