@@ -19,7 +19,7 @@ from safetensors.numpy import load_file
 from sb3_crowdswitch import cli
 from sb3_crowdswitch.sweep import Method, Preset, Storage, TaskFailed, build_graph, execute, run_sweep
 from sb3_crowdswitch.sweep import tasks as sweep_tasks
-from sb3_crowdswitch.sweep.executors import RAY_MISSING, levels, make_executor
+from sb3_crowdswitch.sweep.executors import RAY_MISSING, make_executor
 
 HAS_RAY = importlib.util.find_spec("ray") is not None
 NO_RAY = (
@@ -58,7 +58,14 @@ def test_method_record_names():
 
 def test_graph_dependencies_and_shared_rule_based_tasks(tiny):
     graph = build_graph(tiny)
-    assert [t.stage for t in levels(graph.tasks)[0]] == ["dataset", "eval", "eval", "eval", "eval"]
+    # what needs nothing: the dataset and the rule-based methods' evaluations (ORCA, straight line)
+    assert [t.stage for t in graph.tasks.values() if not t.deps] == [
+        "dataset",
+        "eval",
+        "eval",
+        "eval",
+        "eval",
+    ]
     position = {key: i for i, key in enumerate(graph.tasks)}
     for key, task in graph.tasks.items():  # topological: every dependency comes first
         assert all(position[d] < position[key] for d in task.deps)
@@ -296,10 +303,57 @@ def test_local_pool_keeps_busy_threads_within_the_cores(monkeypatch):
 
     monkeypatch.setattr(executors, "run_task", fake_run)
     tasks = [
-        SimpleNamespace(key=f"t{i}", label=f"t{i}", threads=t) for i, t in enumerate([2, 1, 2, 1, 1, 2, 1])
+        SimpleNamespace(key=f"t{i}", label=f"t{i}", threads=t, deps=())
+        for i, t in enumerate([2, 1, 2, 1, 1, 2, 1])
     ]
     bar, failed = executors.Progress(len(tasks), 0, False), set()
     with ThreadPoolExecutor(4) as pool:
         executors.LocalExecutor._share_cores(pool, tasks, None, bar, failed, cores=2)
     assert state["peak"] == 2 and not failed
     assert sorted(r["key"] for r in bar.computed) == sorted(t.key for t in tasks)
+
+
+def test_local_pool_starts_each_task_once_its_inputs_are_done(monkeypatch):
+    # no barrier between dependency levels: "after_fast" runs while "slow" (of the first level) still runs;
+    # a task whose input failed never runs, nor do the tasks reading it
+    import threading
+    import time
+    from concurrent.futures import ThreadPoolExecutor
+    from types import SimpleNamespace
+
+    from sb3_crowdswitch.sweep import executors
+
+    lock, events = threading.Lock(), []
+
+    def fake_run(task, storage):
+        with lock:
+            events.append(("start", task.key))
+        time.sleep({"slow": 0.4}.get(task.key, 0.02))
+        with lock:
+            events.append(("end", task.key))
+        if task.key == "broken":
+            raise RuntimeError("no")
+        return {"key": task.key, "label": task.key, "computed": True, "seconds": 0.0}
+
+    monkeypatch.setattr(executors, "run_task", fake_run)
+
+    def task(key, *deps):
+        return SimpleNamespace(key=key, label=key, threads=1, deps=deps)
+
+    tasks = [
+        task("slow"),
+        task("fast"),
+        task("broken"),
+        task("after_fast", "fast", "stored"),  # "stored": an input outside the pending tasks, done already
+        task("after_broken", "broken"),
+        task("after_after_broken", "after_broken"),
+    ]
+    bar, failed = executors.Progress(len(tasks), 0, False), set()
+    with ThreadPoolExecutor(2) as pool:
+        executors.LocalExecutor._share_cores(pool, tasks, None, bar, failed, cores=2)
+    assert failed == {"broken", "after_broken", "after_after_broken"}
+    started = [key for kind, key in events if kind == "start"]
+    assert "after_broken" not in started and "after_after_broken" not in started
+    assert (
+        events.index(("end", "fast")) < events.index(("start", "after_fast")) < events.index(("end", "slow"))
+    )

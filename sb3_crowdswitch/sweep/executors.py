@@ -1,7 +1,7 @@
 """Executors of a sweep's task graph: ``local`` (this process, or a pool of local processes) and ``ray``.
 
 Neither schedules anything of its own: the local executor runs the tasks in the graph's topological order
-(a pool takes one dependency level at a time); the Ray executor hands every task to Ray as a remote task
+(a pool starts each task once the tasks it reads are done); the Ray executor hands every task to Ray as a remote task
 whose upstream results are its arguments, and Ray runs each when its inputs exist.  Both skip the tasks whose
 outputs are in the storage already, show one progress bar (tasks done / total) and print one line per
 finished task.
@@ -29,17 +29,6 @@ RAY_MISSING = (
 
 class TaskFailed(RuntimeError):
     """Some tasks of a sweep failed; what finished is in the storage, and a rerun resumes from there."""
-
-
-def levels(tasks: dict[str, Task]) -> list[list[Task]]:
-    """The tasks grouped by dependency depth (each group needs only earlier groups)."""
-    depth: dict[str, int] = {}
-    for key, task in tasks.items():  # tasks come in a topological order: dependencies first
-        depth[key] = 1 + max((depth[d] for d in task.deps if d in depth), default=-1)
-    grouped: list[list[Task]] = [[] for _ in range(max(depth.values(), default=-1) + 1)]
-    for key, task in tasks.items():
-        grouped[depth[key]].append(task)
-    return grouped
 
 
 class Progress:
@@ -99,25 +88,19 @@ class LocalExecutor:
         pending = _pending(tasks, storage)
         bar = Progress(len(tasks), len(tasks) - len(pending), progress)
         failed: set[str] = set()
-        pool = None
+        workers = worker_count(self.workers, len(pending)) if pending else 1
         try:
-            for level in levels(pending):
-                runnable = [t for t in level if not failed.intersection(t.deps)]
-                failed.update(t.key for t in level if t not in runnable)
-                workers = worker_count(self.workers, len(runnable)) if runnable else 1
-                if workers == 1:
-                    for task in runnable:
+            if workers == 1:
+                for task in pending.values():  # a topological order: dependencies first
+                    if failed.intersection(task.deps):
+                        failed.add(task.key)
+                    else:
                         self._one(task, storage, bar, failed)
-                    continue
-                if pool is None:  # spawn: no fork after torch has started its threads
-                    context = multiprocessing.get_context("spawn")
-                    pool = ProcessPoolExecutor(worker_count(self.workers, len(pending)), mp_context=context)
-                self._share_cores(
-                    pool, runnable, storage, bar, failed, worker_count(self.workers, len(pending))
-                )
+            else:
+                context = multiprocessing.get_context("spawn")  # no fork after torch has started its threads
+                with ProcessPoolExecutor(workers, mp_context=context) as pool:
+                    self._share_cores(pool, list(pending.values()), storage, bar, failed, workers)
         finally:
-            if pool is not None:
-                pool.shutdown()
             bar.close()
         bar.raise_failures()
         return bar.computed
@@ -126,24 +109,34 @@ class LocalExecutor:
     def _share_cores(
         pool, tasks: list[Task], storage: Storage, bar: Progress, failed: set[str], cores: int
     ) -> None:
-        """Run ``tasks`` in the pool with at most ``cores`` torch threads busy at once (a task takes as many as
-        it uses, as on Ray): two 2-thread fits side by side on two cores would each crawl, their threads
-        waiting for one another; a task that fits goes first, in order."""
-        queue, running, busy = list(tasks), {}, 0
+        """Run ``tasks`` in the pool, each once the tasks among them it depends on are done, with at most
+        ``cores`` torch threads busy at once (a task takes as many as it uses, as on Ray): two 2-thread fits
+        side by side on two cores would each crawl, their threads waiting for one another. Of the tasks
+        ready, one that fits goes first, in order; a task whose dependency failed does not run."""
+        keys = {task.key for task in tasks}
+        queue, running, busy, done = list(tasks), {}, 0, set()
         while queue or running:
             for task in list(queue):
+                waiting_for = [key for key in task.deps if key in keys and key not in done]
+                if failed.intersection(waiting_for):
+                    queue.remove(task)
+                    failed.add(task.key)
+                    continue
                 need = min(task.threads, cores)
-                if running and busy + need > cores:
+                if waiting_for or (running and busy + need > cores):
                     continue
                 queue.remove(task)
                 running[pool.submit(run_task, task, storage)] = (task, need)
                 busy += need
-            done, _ = wait(running, return_when=FIRST_COMPLETED)
-            for future in done:
+            if not running:  # what is left waits for failed tasks only: marked above on the next pass
+                continue
+            finished, _ = wait(running, return_when=FIRST_COMPLETED)
+            for future in finished:
                 task, need = running.pop(future)
                 busy -= need
                 try:
                     bar.finished(future.result())
+                    done.add(task.key)
                 except Exception as error:
                     bar.fail(task, error)
                     failed.add(task.key)
