@@ -357,3 +357,32 @@ def test_local_pool_starts_each_task_once_its_inputs_are_done(monkeypatch):
     assert (
         events.index(("end", "fast")) < events.index(("start", "after_fast")) < events.index(("end", "slow"))
     )
+
+
+def test_local_pool_lets_no_evaluation_overtake_a_fit_waiting_for_cores(monkeypatch):
+    # the fits are the sweep's critical path: a 2-thread fit that is ready waits for both cores, and the
+    # 1-thread tasks after it in the graph wait with it instead of taking the core that frees first
+    import threading
+    import time
+    from concurrent.futures import ThreadPoolExecutor
+    from types import SimpleNamespace
+
+    from sb3_crowdswitch.sweep import executors
+
+    lock, started = threading.Lock(), []
+
+    def fake_run(task, storage):
+        with lock:
+            started.append(task.key)
+        time.sleep({"long": 0.3}.get(task.key, 0.03))
+        return {"key": task.key, "label": task.key, "computed": True, "seconds": 0.0}
+
+    monkeypatch.setattr(executors, "run_task", fake_run)
+    tasks = [SimpleNamespace(key="data", label="data", threads=1, deps=())]
+    tasks.append(SimpleNamespace(key="long", label="long", threads=1, deps=()))
+    tasks.append(SimpleNamespace(key="fit", label="fit", threads=2, deps=("data",)))
+    tasks += [SimpleNamespace(key=f"eval{i}", label=f"eval{i}", threads=1, deps=()) for i in range(4)]
+    bar, failed = executors.Progress(len(tasks), 0, False), set()
+    with ThreadPoolExecutor(2) as pool:
+        executors.LocalExecutor._share_cores(pool, tasks, None, bar, failed, cores=2)
+    assert started == ["data", "long", "fit", "eval0", "eval1", "eval2", "eval3"] and not failed

@@ -132,8 +132,8 @@ def rollout(
 
 #: the fewest rows a narrowed policy batch keeps (padded with finished cases): the policy's kernels pick their
 #: code paths by batch size (MKL's small-matrix GEMM below 16 rows rounds differently, the flows' dense
-#: attention switches formula below 65,536 elements), so that a case's actions do not depend on how many
-#: others still run, a batch never gets narrower than this
+#: attention switches formula below 65,536 elements, e.g. 41 crowds of 5 pedestrians at 64 hidden units), so
+#: that a case's actions do not depend on how many others still run, a batch never gets narrower than this
 MIN_POLICY_ROWS = 64
 
 

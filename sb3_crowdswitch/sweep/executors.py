@@ -111,8 +111,10 @@ class LocalExecutor:
     ) -> None:
         """Run ``tasks`` in the pool, each once the tasks among them it depends on are done, with at most
         ``cores`` torch threads busy at once (a task takes as many as it uses, as on Ray): two 2-thread fits
-        side by side on two cores would each crawl, their threads waiting for one another. Of the tasks
-        ready, one that fits goes first, in order; a task whose dependency failed does not run."""
+        side by side on two cores would each crawl, their threads waiting for one another. The tasks ready
+        start in order: one that needs more cores than are free waits for them, and those after it wait too,
+        so that evaluations never starve the fits (which come first in a graph, and which the rest waits
+        for). A task whose dependency failed does not run."""
         keys = {task.key for task in tasks}
         queue, running, busy, done = list(tasks), {}, 0, set()
         while queue or running:
@@ -122,9 +124,11 @@ class LocalExecutor:
                     queue.remove(task)
                     failed.add(task.key)
                     continue
-                need = min(task.threads, cores)
-                if waiting_for or (running and busy + need > cores):
+                if waiting_for:
                     continue
+                need = min(task.threads, cores)
+                if running and busy + need > cores:
+                    break
                 queue.remove(task)
                 running[pool.submit(run_task, task, storage)] = (task, need)
                 busy += need
