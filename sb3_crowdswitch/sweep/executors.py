@@ -1,10 +1,10 @@
 """Executors of a sweep's task graph: ``local`` (this process, or a pool of local processes) and ``ray``.
 
 Neither schedules anything of its own: the local executor runs the tasks in the graph's topological order
-(a pool starts each task once the tasks it reads are done); the Ray executor hands every task to Ray as a remote task
-whose upstream results are its arguments, and Ray runs each when its inputs exist.  Both skip the tasks whose
-outputs are in the storage already, show one progress bar (tasks done / total) and print one line per
-finished task.
+(a pool starts each task once the tasks it reads are done); the Ray executor hands every task to Ray as a
+remote task whose upstream results are its arguments, and Ray runs each when its inputs exist.  Both skip the
+tasks whose outputs are in the storage already, show one progress bar (tasks done / total) and print one line
+per finished task.
 """
 
 from __future__ import annotations
