@@ -119,12 +119,12 @@ def rollout(
         from tqdm.auto import tqdm
 
         bar = tqdm(total=len(seeds), desc="episodes", leave=False)
+    narrowing = policy if hasattr(policy, "keep_rows") and not record else None
     for start in range(0, len(seeds), batch_size):
         chunk = list(seeds[start : start + batch_size])
         if hasattr(policy, "start"):
             policy.start(chunk)
-        narrows = hasattr(policy, "keep_rows") and not record
-        episodes.extend(_run_chunk(act, chunk, config, on_step, record, bar, policy if narrows else None))
+        episodes.extend(_run_chunk(act, chunk, config, on_step, record, bar, narrowing))
     if bar is not None:
         bar.close()
     return episodes
@@ -175,8 +175,8 @@ def _run_chunk(
     rows = np.arange(n)  # the cases of the policy's batch, in its row order
     positions = [sim.positions.copy()]
     rewards, separations, extras, observations, actions_taken = [], [], [], [], []
-    outcomes = [""] * len(seeds)
-    end_step = np.zeros(len(seeds), dtype=np.int64)
+    outcomes = [""] * n
+    end_step = np.zeros(n, dtype=np.int64)
     step = 0
     while active.any():
         if narrowing is not None:
