@@ -77,6 +77,9 @@ def random_switching(
 ) -> tuple[dict[str, float], dict[str, float], list[Episode]]:
     """The paper's random-switching baseline averaged over ``n_seeds`` switch seeds (0 .. n_seeds - 1).
 
+    At rate 0 or 1 every switch seed makes the same decisions (:attr:`RandomSwitch.constant`), so seed 0's
+    episodes are run once and stand for every seed; the averages are taken over ``n_seeds`` entries as usual.
+
     :param rate: probability of handing a step to the fallback (the proposed method's measured rate).
     :param reference: the learning-only episodes on the same cases, for the outcome changes.
     :return: metrics averaged over switch seeds (with ``success_seed_std`` and ``nav_time_mean_seed_std``
@@ -86,7 +89,12 @@ def random_switching(
         raise ValueError(f"n_seeds must be >= 1, got {n_seeds}")
     per_seed, changes, first = [], [], []
     for switch_seed in range(n_seeds):
-        policy = SwitchingPolicy(model, RandomSwitch(rate, seed=switch_seed))
+        switch = RandomSwitch(rate, seed=switch_seed)
+        if switch.constant and per_seed:  # rate 0 or 1: this seed drives seed 0's episodes, draw for draw
+            per_seed.append(per_seed[0])
+            changes.append(changes[0])
+            continue
+        policy = SwitchingPolicy(model, switch)
         episodes = run_method(policy, seeds, env_kwargs, batch_size)
         per_seed.append(metrics(episodes))
         changes.append(outcome_changes(reference, episodes))

@@ -379,6 +379,34 @@ def test_switching_policy_single_equals_batch(flow_admin):
     )
 
 
+def counting_rows(policy: SwitchingPolicy) -> list[int]:
+    """The sizes of the batches the policy's direct model is asked about, call by call."""
+    sizes, ask = [], policy._direct.predict
+    policy._direct.predict = lambda view, *args: sizes.append(len(view["robot"])) or ask(view, *args)
+    return sizes
+
+
+def test_switching_policy_asks_a_feed_forward_model_only_about_the_rows_it_drives():
+    env = gym.make(ENV_ID)
+    observations = [env.reset(seed=1000 + i)[0] for i in range(150)]
+    batch = {k: np.stack([o[k] for o in observations]) for k in observations[0]}
+    model = AWAC("MultiInputPolicy", env, seed=0)  # the paper's relational-graph actor
+    for rate, asked in ((0.3, None), (0.9, 64)):  # 64: the padded floor, above the ~15 rows needed
+        policy = SwitchingPolicy(model, RandomSwitch(rate, seed=2))
+        sizes = counting_rows(policy)
+        actions, _ = policy.predict(batch)
+        learned = ~policy.last_active
+        assert sizes == [asked or int(learned.sum())]
+        np.testing.assert_array_equal(  # to the bit: the network ran a full batch's code paths
+            actions[learned], model.predict(batch, deterministic=True)[0][learned]
+        )
+        np.testing.assert_array_equal(actions[~learned], ORCAPolicy().predict(batch)[0][~learned])
+    stochastic = SwitchingPolicy(model, RandomSwitch(0.9, seed=2))
+    sizes = counting_rows(stochastic)
+    stochastic.predict(batch, deterministic=False)
+    assert sizes == [150]  # a sampled action would draw other noise for a smaller batch
+
+
 def test_switching_policy_resets_rows_on_episode_start():
     admin = ScriptedAdmin([1.0, 0.0, 0.0], min_dwell=5)
     policy = SwitchingPolicy(ORCAPolicy(), admin)
@@ -505,6 +533,29 @@ def test_random_switch_rate_and_seed():
     assert isinstance(single, float)
     with pytest.raises(ValueError):
         RandomSwitch(1.5)
+
+
+@pytest.mark.parametrize("rate", [0.0, 1.0])
+def test_random_switching_at_rate_0_or_1_runs_once_and_equals_every_seed_run(monkeypatch, rate):
+    import sb3_crowdswitch.evaluation as evaluation
+
+    seeds, runs = case_seeds(12), []
+    run_method = evaluation.run_method
+
+    def counting(*args, **kwargs):
+        runs.append(1)
+        return run_method(*args, **kwargs)
+
+    monkeypatch.setattr(evaluation, "run_method", counting)
+    reference = rollout(RowCounting(), seeds, batch_size=12)
+    args = (RowCounting(), rate, 4, seeds, {}, reference, 12)
+    shortcut = evaluation.random_switching(*args)
+    assert len(runs) == 1 and RandomSwitch(rate).constant and not RandomSwitch(0.5).constant
+    monkeypatch.setattr(RandomSwitch, "constant", property(lambda self: False))
+    every_seed = evaluation.random_switching(*args)
+    assert len(runs) == 5
+    assert shortcut[:2] == every_seed[:2]  # the same floats, averaged over the same 4 entries
+    assert [e.time for e in shortcut[2]] == [e.time for e in every_seed[2]]
 
 
 def test_random_switch_in_the_shield():

@@ -144,12 +144,19 @@ def _narrowed(rows: np.ndarray, active: np.ndarray, policy) -> np.ndarray:
     running = active[rows]
     if len(rows) <= MIN_POLICY_ROWS or 8 * (len(rows) - int(running.sum())) < len(rows):
         return rows
-    keep = np.flatnonzero(running)
-    if len(keep) < MIN_POLICY_ROWS:
-        padding = np.flatnonzero(~running)[: MIN_POLICY_ROWS - len(keep)]
-        keep = np.sort(np.concatenate([keep, padding]))
+    keep = padded_rows(running)
     policy.keep_rows(keep)
     return rows[keep]
+
+
+def padded_rows(wanted: np.ndarray) -> np.ndarray:
+    """The indices of ``wanted``'s True rows, with its first False rows added up to :data:`MIN_POLICY_ROWS`
+    (ascending): the rows a batched network is asked about when only some are needed."""
+    keep = np.flatnonzero(wanted)
+    if len(keep) < MIN_POLICY_ROWS:
+        padding = np.flatnonzero(~wanted)[: MIN_POLICY_ROWS - len(keep)]
+        keep = np.sort(np.concatenate([keep, padding]))
+    return keep
 
 
 def _scattered(values: dict, rows: np.ndarray, n: int) -> dict:

@@ -81,7 +81,12 @@ def train_flow(
     x_tr, v_tr = train
     x_val, v_val = held_out
     generator = torch.Generator().manual_seed(config.seed)
-    optimizer = torch.optim.Adam(flow.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
+    # foreach: the same per-element arithmetic as the for-loop Adam torch picks on CPU (its foreach ops run
+    # the same kernels tensor by tensor), in a few calls instead of about ten per parameter tensor. The
+    # fused Adam would be faster still but computes differently and would move every fitted weight.
+    optimizer = torch.optim.Adam(
+        flow.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay, foreach=True
+    )
     best, best_state, stale = math.inf, copy.deepcopy(flow.state_dict()), 0
     bar = None
     if progress_bar:

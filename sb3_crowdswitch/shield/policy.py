@@ -10,6 +10,7 @@ from typing_extensions import Unpack
 
 from crowdsim.actions import ACTION_SHAPE, limit_norm
 from crowdsim.observation import as_batch
+from crowdsim.rollout import MIN_POLICY_ROWS, padded_rows
 from sb3_crowdswitch.model_view import SpaceFitted, fit_to_space
 from sb3_crowdswitch.shield.decision import checked_actions, fallback_actions, score_rows
 from sb3_crowdswitch.shield.direct import direct_policy
@@ -81,8 +82,9 @@ class SwitchingPolicy(Switching):
 
         The model's actions are checked as the crowd env checks actions (a malformed one raises the env's
         TypeError / ValueError; a non-finite one is a fail-safe row); the fallback's are norm-limited as the env
-        does. An empty batch (0 rows) returns an empty ``(0, 2)`` array. When the fallback drives every row of
-        a feed-forward SB3 model (its action would not be used), the model is not evaluated.
+        does. An empty batch (0 rows) returns an empty ``(0, 2)`` array. A feed-forward SB3 model's deterministic action is asked only for
+        the rows the fallback does not drive already (with padding, :meth:`_rows_to_propose`), and not at all
+        when the fallback drives every row.
         """
         obs, single = as_batch(observation)
         batch = len(obs["robot"])
@@ -99,8 +101,9 @@ class SwitchingPolicy(Switching):
         triggered = np.zeros((batch, len(self.triggers)), dtype=bool)
         plan = self.switch.plan(scores, failsafe)
         if self._direct is None or not plan[0].all():
+            rows = self._rows_to_propose(plan[0], deterministic)
             proposed, state, failed = self._propose(
-                observation, single, batch, state, episode_start, deterministic
+                observation, single, batch, state, episode_start, deterministic, rows
             )
             if proposed is not None and len(self.triggers):
                 triggered, _ = self.triggers.fire(obs, proposed, ~(plan[0] | failsafe | failed))
@@ -123,16 +126,37 @@ class SwitchingPolicy(Switching):
         self.last_triggered = triggered
         return (actions[0] if single else actions), state
 
+    def _rows_to_propose(self, forced: np.ndarray, deterministic: bool) -> np.ndarray | None:
+        """The rows a feed-forward model is asked about when the fallback already drives ``forced`` ones:
+        the others, padded up to ``crowdsim.rollout.MIN_POLICY_ROWS`` so that the network runs the code paths
+        of a full batch (each row's action is then the same to the bit); None for all rows. A stochastic
+        action, a stateful model or a small batch is always asked about every row."""
+        if self._direct is None or not deterministic or len(forced) <= MIN_POLICY_ROWS or not forced.any():
+            return None
+        rows = padded_rows(~forced)
+        return None if len(rows) == len(forced) else rows
+
     def _propose(
-        self, observation: Any, single: bool, batch: int, state: Any, episode_start: Any, deterministic: bool
+        self,
+        observation: Any,
+        single: bool,
+        batch: int,
+        state: Any,
+        episode_start: Any,
+        deterministic: bool,
+        rows: np.ndarray | None = None,
     ) -> tuple[np.ndarray | None, Any, np.ndarray]:
         """The model's (B, 2) actions checked as the env checks actions, its state and its non-finite rows;
-        ``None`` and every row fail safe when the model raises."""
+        ``None`` and every row fail safe when the model raises. With ``rows`` only those are asked about
+        (:meth:`_rows_to_propose`); the others get a zero action, which the fallback replaces."""
         # what the model may see: the keys it was trained on and as many (nearest) pedestrians as it has
         # slots; the administrator and the fallback see the whole observation
         view = fit_to_space(observation, self._space)
+        asked = batch if rows is None else len(rows)
         try:
             if self._direct is not None:
+                if rows is not None:
+                    view = {key: value[rows] for key, value in view.items()}
                 proposed = self._direct.predict(view, single, deterministic)
             else:
                 proposed, state = self.model.predict(
@@ -145,5 +169,10 @@ class SwitchingPolicy(Switching):
             return None, state, np.ones(batch, dtype=bool)
         proposed = np.asarray(proposed)
         dtype = proposed.dtype if proposed.dtype.kind == "f" else np.dtype(np.float32)
-        checked, non_finite = checked_actions(proposed, None if single else batch)
-        return checked.reshape(batch, *ACTION_SHAPE).astype(dtype), state, non_finite
+        checked, non_finite = checked_actions(proposed, None if single else asked)
+        checked = checked.reshape(asked, *ACTION_SHAPE).astype(dtype)
+        if rows is None:
+            return checked, state, non_finite
+        every, failed = np.zeros((batch, *ACTION_SHAPE), dtype=dtype), np.zeros(batch, dtype=bool)
+        every[rows], failed[rows] = checked, non_finite
+        return every, state, failed

@@ -26,6 +26,12 @@ class RandomSwitch:
         self.rate = float(rate)
         self.reseed(seed)
 
+    @property
+    def constant(self) -> bool:
+        """Whether every draw gives the same decision whatever the seed: rate 1 always switches and rate 0
+        never does (the draws lie in [0, 1)), so all seeds drive the same episodes."""
+        return self.rate in (0.0, 1.0)
+
     def reseed(self, seed: int | None = None) -> None:
         """Restart the random stream."""
         self._rng = np.random.default_rng(seed)
