@@ -15,6 +15,9 @@ so that both see the same machine load; the ratios new / old are of medians over
 steps per second of *process CPU time* (``time.process_time``): with one thread that is the time the step costs,
 which another job's load on a shared machine distorts far less than wall time (``--clock wall`` for wall time).
 ``model.train`` draws its minibatches as offline ``learn()`` does (rebuilt from the buffer filled below).
+
+The last line bounds what any implementation of the MLP model could reach: the wall time of one step's matrix
+products alone, at the step's shapes in torch's kernels (:func:`matrix_product_ms`), and the rate that allows.
 """
 
 from __future__ import annotations
@@ -111,6 +114,49 @@ def build_models(args: argparse.Namespace) -> dict[str, AWAC]:
     return {"graph": graph, "mlp": mlp}
 
 
+def linear_layers(module: th.nn.Module) -> list[th.nn.Linear]:
+    """A network's linear layers, input side first."""
+    return [layer for layer in module.modules() if isinstance(layer, th.nn.Linear)]
+
+
+def step_passes(model: AWAC, batch: int) -> list[tuple[list[th.nn.Linear], int, bool]]:
+    """The network passes of one gradient step (``AWAC._gradient_step``) as (layers, rows, with backward)."""
+    actor = linear_layers(model.actor)
+    critics = [linear_layers(q) for q in model.critic.q_networks]
+    targets = [linear_layers(q) for q in model.critic_target.q_networks]
+    passes = [(actor, batch, False)]  # a' ~ pi(.|s')
+    passes += [(q, batch, False) for q in targets]  # Q'_i(s', a')
+    passes += [(q, batch, True) for q in critics]  # Q_i(s, a) and the critic loss's backward
+    passes.append((actor, batch, True))  # log pi(a|s) and the actor loss's backward
+    passes += [(q, 2 * batch, False) for q in critics]  # the updated Q_i on [a; a_hat]
+    return passes
+
+
+def matrix_product_ms(model: AWAC, batch: int, repeats: int = 20) -> float:
+    """Milliseconds that one gradient step's matrix products of an MLP model take alone, in torch's own kernels
+    at the step's shapes: per layer y = x W^T + b (addmm), and with backward dW = g^T x and, past a network's
+    first layer (whose input needs no gradient), dx = g W. Best of ``repeats``. Everything else a step does
+    (activations, losses, Adam, the sampling) comes on top, so no implementation of these networks at this
+    precision on this CPU steps faster than ``1000 / matrix_product_ms`` per second."""
+    products = []
+    for layers, rows, backward in step_passes(model, batch):
+        for k, layer in enumerate(layers):
+            weight, bias = layer.weight.detach(), layer.bias.detach()
+            x, g = th.randn(rows, layer.in_features), th.randn(rows, layer.out_features)
+            products.append((th.addmm, (bias, x, weight.t())))
+            if backward:
+                products.append((th.mm, (g.t(), x)))
+                if k > 0:
+                    products.append((th.mm, (g, weight)))
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for product, operands in products:
+            product(*operands)
+        best = min(best, time.perf_counter() - start)
+    return 1e3 * best
+
+
 def worker(args: argparse.Namespace) -> None:
     """Build both models, then answer each line naming one ("graph" / "mlp") with a timed repeat's rate."""
     th.set_num_threads(args.threads)
@@ -120,6 +166,9 @@ def worker(args: argparse.Namespace) -> None:
     print(json.dumps({"ready": params}), flush=True)
     for line in sys.stdin:
         name = line.strip()
+        if name == "products":
+            print(json.dumps({"ms": matrix_product_ms(models["mlp"], args.batch_size)}), flush=True)
+            continue
         rate = steps_per_second(models[name], args.batch_size, args.steps, clock)
         print(json.dumps({"rate": rate}), flush=True)
 
@@ -142,9 +191,15 @@ class Worker:
         return json.loads(line)
 
     def rate(self, name: str) -> float:
-        self.process.stdin.write(name + "\n")
+        return self._ask(name)["rate"]
+
+    def matrix_product_ms(self) -> float:
+        return self._ask("products")["ms"]
+
+    def _ask(self, line: str) -> dict:
+        self.process.stdin.write(line + "\n")
         self.process.stdin.flush()
-        return self._read()["rate"]
+        return self._read()
 
     def close(self) -> None:
         self.process.stdin.close()
@@ -182,6 +237,7 @@ def main() -> None:
         for name in ("graph", "mlp"):
             for version in order:
                 rates[version, name].append(versions[version].rate(name))
+    products_ms = versions["new"].matrix_product_ms()
     for worker_ in versions.values():
         worker_.close()
     median = {key: statistics.median(values) for key, values in rates.items()}
@@ -201,6 +257,14 @@ def main() -> None:
         print(line + f"  ({versions['new'].params[name]} params)")
     graph, mlp = median["new", "graph"], median["new", "mlp"]
     print(f"  ratio graph / MLP (new): {graph / mlp:.3f}  (the graph model is {mlp / graph:.2f}x slower)")
+    ceiling = 1e3 / products_ms
+    line = (
+        f"  MLP step's matrix products alone: {products_ms:.2f} ms (wall), so at most {ceiling:.1f} steps/s "
+        f"({ceiling / mlp:.2f}x new"
+    )
+    if "old" in versions:
+        line += f", {ceiling / median['old', 'mlp']:.2f}x old"
+    print(line + ") with these networks in float32 on this CPU")
 
 
 if __name__ == "__main__":
