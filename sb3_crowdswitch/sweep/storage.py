@@ -103,7 +103,7 @@ def _unpack(arrays: dict[str, np.ndarray], groups: list[str], n_episodes: int) -
     for group in groups:
         name = group.split("|", 1)[0]
         flat, shapes, owners = arrays[group], arrays[group + "#shapes"], arrays[group + "#episodes"]
-        ends = np.cumsum([int(np.prod(shape)) for shape in shapes], dtype=np.int64)
+        ends = np.cumsum(shapes.prod(axis=1), dtype=np.int64)  # a scalar's empty shape has 1 element
         total = int(ends[-1]) if len(ends) else 0
         if (
             total != flat.size
