@@ -31,3 +31,6 @@ if [ ! -f "$STAMP" ] || [ "$(cat "$STAMP")" != "$WANT" ]; then
   echo "$WANT" > "$STAMP"
 fi
 export PATH="$VENV/bin:$PATH"
+# numba compiles the simulator's kernels on first use, one at a time inside whatever runs first: compile
+# them here instead, side by side (crowdsim.precompile; a few seconds when they are cached already)
+"$VENV/bin/python" -m crowdsim.precompile

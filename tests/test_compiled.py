@@ -138,3 +138,42 @@ def test_importing_crowdsim_registers_numbas_threading_layer():
     code = "import crowdsim, numba.np.ufunc.parallel as p; print(p._is_initialized)"
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0 and done.stdout.strip() == "True", done.stderr[-2000:]
+
+
+_MISSES = """
+import sys
+from crowdsim.precompile import WORKLOADS
+from tests.test_compiled import _package_kernels
+WORKLOADS[sys.argv[1]]()
+kernels = _package_kernels()
+print(sum(sum(k.stats.cache_misses.values()) for k in kernels), sum(sum(k.stats.cache_hits.values()) for k in kernels))
+"""
+
+
+def test_precompile_caches_what_its_workloads_call_for_later_processes(tmp_path):
+    import os
+    import subprocess
+    from pathlib import Path
+
+    from crowdsim.precompile import WORKLOADS, precompile
+
+    with pytest.raises(ValueError, match="unknown workload"):
+        precompile(names=["no such workload"])
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)}  # a cold cache of its own
+    name = "ORCA solver"
+    assert name in WORKLOADS
+    subprocess.run(
+        [sys.executable, "-m", "crowdsim.precompile", "--workload", name], env=env, cwd=root, check=True
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", _MISSES, name], env=env, cwd=root, check=True, capture_output=True, text=True
+    )
+    misses, hits = map(int, result.stdout.split()[-2:])
+    assert misses == 0 and hits > 0  # every kernel it called came from the cache
+    cold = subprocess.run(
+        [sys.executable, "-c", _MISSES, name],
+        env={**env, "NUMBA_CACHE_DIR": str(tmp_path / "cold")},
+        cwd=root, check=True, capture_output=True, text=True,
+    )  # fmt: skip
+    assert int(cold.stdout.split()[-2]) > 0  # the check sees compilations where there was no cache
