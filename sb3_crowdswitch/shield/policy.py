@@ -82,9 +82,9 @@ class SwitchingPolicy(Switching):
 
         The model's actions are checked as the crowd env checks actions (a malformed one raises the env's
         TypeError / ValueError; a non-finite one is a fail-safe row); the fallback's are norm-limited as the env
-        does. An empty batch (0 rows) returns an empty ``(0, 2)`` array. A feed-forward SB3 model's deterministic action is asked only for
-        the rows the fallback does not drive already (with padding, :meth:`_rows_to_propose`), and not at all
-        when the fallback drives every row.
+        does. An empty batch (0 rows) returns an empty ``(0, 2)`` array. A feed-forward SB3 model's
+        deterministic action is asked only for the rows the fallback does not drive already (with padding,
+        :meth:`_rows_to_propose`), and not at all when the fallback drives every row.
         """
         obs, single = as_batch(observation)
         batch = len(obs["robot"])
@@ -156,7 +156,7 @@ class SwitchingPolicy(Switching):
         try:
             if self._direct is not None:
                 if rows is not None:
-                    view = {key: value[rows] for key, value in view.items()}
+                    view = {key: np.asarray(value)[rows] for key, value in view.items()}
                 proposed = self._direct.predict(view, single, deterministic)
             else:
                 proposed, state = self.model.predict(
