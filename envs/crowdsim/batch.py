@@ -137,30 +137,63 @@ class StepResult:
         mask = self.active
         if not mask.any():
             return {}
-        collision = (self.outcome == COLLISION) & mask
-        # the two string columns picked from small object tables by code (None where not stepped): an
-        # object-array np.where costs several times as much
-        outcome_code = np.where(mask, self.outcome, _NOT_STEPPED)
-        with_code = np.where(
-            collision, np.where(self.hit_human, _HUMAN, _OBSTACLE), np.where(mask, _NOTHING, 0)
-        )
+        success, collision, timeout, outcome_code, with_code, min_dist, discomfort, time, overlaps, contacts = (
+            _info_columns(
+                mask, self.outcome, self.hit_human, self.discomfort, self.min_dist, self.time,
+                self.human_overlaps, self.obstacle_contacts,
+            )
+        )  # fmt: skip
         values = {
-            "is_success": (self.outcome == SUCCESS) & mask,
+            "is_success": success,
             "collision": collision,
-            "timeout": (self.outcome == TIMEOUT) & mask,
+            "timeout": timeout,
+            # the two string columns picked from small object tables by code (None where not stepped)
             "outcome": _OUTCOME_NAMES[outcome_code],
             "collision_with": _COLLIDED_WITH[with_code],
-            "min_dist": np.where(mask, self.min_dist, 0.0),
-            "discomfort": self.discomfort & mask,
-            "time": np.where(mask, self.time, 0.0),
-            "human_overlaps": np.where(mask, self.human_overlaps, 0).astype(np.int64),
-            "obstacle_contacts": np.where(mask, self.obstacle_contacts, 0).astype(np.int64),
+            "min_dist": min_dist,
+            "discomfort": discomfort,
+            "time": time,
+            "human_overlaps": overlaps,
+            "obstacle_contacts": contacts,
         }
         infos: dict = {}
         for key, value in values.items():
             infos[key] = value
             infos["_" + key] = mask.copy()
         return infos
+
+
+@compiled
+def _same_values(a, b):
+    """Whether two (B, 2) arrays hold the same values, exactly (NaN equals nothing, as in ``np.array_equal``):
+    a quarter of numpy's cost at B = 512, where it is asked twice a step."""
+    for i in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            if a[i, j] != b[i, j]:
+                return False
+    return True
+
+
+@compiled
+def _info_columns(active, outcome, hit_human, discomfort, min_dist, time, human_overlaps, obstacle_contacts):
+    """:meth:`StepResult.batched_infos`' columns in one pass over the envs: each stepped env's values, and
+    False / 0 for the others, with the codes of the two string columns (``_OUTCOME_NAMES``,
+    ``_COLLIDED_WITH``)."""
+    n = active.shape[0]
+    success, collision, timeout = np.zeros(n, np.bool_), np.zeros(n, np.bool_), np.zeros(n, np.bool_)
+    outcome_code, with_code = np.full(n, _NOT_STEPPED, np.int64), np.zeros(n, np.int64)
+    gap, uneasy, clock = np.zeros(n), np.zeros(n, np.bool_), np.zeros(n)
+    overlaps, contacts = np.zeros(n, np.int64), np.zeros(n, np.int64)
+    for b in range(n):
+        if not active[b]:
+            continue
+        code = outcome[b]
+        outcome_code[b] = code
+        success[b], collision[b], timeout[b] = code == SUCCESS, code == COLLISION, code == TIMEOUT
+        with_code[b] = (_HUMAN if hit_human[b] else _OBSTACLE) if code == COLLISION else _NOTHING
+        gap[b], uneasy[b], clock[b] = min_dist[b], discomfort[b], time[b]
+        overlaps[b], contacts[b] = human_overlaps[b], obstacle_contacts[b]
+    return success, collision, timeout, outcome_code, with_code, gap, uneasy, clock, overlaps, contacts
 
 
 class CrowdBatch:
@@ -295,7 +328,12 @@ class CrowdBatch:
         observation and the next step share it (numpy's arctan2, cos and sin, 2 x 24 us at B = 512)."""
         robots, goals = self.positions[:, 0], self.goals[:, 0]
         last = self._frame
-        if last is not None and np.array_equal(last[0], robots) and np.array_equal(last[1], goals):
+        if (
+            last is not None
+            and last[0].shape == robots.shape
+            and _same_values(last[0], robots)
+            and _same_values(last[1], goals)
+        ):
             return last[2], last[3]
         cos, sin = goal_frame(robots, goals)
         self._frame = (robots.copy(), goals.copy(), cos, sin)
