@@ -32,5 +32,8 @@ if [ ! -f "$STAMP" ] || [ "$(cat "$STAMP")" != "$WANT" ]; then
 fi
 export PATH="$VENV/bin:$PATH"
 # numba compiles the simulator's kernels on first use, one at a time inside whatever runs first: compile
-# them here instead, side by side (crowdsim.precompile; a few seconds when they are cached already)
-"$VENV/bin/python" -m crowdsim.precompile
+# them here instead, side by side (crowdsim.precompile; a few seconds when they are cached already). A
+# failure here stops nothing: the kernels then compile on first use, and the job reports what is wrong.
+if ! "$VENV/bin/python" -m crowdsim.precompile; then
+  echo "[setup] crowdsim.precompile failed: the simulator's kernels will compile on first use"
+fi
