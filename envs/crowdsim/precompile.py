@@ -47,8 +47,9 @@ def _free_batch() -> None:
     rollout(ORCAPolicy(), case_seeds(BATCH_CASES), env_kwargs={"scenario": "circle_crossing"})
 
 
-def _obstacles_single() -> None:
-    """Small pillar-crossing and corridor batches (serial kernels among walls), one recorded (datasets)."""
+def _obstacles_small() -> None:
+    """Small pillar-crossing and corridor batches, recorded as datasets are: the serial kernels among walls,
+    which a single env among walls runs too."""
     from crowdsim import LinearPolicy, ORCAPolicy
     from crowdsim.rollout import case_seeds, rollout
 
@@ -103,7 +104,7 @@ WORKLOADS: dict[str, Callable[[], None]] = {
     "batch, free space": _free_batch,
     "single env, free space": _free_single,
     "batch, obstacles": _obstacles_batch,
-    "single env, obstacles": _obstacles_single,
+    "small batches, obstacles": _obstacles_small,
     "placements": _placements,
     "perception": _perception,
     "ORCA solver": _solver,
