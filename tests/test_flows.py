@@ -507,3 +507,61 @@ def test_a_reused_fit_equals_fitting_that_setting_from_scratch():
         assert torch.equal(reused.flow.state_dict()[name], tensor)
     with pytest.raises(ValueError, match="needs a fit of its own"):
         reuse_fit(paper, {**TINY, "setting": "local"})
+
+
+def _einsum_logits(x_r, x_l, att, slope):
+    """The oracle: GATv2's pair logits as plain autograd ops (what ``_PairLogits`` must match bit for bit)."""
+    pair = torch.nn.functional.leaky_relu(x_r.unsqueeze(2) + x_l.unsqueeze(1), slope)
+    return torch.einsum("bijhc,hc->bijh", pair, att[0])
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_pair_logits_equal_einsum_forward_and_backward_to_the_bit(threads):
+    from sb3_crowdswitch.flows.coupling import _PairLogits
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        gen = torch.Generator().manual_seed(3)
+        x_r, x_l = (torch.randn(256, 5, 4, 16, generator=gen) for _ in range(2))
+        att = torch.randn(1, 4, 16, generator=gen)
+        upstream = torch.randn(256, 5, 5, 4, generator=gen)
+        grads = []
+        for logits_of in (_einsum_logits, _PairLogits.apply):
+            inputs = [t.clone().requires_grad_() for t in (x_r, x_l, att)]
+            logits = logits_of(*inputs, 0.2)
+            # what a coupling does next: a softmax over the senders, on the layout the logits come in
+            torch.softmax(logits, dim=2).mul(upstream).sum().backward()
+            grads.append((logits.detach(), *(t.grad for t in inputs)))
+        for ours, oracle in zip(grads[1], grads[0], strict=True):
+            assert torch.equal(ours, oracle)
+        assert grads[1][0].stride() == grads[0][0].stride()  # the next ops see the same layout
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_fit_steps_take_the_pair_logits_and_no_mask_without_padding(monkeypatch):
+    from sb3_crowdswitch.flows import coupling
+
+    calls = {"pair": 0, "masked": 0}
+    pair_apply, masked_fill = coupling._PairLogits.apply, torch.Tensor.masked_fill
+
+    def counted_pair(*args):
+        calls["pair"] += 1
+        return pair_apply(*args)
+
+    def counted_fill(self, *args):
+        calls["masked"] += 1
+        return masked_fill(self, *args)
+
+    monkeypatch.setattr(coupling._PairLogits, "apply", counted_pair)
+    monkeypatch.setattr(torch.Tensor, "masked_fill", counted_fill)
+    flow = GraphFlow(4, depth=1, hidden=16, heads=4)
+    x = torch.randn(256, 5, 4)
+    full = torch.ones(256, 5, dtype=torch.bool)
+    flow(x, full)[1].sum().backward()
+    assert calls == {"pair": 2, "masked": 0}  # both couplings, and a full crowd masks nothing
+    padded = full.clone()
+    padded[:, 4] = False
+    flow(x, padded)
+    assert calls == {"pair": 4, "masked": 2}

@@ -21,8 +21,8 @@ def is_dense(graph: torch.Tensor | None) -> bool:
 
 
 def attention_block(valid: torch.Tensor | None) -> torch.Tensor | None:
-    """(B, 1, n, 1) bool: True where node j of a dense crowd sends no messages (a padded row); None without
-    padding (``valid`` None).
+    """(B, 1, n, 1) bool: True where node j of a dense crowd sends no messages (a padded row); None when no
+    row is padded (``valid`` None or all True).
 
     An empty crowd lets its padding send, so every softmax stays finite (its outputs are unused). Idempotent:
     an already prepared mask passes through, so a flow computes it once for all its couplings.
@@ -30,7 +30,44 @@ def attention_block(valid: torch.Tensor | None) -> torch.Tensor | None:
     if valid is None or valid.ndim == 4:
         return valid
     senders = valid | ~valid.any(dim=1, keepdim=True)
+    if bool(senders.all()):  # nothing to mask (every crowd full): spare each coupling its masking ops
+        return None
     return ~senders[:, None, :, None]
+
+
+class _PairLogits(torch.autograd.Function):
+    """GATv2's attention logits ``a_h . LeakyReLU(x_r[i] + x_l[j])`` of every pair, (B, i, j, H), computed with
+    the kernels autograd would run for ``einsum("bijhc,hc->bijh", leaky_relu(x_r_i + x_l_j), att)`` and giving
+    the same bits forward and backward, in fewer and cheaper passes over the (B, n, n, H, C) pair tensor: the
+    activation runs in place, and the backward forms the pair gradient in the pair's own layout instead of
+    einsum's head-major one, so the activation's backward reads both contiguously (that pass is about three
+    times as fast) and overwrites it in place.
+    """
+
+    @staticmethod
+    def forward(ctx, x_r: torch.Tensor, x_l: torch.Tensor, att: torch.Tensor, slope: float) -> torch.Tensor:
+        batch, nodes, heads, channels = x_l.shape
+        pair = torch.nn.functional.leaky_relu_(x_r.unsqueeze(2) + x_l.unsqueeze(1), slope)
+        # einsum's own reduction: a batched product over the heads, the pair viewed head-major
+        by_head = pair.permute(3, 0, 1, 2, 4).view(heads, -1, channels)
+        logits = torch.bmm(by_head, att.reshape(heads, channels, 1))
+        ctx.save_for_backward(pair, att)
+        ctx.slope = slope
+        return logits.view(heads, batch, nodes, nodes).permute(1, 2, 3, 0)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        pair, att = ctx.saved_tensors
+        heads, channels = att.shape[-2:]
+        by_head = pair.permute(3, 0, 1, 2, 4).view(heads, -1, channels)
+        grad_by_head = grad.unsqueeze(-1).permute(3, 0, 1, 2, 4).reshape(heads, -1, 1)
+        grad_att = torch.bmm(by_head.transpose(1, 2), grad_by_head).view(att.shape)
+        # einsum's pair gradient is a product of one-column matrices, one rounding of g * a per entry: the same
+        # products, formed in the pair's layout (g spread over the channels first: a broadcast product with a
+        # stride-0 inner axis is 2x slower) and then masked by the activation's slope in place
+        grad_pre = grad.unsqueeze(-1).expand(pair.shape).contiguous().mul_(att.reshape(heads, channels))
+        torch.ops.aten.leaky_relu_backward.grad_input(grad_pre, pair, ctx.slope, True, grad_input=grad_pre)
+        return grad_pre.sum(2), grad_pre.sum(1), grad_att, None
 
 
 def _linear(layer: nn.Module, x: torch.Tensor) -> torch.Tensor:
@@ -58,11 +95,14 @@ def dense_gatv2(conv: GATv2Conv, x: torch.Tensor, valid: torch.Tensor) -> torch.
         x_l if conv.share_weights else _linear(conv.lin_r, x).view(batch, nodes, heads, channels)
     )  # targets i
     sources = x_l.unsqueeze(1)  # (B, 1, j, H, C)
-    pair = F.leaky_relu(x_r.unsqueeze(2) + sources, conv.negative_slope)  # (B, i, j, H, C)
     # logits a^T LeakyReLU(W_r x_i + W_l x_j), then sum_j alpha_ij W_l x_j per head; each computed two
     # equivalent ways: broadcasting is fastest for a few crowds (einsum / matmul setup dominates), not for many
-    small = pair.numel() < 65536
-    logits = (pair * conv.att).sum(dim=-1) if small else torch.einsum("bijhc,hc->bijh", pair, conv.att[0])
+    small = batch * nodes * nodes * heads * channels < 65536
+    if small:
+        pair = F.leaky_relu(x_r.unsqueeze(2) + sources, conv.negative_slope)  # (B, i, j, H, C)
+        logits = (pair * conv.att).sum(dim=-1)
+    else:
+        logits = _PairLogits.apply(x_r, x_l, conv.att, conv.negative_slope)
     blocked = attention_block(valid)
     if blocked is not None:
         logits = logits.masked_fill(blocked, float("-inf"))
