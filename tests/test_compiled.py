@@ -140,6 +140,35 @@ def test_importing_crowdsim_registers_numbas_threading_layer():
     assert done.returncode == 0 and done.stdout.strip() == "True", done.stderr[-2000:]
 
 
+_TORCH_AFTER_CROWDSIM = """
+import crowdsim, torch
+torch.set_num_threads(2)
+torch.ones(4096).mul(2).sum()  # a threaded op: torch's OpenMP runtime is in use
+mapped = {line.split()[-1] for line in open("/proc/self/maps") if "libgomp" in line}
+print(sorted(mapped))
+"""
+
+
+@pytest.mark.skipif(
+    compiled_module.torch_openmp_runtime() is None, reason="no torch wheel with its own libgomp"
+)
+def test_torch_imported_after_crowdsim_keeps_its_own_openmp_runtime():
+    """numba loads the system's libgomp.so.1; a torch imported afterwards must still get the one it ships (with
+    the system's, its two-thread work ran 2.5-3x slower: ``benchmarks/bench_import_order.py``)."""
+    import subprocess
+
+    done = subprocess.run(
+        [sys.executable, "-c", _TORCH_AFTER_CROWDSIM], capture_output=True, text=True, timeout=300
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert str(compiled_module.torch_openmp_runtime().resolve()) in done.stdout
+
+
+def test_no_torch_no_openmp_preload(monkeypatch):
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name: None)
+    assert compiled_module.torch_openmp_runtime() is None
+
+
 _MISSES = """
 import sys
 from crowdsim.precompile import WORKLOADS

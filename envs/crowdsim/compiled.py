@@ -22,14 +22,23 @@ cache, so a process that compiled such a caller against a cached parallel kernel
 registered them stopped with ``LLVM ERROR: Symbol not found: allocate_sched`` or a segfault (seen here: a
 single env's first step, whose small batch never asks numba for its threads). Registering starts no thread.
 
+Registering the layer loads numba's OpenMP runtime, the system's ``libgomp.so.1``. torch's Linux wheels bring
+a ``libgomp.so.1`` of their own, and the dynamic linker, finding that name loaded already, hands torch the
+system's copy instead: a process that imported crowdsim before torch ran torch's two-thread work 2.5-3x slower
+(a flow fit, 9.8 s against 3.2 s). So this module first loads torch's copy, where torch is installed and not
+imported yet, without importing torch: each library then runs on its own runtime, as when torch comes first.
+
 The cache files stay where numba puts them (``__pycache__`` beside the sources, ``$NUMBA_CACHE_DIR``, or the
 user-wide cache when the package folder is read-only), with numba's names.
 """
 
 from __future__ import annotations
 
+import ctypes
 import functools
 import hashlib
+import importlib.util
+import sys
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -39,6 +48,44 @@ import numba
 from numba import njit
 
 PACKAGE_ROOT = Path(__file__).resolve().parent
+
+
+def torch_openmp_runtime() -> Path | None:
+    """The OpenMP runtime an installed torch wheel brings (``torch/lib/libgomp*.so*``), found without importing
+    torch; None where there is none (no torch, another platform, or a torch that uses the system's)."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        spec = importlib.util.find_spec("torch")
+    except (ImportError, ValueError):
+        return None
+    for folder in (spec.submodule_search_locations or []) if spec is not None else []:
+        found = sorted(Path(folder, "lib").glob("libgomp*.so*"))
+        if found:
+            return found[0]
+    return None
+
+
+def _load_torch_openmp_first() -> None:
+    """Load torch's OpenMP runtime before numba loads the system's, so that a torch imported later gets its own
+    (see the module's docstring). A runtime that cannot be loaded is left to torch, as before."""
+    if "torch" in sys.modules:
+        return  # its runtime is loaded already
+    runtime = torch_openmp_runtime()
+    if runtime is None:
+        return
+    try:
+        ctypes.CDLL(str(runtime), mode=ctypes.RTLD_GLOBAL)  # global, as torch's own import loads it
+    except OSError as error:
+        warnings.warn(
+            f"could not load torch's OpenMP runtime {runtime} ({error}): importing torch after crowdsim may make "
+            "torch's threaded work slower; import torch first",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+
+
+_load_torch_openmp_first()
 numba.get_num_threads()  # registers the threading layer's symbols before any kernel is loaded (see above)
 
 
