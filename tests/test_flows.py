@@ -556,12 +556,29 @@ def test_fit_steps_take_the_pair_logits_and_no_mask_without_padding(monkeypatch)
 
     monkeypatch.setattr(coupling._PairLogits, "apply", counted_pair)
     monkeypatch.setattr(torch.Tensor, "masked_fill", counted_fill)
-    flow = GraphFlow(4, depth=1, hidden=16, heads=4)
+    adm = FlowAdministrator(**{**TINY, "heads": 4})
+    adm.flow = adm._build()
     x = torch.randn(256, 5, 4)
     full = torch.ones(256, 5, dtype=torch.bool)
-    flow(x, full)[1].sum().backward()
-    assert calls == {"pair": 2, "masked": 0}  # both couplings, and a full crowd masks nothing
+    adm._loss(x, full).backward()
+    assert calls == {"pair": 2, "masked": 0}  # both couplings, and a batch of full crowds masks nothing
     padded = full.clone()
     padded[:, 4] = False
-    flow(x, padded)
+    adm._loss(x, padded)
     assert calls == {"pair": 4, "masked": 2}
+
+
+def test_a_trace_built_on_an_empty_crowd_still_masks_padded_ones(adm):
+    # the attention mask must not depend on the data inside a trace: an empty crowd (every slot padded) first,
+    # then a crowd of the same shape with padding, both through the single-crowd trace
+    obs = crowd_states(2, max_humans=6, seed=23)
+    obs["mask"][0] = 0.0
+    obs["mask"][1] = 0.0
+    obs["mask"][1, :3] = 1.0
+    x, valid, _ = adm._node_features(obs["humans"], obs["mask"])
+    fresh = copy.copy(adm)
+    fresh._traces = None
+    with torch.inference_mode():
+        fresh._graph_terms(x[:1], valid[:1])  # builds the padded trace on the empty crowd
+        eager = sums_and_peaks(*adm.flow.latent_terms(x[1:], valid[1:]), valid[1:])
+        assert torch.equal(fresh._graph_terms(x[1:], valid[1:]), eager)

@@ -116,6 +116,13 @@ def administrator_config(setting: str = "calibrated", **options: Any) -> Adminis
 _COUPLING_SETTINGS = ("hidden", "heads", "conv_layers", "scale_clamp", "share_conditioner")
 
 
+def _padding(valid: torch.Tensor) -> torch.Tensor | None:
+    """The dense flow's ``graph`` for crowds with validity ``valid``: None when every node is valid (masking
+    nothing changes no value, and None spares every coupling its masking ops), else ``valid``. Decided here,
+    outside the flow, because a traced flow must not branch on its data."""
+    return None if bool(valid.all()) else valid
+
+
 class FlowAdministrator(Configured):
     """
     Switching administrator of Matsumoto et al. (Sec. IV.B-C): a graph normalizing flow over the pedestrians
@@ -241,9 +248,10 @@ class FlowAdministrator(Configured):
         return (x - self._mean_t) / self._std_t, nodes
 
     def _node_terms(self, x: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, n) ``-log p_Z`` and flow log-determinant per node (0 on padding), on the chosen backend."""
+        """(B, n) ``-log p_Z`` and flow log-determinant per node (0 on padding), on the chosen backend (a fit's
+        batches of full crowds skip the masking, as :meth:`_graph_terms` does)."""
         if self.network.backend == "dense":
-            return self.flow.latent_terms(x, valid)
+            return self.flow.latent_terms(x, _padding(valid))
         nodes, edge_index, _ = crowd_graph(x, valid)  # nodes are x[valid], in row-major order
         latent, log_det = self.flow.latent_terms(nodes, edge_index)
         dense = torch.zeros((2, *valid.shape), device=x.device, dtype=latent.dtype)
@@ -260,7 +268,7 @@ class FlowAdministrator(Configured):
         """
         if self.network.backend != "dense":
             return sums_and_peaks(*self._node_terms(x, valid), valid)
-        nodes = None if bool(valid.all()) else valid
+        nodes = _padding(valid)
         if x.shape[0] == 1 and torch.is_inference_mode_enabled():
             if self._traces is None or self._traced_flow is not self.flow:
                 self._traces, self._traced_flow = ShapeTraces(CrowdTerms(self.flow)), self.flow

@@ -21,8 +21,8 @@ def is_dense(graph: torch.Tensor | None) -> bool:
 
 
 def attention_block(valid: torch.Tensor | None) -> torch.Tensor | None:
-    """(B, 1, n, 1) bool: True where node j of a dense crowd sends no messages (a padded row); None when no
-    row is padded (``valid`` None or all True).
+    """(B, 1, n, 1) bool: True where node j of a dense crowd sends no messages (a padded row); None without
+    padding (``valid`` None).
 
     An empty crowd lets its padding send, so every softmax stays finite (its outputs are unused). Idempotent:
     an already prepared mask passes through, so a flow computes it once for all its couplings.
@@ -30,8 +30,6 @@ def attention_block(valid: torch.Tensor | None) -> torch.Tensor | None:
     if valid is None or valid.ndim == 4:
         return valid
     senders = valid | ~valid.any(dim=1, keepdim=True)
-    if bool(senders.all()):  # nothing to mask (every crowd full): spare each coupling its masking ops
-        return None
     return ~senders[:, None, :, None]
 
 
