@@ -59,7 +59,9 @@ def torch_openmp_runtime() -> Path | None:
         spec = importlib.util.find_spec("torch")
     except (ImportError, ValueError):
         return None
-    for folder in (spec.submodule_search_locations or []) if spec is not None else []:
+    if spec is None:
+        return None
+    for folder in spec.submodule_search_locations or []:
         found = sorted(Path(folder, "lib").glob("libgomp*.so*"))
         if found:
             return found[0]
