@@ -24,15 +24,15 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import multiprocessing
 import os
 import time
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from pathlib import Path
 from typing import NamedTuple
 
 from crowdsim import ORCAPolicy
+from crowdsim.processes import spawn_pool
 from crowdsim.rollout import case_seeds
 from sb3_crowdswitch.evaluation import metrics, run_method
 from sb3_crowdswitch.flows import load_administrator
@@ -271,8 +271,7 @@ def evaluate(
         for item in items:
             record(item, evaluate_item(item, preset, storage, progress))
     else:
-        context = multiprocessing.get_context("spawn")  # torch and numba are not fork-safe
-        with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+        with spawn_pool(workers) as pool:
             to_fit = {s: task for s, task in flow_tasks.items() if not task.done(storage)}
             ready = {item.setting for item in items} - set(to_fit)
             # the fits first: local_ensemble's is the longest job of the study

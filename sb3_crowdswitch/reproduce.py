@@ -16,15 +16,14 @@ from __future__ import annotations
 
 import json
 import math
-import multiprocessing
 import time
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from crowdsim.processes import spawn_pool
 from sb3_crowdswitch import plots
 from sb3_crowdswitch.sweep.aggregate import EXTRA_COLUMNS, TABLE_COLUMNS, seed_results
 from sb3_crowdswitch.sweep.config import Preset, as_preset
@@ -111,8 +110,7 @@ def _figures(out: Path, preset: Preset, episodes: dict, flows: dict) -> list[str
     if workers == 1:
         written = [draw(*args) for draw, args in jobs]
     else:  # matplotlib draws on one core: the big trajectory grids take seconds each
-        context = multiprocessing.get_context("spawn")  # torch's threads have started: no fork
-        with ProcessPoolExecutor(workers, mp_context=context) as pool:
+        with spawn_pool(workers) as pool:
             written = [future.result() for future in [pool.submit(draw, *args) for draw, args in jobs]]
     return [str(p.relative_to(out)) for p in written]
 

@@ -17,13 +17,13 @@ would compile its own.
 from __future__ import annotations
 
 import argparse
-import multiprocessing
 import os
 import time
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
+
+from crowdsim.processes import spawn_pool
 
 #: cases of the batched workloads: enough agents (six per case in circle crossing) for the parallel kernels
 BATCH_CASES = 400
@@ -128,9 +128,8 @@ def precompile(
     if unknown:
         raise ValueError(f"unknown workload(s) {unknown}; known: {list(WORKLOADS)}")
     processes = max(1, min(processes or os.cpu_count() or 1, len(names)))
-    context = multiprocessing.get_context("spawn")  # fresh processes: each compiles or loads on its own
     seconds = {}
-    with ProcessPoolExecutor(processes, mp_context=context) as pool:
+    with spawn_pool(processes) as pool:  # fresh processes: each compiles or loads on its own
         for name, took in pool.map(_run, names):
             seconds[name] = took
             if verbose:

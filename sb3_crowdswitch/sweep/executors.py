@@ -9,15 +9,15 @@ per finished task.
 
 from __future__ import annotations
 
-import multiprocessing
 import os
 import sys
 from collections.abc import Iterable
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, wait
 from typing import Any
 
 from tqdm.auto import tqdm
 
+from crowdsim.processes import spawn_pool
 from sb3_crowdswitch.sweep.tasks import Storage, Task, run_task
 
 EXECUTORS = ("local", "ray")
@@ -97,8 +97,7 @@ class LocalExecutor:
                     else:
                         self._one(task, storage, bar, failed)
             else:
-                context = multiprocessing.get_context("spawn")  # no fork after torch has started its threads
-                with ProcessPoolExecutor(workers, mp_context=context) as pool:
+                with spawn_pool(workers) as pool:
                     self._share_cores(pool, list(pending.values()), storage, bar, failed, workers)
         finally:
             bar.close()
