@@ -68,6 +68,7 @@ def test_params_defaults_and_errors():
         ({"trigger": "sometimes"}, "trigger"),
         ({"frame_id": ""}, "frame_id"),
         ({"rate_hz": 5000.0}, "rate_hz"),
+        ({"sensor_qos": "fast"}, "sensor_qos"),
     ]:
         with pytest.raises(ValueError, match=match):
             NodeParams(**bad)
@@ -218,13 +219,16 @@ def test_loop_through_ros_matches_the_env(ros, policy_files, trigger, learned, s
 
 
 class Probe:
-    """Publishes a robot's inputs by hand and records the node's states (each with its cmd_vel)."""
+    """Publishes a robot's inputs by hand and records the node's states (each with its cmd_vel).
 
-    def __init__(self, ros, frame_id="odom"):
+    :param sensor_qos: the QoS of the odometry and pedestrian publishers (depth 10, reliable by default).
+    """
+
+    def __init__(self, ros, frame_id="odom", sensor_qos=10):
         self.node = ros["add"](rclpy.create_node("probe", context=ros["context"], namespace=ros["namespace"]))
         self.executor, self.frame_id, self.t = ros["executor"], frame_id, 0.0
-        self.odom = self.node.create_publisher(Odometry, "odom", 10)
-        self.peds = self.node.create_publisher(PoseArray, "pedestrians", 10)
+        self.odom = self.node.create_publisher(Odometry, "odom", sensor_qos)
+        self.peds = self.node.create_publisher(PoseArray, "pedestrians", sensor_qos)
         self.goal = self.node.create_publisher(PoseStamped, "goal_pose", 10)
         self.states = []
         self.node.create_subscription(
@@ -312,6 +316,40 @@ def test_node_unicycle_drive_turns_towards_the_goal(ros):
     assert probe.wait_for(decided)["cmd_vel"] == pytest.approx([1.0, 0.0, 0.0])
     probe.send(robot=(0.0, -4.0))  # the goal along +y: a quarter turn, limited to 1 rad/s, no forward motion
     assert probe.wait_for(decided)["cmd_vel"] == pytest.approx([0.0, 0.0, 1.0], abs=1e-9)
+
+
+@needs_ros
+def test_best_effort_sensors_reach_the_node_only_with_sensor_qos_best_effort(ros):
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    best_effort = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT)  # as many sensor drivers
+    policy = SwitchingPolicy(LinearPolicy(), RandomSwitch(0.0, seed=0))
+    params = {"trigger": "input", "rate_hz": 20.0, "sensor_qos": "best_effort"}
+    node = ros["add"](
+        CrowdSwitchNode(
+            policy, parameter_overrides=params, context=ros["context"], namespace=ros["namespace"]
+        )
+    )
+    probe = Probe(ros, sensor_qos=best_effort)
+    probe.send()
+    assert probe.wait_for(decided)["cmd_vel"] == pytest.approx([0.0, 1.0, 0.0])
+    ros["executor"].remove_node(node)
+    node.destroy_node()
+
+    # the default reliable subscriptions do not match best-effort publishers: nothing would ever arrive
+    ros["add"](
+        CrowdSwitchNode(
+            policy,
+            parameter_overrides={"trigger": "input"},
+            context=ros["context"],
+            namespace=ros["namespace"],
+        )
+    )
+    deadline = time.monotonic() + 1.0
+    while time.monotonic() < deadline:
+        ros["executor"].spin_once(timeout_sec=0.01)
+    assert probe.goal.get_subscription_count() == 1  # the new node is up and discovered
+    assert probe.odom.get_subscription_count() == 0 and probe.peds.get_subscription_count() == 0
 
 
 @needs_ros

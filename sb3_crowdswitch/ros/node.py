@@ -28,7 +28,7 @@ from rcl_interfaces.msg import SetParametersResult
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import QoSProfile
+from rclpy.qos import QoSProfile, qos_profile_sensor_data
 
 from crowdsim.observation import build_observation
 from sb3_crowdswitch.ros.commands import action_to_world_velocity, rotate, unicycle_command
@@ -119,10 +119,12 @@ class CrowdSwitchNode(Node):
         self.decisions = 0
 
         qos = QoSProfile(depth=10)
+        # a best-effort subscription hears reliable and best-effort publishers; the goal stays reliable
+        sensors = qos_profile_sensor_data if self.params.sensor_qos == "best_effort" else qos
         self.cmd_pub = self.create_publisher(Twist, "cmd_vel", qos)
         self.state_pub = self.create_publisher(String, "~/shield_state", qos)
-        self.create_subscription(Odometry, "odom", self._on_odometry, qos)
-        self.create_subscription(PoseArray, "pedestrians", self._on_pedestrians, qos)
+        self.create_subscription(Odometry, "odom", self._on_odometry, sensors)
+        self.create_subscription(PoseArray, "pedestrians", self._on_pedestrians, sensors)
         self.create_subscription(PoseStamped, "goal_pose", self._on_goal, qos)
         self.timer = self.create_timer(1.0 / self.params.rate_hz, self.step)
         self.add_on_set_parameters_callback(self._refuse_changes)

@@ -13,6 +13,8 @@ from typing import Any
 
 DRIVES = ("holonomic", "unicycle")
 TRIGGERS = ("timer", "input")
+#: QoS of the sensor subscriptions (``odom``, ``pedestrians``); best effort also hears best-effort drivers
+SENSOR_QOS = ("reliable", "best_effort")
 
 
 @dataclass(frozen=True)
@@ -47,6 +49,9 @@ class NodeParams:
     track_gate: float = 1.0
     #: seconds a pedestrian track survives without a detection
     track_max_age: float = 1.0
+    #: ``reliable`` (depth 10) or ``best_effort`` (ROS 2's sensor-data profile) for ``odom`` and ``pedestrians``:
+    #: a reliable subscription never connects to a best-effort publisher, as many sensor drivers are
+    sensor_qos: str = "reliable"
 
     def __post_init__(self) -> None:
         for field in fields(self):
@@ -67,6 +72,8 @@ class NodeParams:
             raise ValueError(f"parameter 'drive' must be one of {DRIVES}, got {self.drive!r}")
         if self.trigger not in TRIGGERS:
             raise ValueError(f"parameter 'trigger' must be one of {TRIGGERS}, got {self.trigger!r}")
+        if self.sensor_qos not in SENSOR_QOS:
+            raise ValueError(f"parameter 'sensor_qos' must be one of {SENSOR_QOS}, got {self.sensor_qos!r}")
         if self.rate_hz > 1000:
             raise ValueError(f"parameter 'rate_hz' must be at most 1000, got {self.rate_hz}")
 
