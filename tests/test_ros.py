@@ -69,6 +69,8 @@ def test_params_defaults_and_errors():
         ({"frame_id": ""}, "frame_id"),
         ({"rate_hz": 5000.0}, "rate_hz"),
         ({"sensor_qos": "fast"}, "sensor_qos"),
+        ({"cmd_vel_type": "twist_with_covariance"}, "cmd_vel_type"),
+        ({"base_frame_id": ""}, "base_frame_id"),
     ]:
         with pytest.raises(ValueError, match=match):
             NodeParams(**bad)
@@ -350,6 +352,35 @@ def test_best_effort_sensors_reach_the_node_only_with_sensor_qos_best_effort(ros
         ros["executor"].spin_once(timeout_sec=0.01)
     assert probe.goal.get_subscription_count() == 1  # the new node is up and discovered
     assert probe.odom.get_subscription_count() == 0 and probe.peds.get_subscription_count() == 0
+
+
+@needs_ros
+def test_stamped_commands_carry_the_body_frame_and_the_time_they_are_sent(ros):
+    from sb3_crowdswitch.ros.messages import TwistStamped, seconds
+
+    policy = SwitchingPolicy(LinearPolicy(), RandomSwitch(0.0, seed=0))
+    params = {"trigger": "input", "cmd_vel_type": "twist_stamped", "base_frame_id": "base_footprint"}
+    node = ros["add"](
+        CrowdSwitchNode(
+            policy, parameter_overrides=params, context=ros["context"], namespace=ros["namespace"]
+        )
+    )
+    probe = Probe(ros)
+    commands = []
+    probe.node.create_subscription(TwistStamped, "cmd_vel", commands.append, 10)
+    deadline = time.monotonic() + 10
+    while not node.cmd_pub.get_subscription_count():
+        assert time.monotonic() < deadline, "the probe did not subscribe to cmd_vel"
+        ros["executor"].spin_once(timeout_sec=0.01)
+    before = node.get_clock().now().nanoseconds * 1e-9
+    probe.send()
+    state = probe.wait_for(decided)
+    probe.wait_for(lambda s: bool(commands))
+    (command,) = commands
+    assert [command.twist.linear.x, command.twist.linear.y, command.twist.angular.z] == state["cmd_vel"]
+    assert state["cmd_vel"] == pytest.approx([0.0, 1.0, 0.0])
+    assert command.header.frame_id == "base_footprint"
+    assert before <= seconds(command.header.stamp) <= node.get_clock().now().nanoseconds * 1e-9
 
 
 @needs_ros

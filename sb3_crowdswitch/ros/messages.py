@@ -8,9 +8,9 @@ import numpy as np
 
 try:
     from builtin_interfaces.msg import Time
-    from geometry_msgs.msg import Pose, PoseArray, PoseStamped, Twist
+    from geometry_msgs.msg import Pose, PoseArray, PoseStamped, Twist, TwistStamped
     from nav_msgs.msg import Odometry
-    from std_msgs.msg import String
+    from std_msgs.msg import Header, String
 except ImportError as err:  # pragma: no cover - depends on the installation
     raise ImportError(
         "sb3_crowdswitch.ros needs ROS 2 Jazzy's Python client (rclpy, geometry_msgs, nav_msgs, std_msgs): "
@@ -24,6 +24,7 @@ __all__ = [
     "PoseStamped",
     "String",
     "Twist",
+    "TwistStamped",
     "odometry_msg",
     "pose_array_msg",
     "pose_stamped_msg",
@@ -32,6 +33,7 @@ __all__ = [
     "read_pose_stamped",
     "seconds",
     "time_msg",
+    "twist_stamped_msg",
     "yaw_of",
 ]
 
@@ -118,3 +120,8 @@ def pose_array_msg(positions: np.ndarray, t: float, frame_id: str) -> PoseArray:
         _set_yaw(pose, 0.0)
         msg.poses.append(pose)
     return msg
+
+
+def twist_stamped_msg(twist: Twist, stamp: Time, frame_id: str) -> TwistStamped:
+    """``twist`` with a header: ``stamp`` and ``frame_id`` (the body frame the command is in)."""
+    return TwistStamped(header=Header(stamp=stamp, frame_id=frame_id), twist=twist)

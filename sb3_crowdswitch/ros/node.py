@@ -4,7 +4,8 @@ Inputs, all in the frame ``frame_id``: ``odom`` (``nav_msgs/Odometry``, twist in
 message defines), ``goal_pose`` (``geometry_msgs/PoseStamped``) and ``pedestrians``
 (``geometry_msgs/PoseArray``, positions only; velocities come from a
 :class:`~sb3_crowdswitch.ros.tracking.ConstantVelocityTracker` over successive frames, stamped with their
-measurement time). Outputs: ``cmd_vel`` (``geometry_msgs/Twist`` in the body frame) and ``~/shield_state``
+measurement time). Outputs: ``cmd_vel`` (``geometry_msgs/Twist`` in the body frame, or ``TwistStamped`` in
+``base_frame_id`` with ``cmd_vel_type: twist_stamped``) and ``~/shield_state``
 (``std_msgs/String`` holding one JSON object per decision or stop). Topic names are remapped the ROS way
 (``--ros-args -r odom:=/robot/odom``).
 
@@ -38,10 +39,12 @@ from sb3_crowdswitch.ros.messages import (
     PoseStamped,
     String,
     Twist,
+    TwistStamped,
     read_odometry,
     read_pose_array,
     read_pose_stamped,
     seconds,
+    twist_stamped_msg,
 )
 from sb3_crowdswitch.ros.params import NodeParams
 from sb3_crowdswitch.ros.tracking import ConstantVelocityTracker
@@ -121,7 +124,8 @@ class CrowdSwitchNode(Node):
         qos = QoSProfile(depth=10)
         # a best-effort subscription hears reliable and best-effort publishers; the goal stays reliable
         sensors = qos_profile_sensor_data if self.params.sensor_qos == "best_effort" else qos
-        self.cmd_pub = self.create_publisher(Twist, "cmd_vel", qos)
+        self._stamped = self.params.cmd_vel_type == "twist_stamped"
+        self.cmd_pub = self.create_publisher(TwistStamped if self._stamped else Twist, "cmd_vel", qos)
         self.state_pub = self.create_publisher(String, "~/shield_state", qos)
         self.create_subscription(Odometry, "odom", self._on_odometry, sensors)
         self.create_subscription(PoseArray, "pedestrians", self._on_pedestrians, sensors)
@@ -287,7 +291,10 @@ class CrowdSwitchNode(Node):
 
     def _publish(self, twist: Twist | None, stop: str = "", **state: Any) -> None:
         if twist is not None:
-            self.cmd_pub.publish(twist)
+            stamp = self.get_clock().now().to_msg()
+            self.cmd_pub.publish(
+                twist_stamped_msg(twist, stamp, self.params.base_frame_id) if self._stamped else twist
+            )
         state = {"stop": stop, "decisions": self.decisions, **state}
         if twist is not None:
             state["cmd_vel"] = [twist.linear.x, twist.linear.y, twist.angular.z]

@@ -13,6 +13,8 @@ from typing import Any
 
 DRIVES = ("holonomic", "unicycle")
 TRIGGERS = ("timer", "input")
+#: the message type of ``cmd_vel``: ``twist_stamped`` for controllers that take only stamped commands
+CMD_VEL_TYPES = ("twist", "twist_stamped")
 #: QoS of the sensor subscriptions (``odom``, ``pedestrians``); best effort also hears best-effort drivers
 SENSOR_QOS = ("reliable", "best_effort")
 
@@ -52,6 +54,11 @@ class NodeParams:
     #: ``reliable`` (depth 10) or ``best_effort`` (ROS 2's sensor-data profile) for ``odom`` and ``pedestrians``:
     #: a reliable subscription never connects to a best-effort publisher, as many sensor drivers are
     sensor_qos: str = "reliable"
+    #: ``twist`` (geometry_msgs/Twist) or ``twist_stamped`` (geometry_msgs/TwistStamped, stamped when sent, in
+    #: ``base_frame_id``): Jazzy's ros2_control diff_drive_controller, for one, takes only stamped commands
+    cmd_vel_type: str = "twist"
+    #: the robot's body frame, the header frame of a stamped ``cmd_vel``
+    base_frame_id: str = "base_link"
 
     def __post_init__(self) -> None:
         for field in fields(self):
@@ -72,6 +79,12 @@ class NodeParams:
             raise ValueError(f"parameter 'drive' must be one of {DRIVES}, got {self.drive!r}")
         if self.trigger not in TRIGGERS:
             raise ValueError(f"parameter 'trigger' must be one of {TRIGGERS}, got {self.trigger!r}")
+        if self.cmd_vel_type not in CMD_VEL_TYPES:
+            raise ValueError(
+                f"parameter 'cmd_vel_type' must be one of {CMD_VEL_TYPES}, got {self.cmd_vel_type!r}"
+            )
+        if not self.base_frame_id:
+            raise ValueError("parameter 'base_frame_id' must not be empty")
         if self.sensor_qos not in SENSOR_QOS:
             raise ValueError(f"parameter 'sensor_qos' must be one of {SENSOR_QOS}, got {self.sensor_qos!r}")
         if self.rate_hz > 1000:
