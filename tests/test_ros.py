@@ -185,8 +185,16 @@ def run_directly(policy, seed):
 
 
 @needs_ros
-@pytest.mark.parametrize(("trigger", "learned", "seed"), [("timer", "awac", 1000), ("input", "linear", 1001)])
-def test_loop_through_ros_matches_the_env(ros, policy_files, trigger, learned, seed):
+@pytest.mark.parametrize(
+    ("trigger", "learned", "seed", "robot"),
+    [
+        ("timer", "awac", 1000, {}),
+        ("input", "linear", 1001, {}),
+        # a Jazzy-style robot: best-effort sensor subscriptions, stamped velocity commands
+        ("input", "linear", 1001, {"sensor_qos": "best_effort", "cmd_vel_type": "twist_stamped"}),
+    ],
+)
+def test_loop_through_ros_matches_the_env(ros, policy_files, trigger, learned, seed, robot):
     # the untrained AWAC model times out (117 steps, 18 on the fallback); linear succeeds (12 on the fallback)
     model, administrator = policy_files
     model = model if learned == "awac" else learned
@@ -196,11 +204,18 @@ def test_loop_through_ros_matches_the_env(ros, policy_files, trigger, learned, s
         "trigger": trigger,
         "rate_hz": 200.0,  # the bridge waits for each command: a fast timer only shortens the test
         "input_timeout": 30.0,  # never stale while the loop runs, however loaded the machine is
+        **robot,
     }
     node = ros["add"](
         CrowdSwitchNode(parameter_overrides=overrides, context=ros["context"], namespace=ros["namespace"])
     )
-    bridge = ros["add"](SimulationBridge(context=ros["context"], namespace=ros["namespace"]))
+    bridge = ros["add"](
+        SimulationBridge(
+            cmd_vel_type=robot.get("cmd_vel_type", "twist"),
+            context=ros["context"],
+            namespace=ros["namespace"],
+        )
+    )
     states = []
     bridge.create_subscription(
         String, "crowdswitch/shield_state", lambda m: states.append(json.loads(m.data)), 100

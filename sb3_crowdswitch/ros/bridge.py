@@ -34,10 +34,12 @@ from sb3_crowdswitch.ros.messages import (
     PoseArray,
     PoseStamped,
     Twist,
+    TwistStamped,
     odometry_msg,
     pose_array_msg,
     pose_stamped_msg,
 )
+from sb3_crowdswitch.ros.params import CMD_VEL_TYPES
 
 
 @dataclass
@@ -70,6 +72,8 @@ class SimulationBridge(Node):
 
     :param env: a :class:`~crowdsim.env.CrowdNavEnv` or a registered crowdsim env id.
     :param frame_id: the frame of every published pose.
+    :param cmd_vel_type: the type of ``cmd_vel`` it takes: ``twist`` or ``twist_stamped``, as the node's
+        parameter of that name.
     :param node_name: the ROS node name.
     :param kwargs: passed to :class:`rclpy.node.Node` (``context``, ...).
     """
@@ -79,9 +83,12 @@ class SimulationBridge(Node):
         env: CrowdNavEnv | str = "crowdsim/CircleCrossing-v0",
         *,
         frame_id: str = "odom",
+        cmd_vel_type: str = "twist",
         node_name: str = "crowdsim_bridge",
         **kwargs: Any,
     ) -> None:
+        if cmd_vel_type not in CMD_VEL_TYPES:
+            raise ValueError(f"cmd_vel_type must be one of {CMD_VEL_TYPES}, got {cmd_vel_type!r}")
         super().__init__(node_name, **kwargs)
         self.env = make_env(env)
         self.frame_id = frame_id
@@ -91,7 +98,13 @@ class SimulationBridge(Node):
         self.odom_pub = self.create_publisher(Odometry, "odom", qos)
         self.peds_pub = self.create_publisher(PoseArray, "pedestrians", qos)
         self.goal_pub = self.create_publisher(PoseStamped, "goal_pose", qos)
-        self.cmd_sub = self.create_subscription(Twist, "cmd_vel", self._on_cmd_vel, qos)
+        stamped = cmd_vel_type == "twist_stamped"
+        self.cmd_sub = self.create_subscription(
+            TwistStamped if stamped else Twist,
+            "cmd_vel",
+            (lambda msg: self._on_cmd_vel(msg.twist)) if stamped else self._on_cmd_vel,
+            qos,
+        )
 
     def wait_for_node(self, timeout: float = 10.0) -> None:
         """Block until a node subscribes to every published topic and publishes ``cmd_vel``.
@@ -173,10 +186,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--env", default="crowdsim/CircleCrossing-v0", help="crowdsim env id")
     parser.add_argument("--cases", type=int, default=1, help="test cases 0 .. N-1 (seeds 1000 + i)")
     parser.add_argument("--frame-id", default="odom")
+    parser.add_argument("--cmd-vel-type", choices=CMD_VEL_TYPES, default="twist")
     args, ros_args = parser.parse_known_args(argv)
     rclpy.init(args=["bridge", *ros_args])
     try:
-        bridge = SimulationBridge(args.env, frame_id=args.frame_id)
+        bridge = SimulationBridge(args.env, frame_id=args.frame_id, cmd_vel_type=args.cmd_vel_type)
         executor = SingleThreadedExecutor()
         executor.add_node(bridge)
         bridge.wait_for_node(timeout=60.0)
