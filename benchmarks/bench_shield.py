@@ -46,7 +46,11 @@ import crowdsim  # noqa: F401  (registers the envs)
 from crowdsim.observation import stack_observations
 from crowdsim.policies import ORCAPolicy
 from sb3_crowdswitch import AWAC, FlowAdministrator, FlowEnsemble, SwitchingPolicy
-from sb3_crowdswitch.shield import direct_policy
+
+try:
+    from sb3_crowdswitch.shield import direct_policy
+except ImportError:  # a --baseline checkout older than the decision's direct path: that row is left out
+    direct_policy = None
 
 ENV_ID = "crowdsim/CircleCrossing-v0"
 
@@ -110,9 +114,9 @@ def baseline_p50s(directory: str) -> dict[str, dict[str, float]]:
     args = [a for a in sys.argv[1:]]
     k = args.index("--baseline")
     del args[k : k + 2]
-    env = dict(
-        os.environ, PYTHONPATH=os.pathsep.join([os.path.abspath(directory), os.environ.get("PYTHONPATH", "")])
-    )
+    # the checkout's own crowdsim (its envs/ folder) and sb3_crowdswitch, ahead of the installed ones
+    paths = [os.path.join(os.path.abspath(directory), "envs"), os.path.abspath(directory)]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([*paths, os.environ.get("PYTHONPATH", "")]))
     out = subprocess.run(
         [sys.executable, os.path.abspath(__file__), *args, "--p50-json"],
         env=env,
@@ -166,10 +170,11 @@ def main() -> None:
         inputs = observations(human_num, 400)
         env = gym.make(ENV_ID, human_num=human_num)
         model = AWAC("MultiInputPolicy", env, seed=0, device="cpu")
-        direct = direct_policy(model)
-        parts = {
-            "policy (AWAC model.predict)": lambda obs, m=model: m.predict(obs, deterministic=True),
-            "policy (the decision's direct path)": lambda obs, d=direct: d.predict(obs, True, True),
+        parts = {"policy (AWAC model.predict)": lambda obs, m=model: m.predict(obs, deterministic=True)}
+        if direct_policy is not None:
+            direct = direct_policy(model)
+            parts["policy (the decision's direct path)"] = lambda obs, d=direct: d.predict(obs, True, True)
+        parts |= {
             "score (flow)": admin.score,
             "score (ensemble of 3)": ensemble.score,
             "fallback (ORCA)": orca.predict,
@@ -190,7 +195,9 @@ def main() -> None:
             decision = name.startswith("decision")
             line = f"{human_num:>11}  {name:<40} {p50:8.3f} {np.percentile(ms, 99):8.3f} "
             line += f"{p50 / bare:13.2f}x" if decision else " " * 14
-            if old is not None:
+            if old is not None and name not in old[str(human_num)]:
+                line += f" {'-':>8}"  # a row the baseline checkout does not have
+            elif old is not None:
                 before = old[str(human_num)][name]
                 ratio = (
                     f"{before / old[str(human_num)]['policy (AWAC model.predict)']:13.2f}x"
