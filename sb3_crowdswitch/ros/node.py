@@ -290,11 +290,11 @@ class CrowdSwitchNode(Node):
         }
 
     def _publish(self, twist: Twist | None, stop: str = "", **state: Any) -> None:
-        if twist is not None:
+        if twist is not None and self._stamped:
             stamp = self.get_clock().now().to_msg()
-            self.cmd_pub.publish(
-                twist_stamped_msg(twist, stamp, self.params.base_frame_id) if self._stamped else twist
-            )
+            self.cmd_pub.publish(twist_stamped_msg(twist, stamp, self.params.base_frame_id))
+        elif twist is not None:
+            self.cmd_pub.publish(twist)
         state = {"stop": stop, "decisions": self.decisions, **state}
         if twist is not None:
             state["cmd_vel"] = [twist.linear.x, twist.linear.y, twist.angular.z]

@@ -17,6 +17,9 @@ TRIGGERS = ("timer", "input")
 CMD_VEL_TYPES = ("twist", "twist_stamped")
 #: QoS of the sensor subscriptions (``odom``, ``pedestrians``); best effort also hears best-effort drivers
 SENSOR_QOS = ("reliable", "best_effort")
+#: the string parameters with a fixed set of values, and those that name a frame (never empty)
+_CHOICES = {"drive": DRIVES, "trigger": TRIGGERS, "cmd_vel_type": CMD_VEL_TYPES, "sensor_qos": SENSOR_QOS}
+_FRAMES = ("frame_id", "base_frame_id")
 
 
 @dataclass(frozen=True)
@@ -73,20 +76,12 @@ class NodeParams:
                         f"parameter {field.name!r} must be a positive finite number, got {value}"
                     )
                 object.__setattr__(self, field.name, float(value))
-        if not self.frame_id:
-            raise ValueError("parameter 'frame_id' must not be empty")
-        if self.drive not in DRIVES:
-            raise ValueError(f"parameter 'drive' must be one of {DRIVES}, got {self.drive!r}")
-        if self.trigger not in TRIGGERS:
-            raise ValueError(f"parameter 'trigger' must be one of {TRIGGERS}, got {self.trigger!r}")
-        if self.cmd_vel_type not in CMD_VEL_TYPES:
-            raise ValueError(
-                f"parameter 'cmd_vel_type' must be one of {CMD_VEL_TYPES}, got {self.cmd_vel_type!r}"
-            )
-        if not self.base_frame_id:
-            raise ValueError("parameter 'base_frame_id' must not be empty")
-        if self.sensor_qos not in SENSOR_QOS:
-            raise ValueError(f"parameter 'sensor_qos' must be one of {SENSOR_QOS}, got {self.sensor_qos!r}")
+        for name in _FRAMES:
+            if not getattr(self, name):
+                raise ValueError(f"parameter {name!r} must not be empty")
+        for name, choices in _CHOICES.items():
+            if getattr(self, name) not in choices:
+                raise ValueError(f"parameter {name!r} must be one of {choices}, got {getattr(self, name)!r}")
         if self.rate_hz > 1000:
             raise ValueError(f"parameter 'rate_hz' must be at most 1000, got {self.rate_hz}")
 
