@@ -40,28 +40,58 @@ class ShapeTraces:
     """Calls ``module`` through a trace per input shape (built on first use, at most ``max_traces`` kept).
 
     The module must compute without data-dependent Python branches (shape-dependent ones are fine: each
-    shape has its own trace), and is called under ``torch.inference_mode`` by the caller. The traces share
-    the module's parameters, so in-place weight updates reach them.
+    shape has its own trace), and is called under ``torch.inference_mode`` by the caller.
+
+    Each trace is then frozen (``torch.jit.freeze``, without its numerics-changing passes): the module's
+    weights become constants of the graph, which spares the interpreter an attribute look-up per weight on
+    every call (a fifth of a one-crowd actor's latency). A frozen trace holds the weights it was frozen with,
+    so it is used only while every parameter and buffer of the module keeps the version it had then: an
+    in-place update (an optimiser step, ``load_state_dict``) changes a tensor's version, and the next call
+    freezes again from the live trace, which shares the module's weights. A module whose weights keep
+    changing (more than ``max_freezes`` freezes) is left to the live traces. Like the live trace, a frozen
+    one is checked against the eager module and not used if it differs.
 
     :param module: the network (its ``forward`` takes tensors or dicts of tensors).
     :param max_traces: shapes traced at most; further shapes run eagerly.
+    :param freeze: freeze the traces (False: live traces only).
+    :param max_freezes: freezes per shape at most, after which its live trace serves.
     """
 
-    def __init__(self, module: nn.Module, max_traces: int = 8) -> None:
+    def __init__(
+        self, module: nn.Module, max_traces: int = 8, freeze: bool = True, max_freezes: int = 4
+    ) -> None:
         self.module = module
         self.max_traces = int(max_traces)
-        self._traces: dict[Any, Any] = {}
+        self.freeze = bool(freeze)
+        self.max_freezes = int(max_freezes)
+        self._weights = (*module.parameters(), *module.buffers())
+        self._traces: dict[Any, Any] = {}  # shape key -> live trace, or False: eager
+        self._frozen: dict[Any, tuple[Any, tuple[int, ...]]] = {}  # shape key -> (frozen trace, versions)
+        self._freezes: dict[Any, int] = {}
+
+    def versions(self) -> tuple[int, ...]:
+        """The version counter of every parameter and buffer (in-place updates advance them)."""
+        return tuple(weight._version for weight in self._weights)
 
     def __call__(self, *inputs: Any) -> Any:
         key = _shape_key(inputs)
+        frozen = self._frozen.get(key)
+        if frozen is not None and frozen[1] == self.versions():
+            return frozen[0](*inputs)
         traced = self._traces.get(key)
         if traced is None:
             if len(self._traces) >= self.max_traces:
                 return self.module(*inputs)
             traced, result = self._trace(inputs)
             self._traces[key] = traced
+            if traced is not False:
+                self._freeze(key, traced, inputs, result)
             return result
-        return self.module(*inputs) if traced is False else traced(*inputs)
+        if traced is False:
+            return self.module(*inputs)
+        result = traced(*inputs)
+        self._freeze(key, traced, inputs, result)
+        return result
 
     def _trace(self, inputs: tuple) -> tuple[Any, Any]:
         expected = self.module(*inputs)
@@ -74,3 +104,22 @@ class ShapeTraces:
         except Exception:  # noqa: BLE001 -- a trace is an optimisation; the eager module is always right
             return False, expected
         return (traced if matches else False), expected
+
+    def _freeze(self, key: Any, traced: Any, inputs: tuple, expected: Any) -> None:
+        """Freeze ``traced`` for the module's current weights, if allowed and if it gives ``expected`` (the
+        live trace's result on ``inputs``); else drop the stale frozen trace, if any."""
+        self._frozen.pop(key, None)
+        count = self._freezes.get(key, 0)
+        if not self.freeze or count >= self.max_freezes or any(m.training for m in self.module.modules()):
+            return  # freezing bakes the mode in (and torch refuses a module in training mode)
+        self._freezes[key] = count + 1
+        versions = self.versions()
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                frozen = torch.jit.freeze(traced, optimize_numerics=False)
+            matches = all(_equal(frozen(*inputs), expected) for _ in range(3))
+        except Exception:  # noqa: BLE001 -- freezing is an optimisation; the live trace is always right
+            return
+        if matches:
+            self._frozen[key] = (frozen, versions)

@@ -356,6 +356,17 @@ def test_multi_input_policy_defaults_to_the_graph_extractor():
     assert all(isinstance(e, RelationalGraphExtractor) for e in model.critic.extractors)
 
 
+def test_deterministic_action_is_the_distributions_clipped_mean_and_draws_nothing():
+    model = crowd_model(policy_kwargs=dict(net_arch=[32]))
+    obs = model.policy.obs_to_tensor(model.observation_space.sample())[0]
+    with th.no_grad():
+        mean = th.clamp(model.actor.distribution(obs).mean, -1.0, 1.0)
+        state = th.random.get_rng_state()
+        assert th.equal(model.actor(obs, deterministic=True), mean)
+        assert th.equal(model.actor.deterministic_action(obs), mean)
+        assert th.equal(th.random.get_rng_state(), state)  # the sampling path alone draws
+
+
 class CountSteps(BaseCallback):
     def __init__(self) -> None:
         super().__init__()

@@ -740,6 +740,29 @@ def test_direct_policy_gives_model_predict_bit_for_bit(algo):
     )
 
 
+def test_direct_awac_trace_follows_the_models_weights():
+    # the one-observation trace is frozen with the actor's weights: an optimiser step or a load_state_dict on
+    # the model after the policy was built must reach the next decision (never a stale frozen copy)
+    from sb3_crowdswitch.shield import direct_policy
+
+    env = gym.make(ENV_ID)
+    model = AWAC("MultiInputPolicy", env, seed=0)
+    direct = direct_policy(model)
+    obs = env.reset(seed=1000)[0]
+    first = direct.predict(obs, True, deterministic=True)
+    assert direct._traces._frozen  # the decision runs a frozen trace
+    with torch.no_grad():
+        model.actor.mu.bias.add_(0.3)
+    moved = direct.predict(obs, True, deterministic=True)
+    assert not np.array_equal(moved, first)
+    np.testing.assert_array_equal(moved, model.predict(obs, deterministic=True)[0])
+    other = AWAC("MultiInputPolicy", env, seed=1)
+    model.policy.load_state_dict(other.policy.state_dict())
+    np.testing.assert_array_equal(
+        direct.predict(obs, True, deterministic=True), other.predict(obs, deterministic=True)[0]
+    )
+
+
 def test_model_is_not_evaluated_when_the_fallback_drives_every_row(flow_admin):
     env = gym.make(ENV_ID)
     model = PPO("MultiInputPolicy", env, policy_kwargs=dict(TINY_NET), seed=0)

@@ -151,10 +151,16 @@ class Actor(BasePolicy):
         """``log pi(a|s)`` of (scaled) actions, summed over action dimensions: shape ``(B,)``."""
         return self.distribution(obs).log_prob(actions).sum(dim=-1)
 
+    def deterministic_action(self, obs: PyTorchObs) -> th.Tensor:
+        """The distribution's mean, clipped to [-1, 1]: :meth:`distribution`'s ``mu`` head alone (its ``log_std``
+        head does not change the mean, so a deterministic action skips it)."""
+        latent = self.latent_pi(self.extract_features(obs, self.features_extractor))
+        return th.clamp(th.tanh(self.mu(latent)), -1.0, 1.0)
+
     def forward(self, obs: PyTorchObs, deterministic: bool = False) -> th.Tensor:
-        dist = self.distribution(obs)
-        actions = dist.mean if deterministic else dist.sample()
-        return th.clamp(actions, -1.0, 1.0)
+        if deterministic:
+            return self.deterministic_action(obs)
+        return th.clamp(self.distribution(obs).sample(), -1.0, 1.0)
 
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
         return self(observation, deterministic)

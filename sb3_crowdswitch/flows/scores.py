@@ -182,6 +182,7 @@ class CrowdTerms(torch.nn.Module):
     def __init__(self, flow: GraphFlow) -> None:
         super().__init__()
         self.flow = flow
+        self.training = False  # this wrapper's own flag: the flow's mode is its own
 
     def forward(self, x: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
         return sums_and_peaks(*self.flow.latent_terms(x, valid), valid)

@@ -11,7 +11,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 
 from sb3_crowdswitch.awac import AWAC
-from sb3_crowdswitch.awac.policies import AWACPolicy
+from sb3_crowdswitch.awac.policies import Actor, AWACPolicy
 from sb3_crowdswitch.tracing import ShapeTraces
 
 
@@ -67,14 +67,21 @@ class DirectSB3Policy:
 
 
 class _Deterministic(torch.nn.Module):
-    """A policy's deterministic ``_predict`` as a module's forward, for tracing."""
+    """A policy's deterministic ``_predict`` as a module's forward, for tracing: for an AWAC policy whose
+    ``_predict`` is AWAC's own, its actor's :meth:`~sb3_crowdswitch.awac.policies.Actor.deterministic_action`
+    (the same action), so that the module holds the actor's weights alone (the ones a frozen trace watches)."""
 
     def __init__(self, policy: BasePolicy) -> None:
         super().__init__()
-        self.policy = policy
+        own = type(policy)._predict is AWACPolicy._predict and type(policy.actor).forward is Actor.forward
+        self.net = policy.actor if own else policy
+        self.own = own
+        self.training = False  # this wrapper's own flag: the networks' modes are the policy's
 
     def forward(self, observation: dict[str, torch.Tensor]) -> torch.Tensor:
-        return self.policy._predict(observation, deterministic=True)
+        if self.own:
+            return self.net.deterministic_action(observation)
+        return self.net._predict(observation, deterministic=True)
 
 
 def direct_policy(model: Any) -> DirectSB3Policy | None:
