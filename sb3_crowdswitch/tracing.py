@@ -12,6 +12,7 @@ move with the code path that computed them.
 from __future__ import annotations
 
 import warnings
+from operator import attrgetter
 from typing import Any
 
 import torch
@@ -20,12 +21,19 @@ from torch import nn
 
 def _shape_key(value: Any) -> Any:
     if isinstance(value, torch.Tensor):
-        return (tuple(value.shape), value.dtype, value.device)
+        return value.shape, value.dtype, value.device  # torch.Size is a (hashable) tuple
     if isinstance(value, dict):
-        return tuple((key, _shape_key(v)) for key, v in value.items())
+        return tuple([(key, _shape_key(v)) for key, v in value.items()])
     if isinstance(value, (tuple, list)):
-        return tuple(_shape_key(v) for v in value)
+        return tuple([_shape_key(v) for v in value])
     return value
+
+
+def inference_mode() -> Any:
+    """``torch.inference_mode()`` as its C++ guard alone: the same mode, without the Python wrapper's set-up
+    (about 13 us of a one-crowd decision's latency, which enters it twice); the wrapper where torch lacks it."""
+    guard = getattr(torch._C, "_InferenceMode", None)
+    return torch.inference_mode() if guard is None else guard(True)
 
 
 def _equal(a: Any, b: Any) -> bool:
@@ -34,6 +42,9 @@ def _equal(a: Any, b: Any) -> bool:
     if isinstance(a, (tuple, list)):
         return isinstance(b, (tuple, list)) and len(a) == len(b) and all(map(_equal, a, b))
     return False
+
+
+_VERSION = attrgetter("_version")
 
 
 class ShapeTraces:
@@ -66,12 +77,13 @@ class ShapeTraces:
         self.max_freezes = int(max_freezes)
         self._weights = (*module.parameters(), *module.buffers())
         self._traces: dict[Any, Any] = {}  # shape key -> live trace, or False: eager
-        self._frozen: dict[Any, tuple[Any, tuple[int, ...]]] = {}  # shape key -> (frozen trace, versions)
+        self._frozen: dict[Any, tuple[Any, int]] = {}  # shape key -> (frozen trace, versions())
         self._freezes: dict[Any, int] = {}
 
-    def versions(self) -> tuple[int, ...]:
-        """The version counter of every parameter and buffer (in-place updates advance them)."""
-        return tuple(weight._version for weight in self._weights)
+    def versions(self) -> int:
+        """The sum of the version counters of every parameter and buffer: an in-place update advances a
+        tensor's counter, and counters never go back, so the sum changes whenever any weight does."""
+        return sum(map(_VERSION, self._weights))
 
     def __call__(self, *inputs: Any) -> Any:
         key = _shape_key(inputs)

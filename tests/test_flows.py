@@ -568,6 +568,40 @@ def test_fit_steps_take_the_pair_logits_and_no_mask_without_padding(monkeypatch)
     assert calls == {"pair": 4, "masked": 2}
 
 
+@pytest.mark.parametrize("hidden, heads", [(16, 2), (64, 4)])  # the tests' width and the default one
+def test_merged_maps_without_autograd_give_the_bits_of_the_three_products(hidden, heads, monkeypatch):
+    # without autograd a few crowds' GATv2 maps come from one product (coupling._merged_maps); training and
+    # large batches keep the three products: both must give every crowd the same node terms, to the bit
+    from sb3_crowdswitch.flows import coupling
+
+    torch.manual_seed(3)
+    flow = GraphFlow(4, depth=2, hidden=hidden, heads=heads)
+    with torch.no_grad():
+        for p in flow.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    flow.eval()
+    merged = []
+    original = coupling._merged_maps
+    monkeypatch.setattr(coupling, "_merged_maps", lambda *a: merged.append(1) or original(*a))
+    obs = crowd_states(39, max_humans=5, seed=29)
+    obs["mask"][::4] = 1.0  # crowds without padding (valid None) as well as padded ones
+    x = torch.as_tensor(obs["humans"][..., :4] * 0.7)
+    valid = torch.as_tensor(obs["mask"] > 0.5)
+    for size in (1, 2, 5, 17, 39):
+        for rows in (slice(0, size), slice(39 - size, 39)):
+            graph = valid[rows] if not bool(valid[rows].all()) else None
+            with torch.no_grad():
+                count = len(merged)
+                fast = flow.latent_terms(x[rows], graph)
+                assert len(merged) > count  # the merged path ran
+            with torch.enable_grad():
+                count = len(merged)
+                plain = flow.latent_terms(x[rows], graph)
+                assert len(merged) == count
+            for a, b in zip(fast, plain, strict=True):
+                assert torch.equal(a, b.detach()), size
+
+
 def test_a_trace_built_on_an_empty_crowd_still_masks_padded_ones(adm):
     # the attention mask must not depend on the data inside a trace: an empty crowd (every slot padded) first,
     # then a crowd of the same shape with padding, both through the single-crowd trace

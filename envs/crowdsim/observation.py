@@ -241,9 +241,7 @@ def finite_rows(obs: dict[str, np.ndarray]) -> np.ndarray:
     if obs.keys() == _CROWD_KEYS and _same_float_arrays(obs.values()):
         # the common case (an env's observation without obstacles, or a planner's cast of it): the loop's
         # kernels on the arrays as they are, without its per-key casts and look-ups
-        _and_finite(obs["robot"], ok)
-        _and_finite(obs["mask"], ok)
-        _and_finite_masked(obs["humans"].reshape(batch, -1), obs["mask"], ok)
+        _and_finite_crowd(obs["robot"], obs["humans"].reshape(batch, -1), obs["mask"], ok)
         return ok
     masks = {"humans": "mask", "obstacles": "obstacle_mask"}
     for key, value in obs.items():
@@ -288,6 +286,15 @@ def _and_finite_masked(values, row_mask, ok) -> None:
             for k in range(slot * width, (slot + 1) * width):
                 if not math.isfinite(values[b, k]):
                     ok[b] = False
+
+
+@compiled
+def _and_finite_crowd(robot, humans, mask, ok) -> None:
+    """The three checks of a crowd observation in one call (each call of a compiled function costs a few
+    microseconds, which a shield pays on every step)."""
+    _and_finite(robot, ok)
+    _and_finite(mask, ok)
+    _and_finite_masked(humans, mask, ok)
 
 
 def stack_observations(observations) -> dict[str, np.ndarray]:

@@ -32,11 +32,13 @@ BATCH_CASES = 400
 def _free_single() -> None:
     """A single env in free space, driven by ORCA and by the straight-line policy: the serial kernels."""
     from crowdsim import CrowdNavEnv, LinearPolicy, ORCAPolicy
+    from crowdsim.observation import as_batch, finite_rows
 
     env = CrowdNavEnv()
     observation, _ = env.reset(seed=0)
     for policy in (ORCAPolicy(), LinearPolicy()):
         observation, *_ = env.step(policy.predict(observation)[0])
+    finite_rows(as_batch(observation)[0])  # the shield's check of the env's own (float32) observation
 
 
 def _free_batch() -> None:

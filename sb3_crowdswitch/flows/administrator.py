@@ -56,7 +56,7 @@ from sb3_crowdswitch.flows.scores import (
     sums_and_peaks,
 )
 from sb3_crowdswitch.flows.training import fit_states, standardisation, train_flow
-from sb3_crowdswitch.tracing import ShapeTraces
+from sb3_crowdswitch.tracing import ShapeTraces, inference_mode
 
 FILE_FORMAT = "sb3_crowdswitch.FlowAdministrator"
 FILE_VERSION = 3  # 3: a content checksum; 2: per-graph maxima of the node terms with the calibration scores
@@ -275,7 +275,6 @@ class FlowAdministrator(Configured):
             return self._traces(x) if nodes is None else self._traces(x, nodes)  # a trace takes tensors only
         return sums_and_peaks(*self.flow.latent_terms(x, nodes), nodes)
 
-    @torch.inference_mode()
     def _crowd_terms(self, x: torch.Tensor, valid: torch.Tensor, chunk: int = 4096) -> np.ndarray:
         """(2M, B) float64 :meth:`_graph_terms` of every crowd, in chunks of ``chunk`` crowds.
 
@@ -284,13 +283,17 @@ class FlowAdministrator(Configured):
         """
         if x.shape[0] == 0 or x.shape[1] == 0:
             return empty_terms(len(x))
-        if x.shape[0] <= chunk:  # one call (always, when scoring online)
-            terms = self._graph_terms(x, valid)
-        else:
-            terms = torch.cat(
-                [self._graph_terms(x[k : k + chunk], valid[k : k + chunk]) for k in range(0, len(x), chunk)],
-                dim=1,
-            )
+        with inference_mode():
+            if x.shape[0] <= chunk:  # one call (always, when scoring online)
+                terms = self._graph_terms(x, valid)
+            else:
+                terms = torch.cat(
+                    [
+                        self._graph_terms(x[k : k + chunk], valid[k : k + chunk])
+                        for k in range(0, len(x), chunk)
+                    ],
+                    dim=1,
+                )
         return terms.cpu().numpy().astype(np.float64)
 
     def _graph_sums(self, x: torch.Tensor, valid: torch.Tensor) -> dict[str, np.ndarray]:

@@ -88,14 +88,18 @@ def dense_gatv2(conv: GATv2Conv, x: torch.Tensor, valid: torch.Tensor) -> torch.
     """
     batch, nodes, _ = x.shape
     heads, channels = conv.heads, conv.out_channels
-    x_l = _linear(conv.lin_l, x).view(batch, nodes, heads, channels)  # sources j
-    x_r = (
-        x_l if conv.share_weights else _linear(conv.lin_r, x).view(batch, nodes, heads, channels)
-    )  # targets i
+    small = batch * nodes * nodes * heads * channels < 65536
+    residual = None
+    if small and not torch.is_grad_enabled() and _mergeable(conv):
+        x_l, x_r, residual = _merged_maps(conv, x)
+    else:
+        x_l = _linear(conv.lin_l, x).view(batch, nodes, heads, channels)  # sources j
+        x_r = (
+            x_l if conv.share_weights else _linear(conv.lin_r, x).view(batch, nodes, heads, channels)
+        )  # targets i
     sources = x_l.unsqueeze(1)  # (B, 1, j, H, C)
     # logits a^T LeakyReLU(W_r x_i + W_l x_j), then sum_j alpha_ij W_l x_j per head; each computed two
     # equivalent ways: broadcasting is fastest for a few crowds (einsum / matmul setup dominates), not for many
-    small = batch * nodes * nodes * heads * channels < 65536
     if small:
         pair = F.leaky_relu(x_r.unsqueeze(2) + sources, conv.negative_slope)  # (B, i, j, H, C)
         logits = (pair * conv.att).sum(dim=-1)
@@ -110,11 +114,41 @@ def dense_gatv2(conv: GATv2Conv, x: torch.Tensor, valid: torch.Tensor) -> torch.
     else:
         out = torch.matmul(alpha.permute(0, 3, 1, 2), x_l.transpose(1, 2)).transpose(1, 2)
     out = out.reshape(batch, nodes, heads * channels)
+    if residual is not None:
+        return out + residual
     if (
         conv.res is not None
     ):  # GATv2Conv's residual has no bias of its own: add the conv's bias in the same op
         return out + F.linear(x, conv.res.weight, conv.bias)
     return out if conv.bias is None else out + conv.bias
+
+
+def _mergeable(conv: GATv2Conv) -> bool:
+    """Whether :func:`_merged_maps` applies: separate source and target maps and a residual, all with biases."""
+    return (
+        not conv.share_weights
+        and conv.res is not None
+        and conv.bias is not None
+        and conv.lin_l.bias is not None
+        and conv.lin_r.bias is not None
+    )
+
+
+def _merged_maps(conv: GATv2Conv, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``W_l x``, ``W_r x`` (B, n, H, C) and the residual with the conv's bias (B, n, H * C) in one matrix
+    product against the three maps' stacked weights: each output column is the same dot product as in its own
+    product, so the values are the same bits (tested), at a third of the calls -- which decide the cost for a
+    few crowds. Used without autograd only: training keeps the three products, and their gradients' bits."""
+    width = conv.heads * conv.out_channels
+    weight = torch.cat([conv.lin_l.weight, conv.lin_r.weight, conv.res.weight])
+    bias = torch.cat([conv.lin_l.bias, conv.lin_r.bias, conv.bias])
+    maps = F.linear(x, weight, bias)
+    split = (conv.heads, conv.out_channels)
+    return (
+        maps.narrow(-1, 0, width).unflatten(-1, split),
+        maps.narrow(-1, width, width).unflatten(-1, split),
+        maps.narrow(-1, 2 * width, width),
+    )
 
 
 class GATv2Conditioner(nn.Module):

@@ -30,12 +30,11 @@ def score_rows(
     every = bool(ok.all())
     if every or ok.any():
         subset = obs if every else {k: v[ok] for k, v in obs.items()}
+        asked = batch if every else int(ok.sum())
         try:
             values = np.array(administrator.score(subset), dtype=np.float64).reshape(-1)  # a copy of its own
-            if len(values) != int(ok.sum()):
-                raise ValueError(
-                    f"administrator returned {len(values)} scores for {int(ok.sum())} observations"
-                )
+            if len(values) != asked:
+                raise ValueError(f"administrator returned {len(values)} scores for {asked} observations")
             if every:
                 scores = values
             else:

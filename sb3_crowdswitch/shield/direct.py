@@ -12,7 +12,7 @@ from stable_baselines3.common.policies import BasePolicy
 
 from sb3_crowdswitch.awac import AWAC
 from sb3_crowdswitch.awac.policies import Actor, AWACPolicy
-from sb3_crowdswitch.tracing import ShapeTraces
+from sb3_crowdswitch.tracing import ShapeTraces, inference_mode
 
 
 class DirectSB3Policy:
@@ -33,6 +33,7 @@ class DirectSB3Policy:
     def __init__(self, model: Any) -> None:
         self.policy = model.policy
         self.device = model.policy.device  # a property that walks the parameters: read it once
+        self._cpu = self.device.type == "cpu"
         self.shapes = {key: sub.shape for key, sub in model.observation_space.spaces.items()}
         self._layout = tuple((key, shape, (-1, *shape)) for key, shape in self.shapes.items())
         self.action_shape = model.action_space.shape
@@ -52,18 +53,32 @@ class DirectSB3Policy:
             value = np.asarray(view[key])
             if value.shape[value.ndim - len(shape) :] != shape:
                 raise ValueError(f"observation[{key!r}] has shape {value.shape}, the model expects {shape}")
-            tensors[key] = torch.as_tensor(value.reshape(flat), device=self.device)
-        with torch.inference_mode():
+            tensors[key] = self._tensor(value.reshape(flat))
+        with inference_mode():
             if single and deterministic and self._traces is not None:
                 actions = self._traces(tensors)
             else:
                 actions = policy._predict(tensors, deterministic=deterministic)
-        actions = actions.cpu().numpy().reshape(-1, *self.action_shape)
+        actions = (actions.numpy() if self._cpu else actions.cpu().numpy()).reshape(-1, *self.action_shape)
         if policy.squash_output:  # policy.unscale_action's arithmetic, with the span computed once
             actions = self.low + (0.5 * (actions + 1.0) * self._span)
         else:
             actions = np.clip(actions, self.low, self.high)
         return actions[0] if single else actions
+
+    def _tensor(self, value: np.ndarray) -> torch.Tensor:
+        """``torch.as_tensor(value, device=...)``: on the CPU a writeable array is shared as it is (what
+        ``as_tensor`` does too, at a third of its cost per call)."""
+        if self._cpu and value.flags.writeable and value.dtype in _SHAREABLE:
+            try:
+                return torch.from_numpy(value)
+            except ValueError:  # negative strides: as_tensor copies
+                pass
+        return torch.as_tensor(value, device=self.device)
+
+
+#: numpy dtypes torch.from_numpy shares (the observation spaces' float types)
+_SHAREABLE = frozenset(np.dtype(t) for t in (np.float32, np.float64, np.float16))
 
 
 class _Deterministic(torch.nn.Module):
