@@ -64,7 +64,8 @@ class ShapeTraces:
 
     :param module: the network (its ``forward`` takes tensors or dicts of tensors).
     :param max_traces: shapes traced at most; further shapes run eagerly.
-    :param freeze: freeze the traces (False: live traces only).
+    :param freeze: freeze the traces (False: live traces only; also for a module with weights made under
+        inference mode, which keep no version counter).
     :param max_freezes: freezes per shape at most, after which its live trace serves.
     """
 
@@ -73,9 +74,10 @@ class ShapeTraces:
     ) -> None:
         self.module = module
         self.max_traces = int(max_traces)
-        self.freeze = bool(freeze)
-        self.max_freezes = int(max_freezes)
         self._weights = (*module.parameters(), *module.buffers())
+        # weights made under inference mode keep no version counter: nothing could tell a frozen copy is stale
+        self.freeze = bool(freeze) and not any(weight.is_inference() for weight in self._weights)
+        self.max_freezes = int(max_freezes)
         self._traces: dict[Any, Any] = {}  # shape key -> live trace, or False: eager
         self._frozen: dict[Any, tuple[Any, int]] = {}  # shape key -> (frozen trace, versions())
         self._freezes: dict[Any, int] = {}
@@ -87,7 +89,7 @@ class ShapeTraces:
 
     def __call__(self, *inputs: Any) -> Any:
         key = _shape_key(inputs)
-        frozen = self._frozen.get(key)
+        frozen = self._frozen.get(key)  # (never filled without version counters: see __init__)
         if frozen is not None and frozen[1] == self.versions():
             return frozen[0](*inputs)
         traced = self._traces.get(key)

@@ -72,3 +72,13 @@ def test_freeze_false_keeps_live_traces_only():
         for x in inputs(3):
             assert torch.equal(traces(x), net(x))
     assert traces._frozen == {}
+
+
+def test_weights_made_under_inference_mode_are_traced_live():
+    # such tensors keep no version counter, so a frozen copy could go stale unseen: no freezing
+    with torch.inference_mode():
+        net = small_net()
+        traces = ShapeTraces(net)
+        for x in inputs(3):
+            assert torch.equal(traces(x), net(x))
+    assert not traces.freeze and traces._frozen == {} and len(traces._traces) == 1
