@@ -29,11 +29,14 @@ def _shape_key(value: Any) -> Any:
     return value
 
 
+#: torch's C++ inference-mode guard (what ``torch.inference_mode`` enters), looked up once
+_INFERENCE_GUARD = getattr(torch._C, "_InferenceMode", None)
+
+
 def inference_mode() -> Any:
     """``torch.inference_mode()`` as its C++ guard alone: the same mode, without the Python wrapper's set-up
     (about 13 us of a one-crowd decision's latency, which enters it twice); the wrapper where torch lacks it."""
-    guard = getattr(torch._C, "_InferenceMode", None)
-    return torch.inference_mode() if guard is None else guard(True)
+    return torch.inference_mode() if _INFERENCE_GUARD is None else _INFERENCE_GUARD(True)
 
 
 def _equal(a: Any, b: Any) -> bool:
