@@ -82,8 +82,15 @@ class ShapeTraces:
         self.freeze = bool(freeze) and not any(weight.is_inference() for weight in self._weights)
         self.max_freezes = int(max_freezes)
         self._traces: dict[Any, Any] = {}  # shape key -> live trace, or False: eager
-        self._frozen: dict[Any, tuple[Any, int]] = {}  # shape key -> (frozen trace, versions())
+        # shape key -> (the frozen trace's forward, versions()): a script module's forward called directly skips
+        # nn.Module.__call__'s Python (hooks it cannot have), a tenth of a one-crowd flow's latency
+        self._frozen: dict[Any, tuple[Any, int]] = {}
         self._freezes: dict[Any, int] = {}
+
+    def __getstate__(self) -> dict[str, Any]:
+        # the traces are caches of the module: a copy or a pickle rebuilds them on first use (torch can neither
+        # copy nor pickle a script method)
+        return {**self.__dict__, "_traces": {}, "_frozen": {}, "_freezes": {}}
 
     def versions(self) -> int:
         """The sum of the version counters of every parameter and buffer: an in-place update advances a
@@ -106,7 +113,7 @@ class ShapeTraces:
             return result
         if traced is False:
             return self.module(*inputs)
-        result = traced(*inputs)
+        result = traced.forward(*inputs)
         self._freeze(key, traced, inputs, result)
         return result
 
@@ -139,4 +146,4 @@ class ShapeTraces:
         except Exception:  # noqa: BLE001 -- freezing is an optimisation; the live trace is always right
             return
         if matches:
-            self._frozen[key] = (frozen, versions)
+            self._frozen[key] = (frozen.forward, versions)

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import copy
+import pickle
+
 import torch
 from torch import nn
 
@@ -82,3 +85,20 @@ def test_weights_made_under_inference_mode_are_traced_live():
         for x in inputs(3):
             assert torch.equal(traces(x), net(x))
     assert not traces.freeze and traces._frozen == {} and len(traces._traces) == 1
+
+
+def test_a_copy_or_pickle_rebuilds_the_traces_of_its_own_module():
+    net = small_net()
+    traces = ShapeTraces(net)
+    x = inputs(1)[0]
+    with torch.inference_mode():
+        traces(x)
+    assert traces._frozen
+    for clone in (copy.deepcopy(traces), pickle.loads(pickle.dumps(traces))):
+        assert clone._traces == {} and clone._frozen == {}  # caches, rebuilt on first use
+        with torch.no_grad():
+            clone.module[2].weight.add_(1.0)  # the clone's own weights, not the original's
+        with torch.inference_mode():
+            assert torch.equal(clone(x), clone.module(x))
+            assert not torch.equal(clone(x), traces(x))
+        assert clone._frozen
