@@ -16,8 +16,10 @@ steps per second of *process CPU time* (``time.process_time``): with one thread 
 which another job's load on a shared machine distorts far less than wall time (``--clock wall`` for wall time).
 ``model.train`` draws its minibatches as offline ``learn()`` does (rebuilt from the buffer filled below).
 
-The last line bounds what any implementation of the MLP model could reach: the wall time of one step's matrix
-products alone, at the step's shapes in torch's kernels (:func:`matrix_product_ms`), and the rate that allows.
+The last lines bound what any implementation of the MLP model could reach: the wall time of one step's matrix
+products alone, at the step's shapes in torch's kernels (:func:`matrix_product_ms`), and the rate that allows;
+then how many operations those products are and how near their rate comes to a large product's on this CPU
+(:func:`large_product_gflops`), i.e. how much faster any matrix kernel could do them.
 """
 
 from __future__ import annotations
@@ -157,6 +159,29 @@ def matrix_product_ms(model: AWAC, batch: int, repeats: int = 20) -> float:
     return 1e3 * best
 
 
+def matrix_product_flops(model: AWAC, batch: int) -> int:
+    """Floating-point operations of the products :func:`matrix_product_ms` times (2 per multiply-add)."""
+    flops = 0
+    for layers, rows, backward in step_passes(model, batch):
+        for k, layer in enumerate(layers):
+            product = 2 * rows * layer.in_features * layer.out_features
+            flops += product * (1 + backward + (backward and k > 0))
+    return flops
+
+
+def large_product_gflops(size: int = 1024, repeats: int = 10) -> float:
+    """GFLOP/s of torch's float32 product of two ``size`` x ``size`` matrices (best of ``repeats``): about the
+    most these kernels reach on this CPU, to say how close a step's smaller products come to it."""
+    a, b = th.randn(size, size), th.randn(size, size)
+    th.mm(a, b)
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        th.mm(a, b)
+        best = min(best, time.perf_counter() - start)
+    return 2 * size**3 / best / 1e9
+
+
 def worker(args: argparse.Namespace) -> None:
     """Build both models, then answer each line naming one ("graph" / "mlp") with a timed repeat's rate."""
     th.set_num_threads(args.threads)
@@ -167,7 +192,13 @@ def worker(args: argparse.Namespace) -> None:
     for line in sys.stdin:
         name = line.strip()
         if name == "products":
-            print(json.dumps({"ms": matrix_product_ms(models["mlp"], args.batch_size)}), flush=True)
+            mlp = models["mlp"]
+            answer = {
+                "ms": matrix_product_ms(mlp, args.batch_size),
+                "flops": matrix_product_flops(mlp, args.batch_size),
+                "peak_gflops": large_product_gflops(),
+            }
+            print(json.dumps(answer), flush=True)
             continue
         rate = steps_per_second(models[name], args.batch_size, args.steps, clock)
         print(json.dumps({"rate": rate}), flush=True)
@@ -193,8 +224,8 @@ class Worker:
     def rate(self, name: str) -> float:
         return self._ask(name)["rate"]
 
-    def matrix_product_ms(self) -> float:
-        return self._ask("products")["ms"]
+    def matrix_products(self) -> dict:
+        return self._ask("products")
 
     def _ask(self, line: str) -> dict:
         self.process.stdin.write(line + "\n")
@@ -237,7 +268,8 @@ def main() -> None:
         for name in ("graph", "mlp"):
             for version in order:
                 rates[version, name].append(versions[version].rate(name))
-    products_ms = versions["new"].matrix_product_ms()
+    products = versions["new"].matrix_products()
+    products_ms = products["ms"]
     for worker_ in versions.values():
         worker_.close()
     median = {key: statistics.median(values) for key, values in rates.items()}
@@ -265,6 +297,11 @@ def main() -> None:
     if "old" in versions:
         line += f", {ceiling / median['old', 'mlp']:.2f}x old"
     print(line + ") with these networks in float32 on this CPU")
+    rate = products["flops"] / products_ms / 1e6
+    print(
+        f"  those products: {products['flops'] / 1e6:.0f} MFLOP at {rate:.1f} GFLOP/s, "
+        f"{rate / products['peak_gflops']:.0%} of the {products['peak_gflops']:.1f} GFLOP/s of a 1024^3 product here"
+    )
 
 
 if __name__ == "__main__":
