@@ -32,6 +32,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -134,12 +135,10 @@ def step_passes(model: AWAC, batch: int) -> list[tuple[list[th.nn.Linear], int, 
     return passes
 
 
-def matrix_product_ms(model: AWAC, batch: int, repeats: int = 20) -> float:
-    """Milliseconds that one gradient step's matrix products of an MLP model take alone, in torch's own kernels
-    at the step's shapes: per layer y = x W^T + b (addmm), and with backward dW = g^T x and, past a network's
-    first layer (whose input needs no gradient), dx = g W. Best of ``repeats``. Everything else a step does
-    (activations, losses, Adam, the sampling) comes on top, so no implementation of these networks at this
-    precision on this CPU steps faster than ``1000 / matrix_product_ms`` per second."""
+def step_products(model: AWAC, batch: int) -> list[tuple[Any, tuple[th.Tensor, ...]]]:
+    """One gradient step's matrix products of an MLP model as ``(torch function, operands)``, at the step's
+    shapes: per layer y = x W^T + b (addmm), and with backward dW = g^T x and, past a network's first layer
+    (whose input needs no gradient), dx = g W. The last two operands are the product's matrices."""
     products = []
     for layers, rows, backward in step_passes(model, batch):
         for k, layer in enumerate(layers):
@@ -150,6 +149,15 @@ def matrix_product_ms(model: AWAC, batch: int, repeats: int = 20) -> float:
                 products.append((th.mm, (g.t(), x)))
                 if k > 0:
                     products.append((th.mm, (g, weight)))
+    return products
+
+
+def matrix_product_ms(model: AWAC, batch: int, repeats: int = 20) -> float:
+    """Milliseconds that one gradient step's matrix products (:func:`step_products`) take alone, in torch's
+    own kernels. Best of ``repeats``. Everything else a step does (activations, losses, Adam, the sampling)
+    comes on top, so no implementation of these networks at this precision on this CPU steps faster than
+    ``1000 / matrix_product_ms`` per second."""
+    products = step_products(model, batch)
     best = float("inf")
     for _ in range(repeats):
         start = time.perf_counter()
@@ -160,13 +168,8 @@ def matrix_product_ms(model: AWAC, batch: int, repeats: int = 20) -> float:
 
 
 def matrix_product_flops(model: AWAC, batch: int) -> int:
-    """Floating-point operations of the products :func:`matrix_product_ms` times (2 per multiply-add)."""
-    flops = 0
-    for layers, rows, backward in step_passes(model, batch):
-        for k, layer in enumerate(layers):
-            product = 2 * rows * layer.in_features * layer.out_features
-            flops += product * (1 + backward + (backward and k > 0))
-    return flops
+    """Floating-point operations of :func:`step_products` (2 per multiply-add of an (m, k) x (k, n) product)."""
+    return sum(2 * a.shape[0] * a.shape[1] * b.shape[1] for _, (*_, a, b) in step_products(model, batch))
 
 
 def large_product_gflops(size: int = 1024, repeats: int = 10) -> float:
@@ -300,7 +303,8 @@ def main() -> None:
     rate = products["flops"] / products_ms / 1e6
     print(
         f"  those products: {products['flops'] / 1e6:.0f} MFLOP at {rate:.1f} GFLOP/s, "
-        f"{rate / products['peak_gflops']:.0%} of the {products['peak_gflops']:.1f} GFLOP/s of a 1024^3 product here"
+        f"{rate / products['peak_gflops']:.0%} of the {products['peak_gflops']:.1f} GFLOP/s "
+        "of a 1024^3 product here"
     )
 
 

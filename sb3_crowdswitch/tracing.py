@@ -82,8 +82,9 @@ class ShapeTraces:
         self.freeze = bool(freeze) and not any(weight.is_inference() for weight in self._weights)
         self.max_freezes = int(max_freezes)
         self._traces: dict[Any, Any] = {}  # shape key -> live trace, or False: eager
-        # shape key -> (the frozen trace's forward, versions()): a script module's forward called directly skips
-        # nn.Module.__call__'s Python (hooks it cannot have): 2.5 us a call warm, some 18 us on a decision's cold caches
+        # shape key -> (the frozen trace's forward, versions()): a script module's forward called directly
+        # skips nn.Module.__call__'s Python (hooks it cannot have): 2.5 us a call warm, some 18 us on a
+        # decision's cold caches
         self._frozen: dict[Any, tuple[Any, int]] = {}
         self._freezes: dict[Any, int] = {}
 

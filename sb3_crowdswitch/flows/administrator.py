@@ -294,7 +294,7 @@ class FlowAdministrator(Configured):
                     ],
                     dim=1,
                 )
-        return (terms.numpy() if terms.device.type == "cpu" else terms.cpu().numpy()).astype(np.float64)
+        return terms.cpu().numpy().astype(np.float64)
 
     def _graph_sums(self, x: torch.Tensor, valid: torch.Tensor) -> dict[str, np.ndarray]:
         """Per-graph sums and maxima of every score mode's node terms, and the node counts."""

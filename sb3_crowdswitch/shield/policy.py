@@ -107,7 +107,7 @@ class SwitchingPolicy(Switching):
             )
             if proposed is not None and len(self.triggers):
                 triggered, _ = self.triggers.fire(obs, proposed, ~(plan[0] | failsafe | failed))
-            handed_over = failed | triggered.any(axis=1) if len(self.triggers) else failed
+            handed_over = (failed | triggered.any(axis=1)) if len(self.triggers) else failed
             if handed_over.any():  # rows the plan did not force yet: plan again
                 failsafe = failsafe | failed
                 plan = self.switch.plan(scores, failsafe | handed_over)
